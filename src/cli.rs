@@ -1,0 +1,123 @@
+//! Command-line definitions and dispatch. No logic lives here: each arm loads the typed config
+//! and calls one library function.
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::{Args, Parser, Subcommand};
+
+use crate::config::Config;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "lcdrive",
+    version,
+    about = "LCDrive: latent chain-of-thought world modeling for end-to-end driving"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// `--config FILE`, repeated `--set a.b=value`, and `--seed N` (a shorthand for `--set seed=N`).
+#[derive(Debug, Args, Clone, Default)]
+pub struct ConfigArgs {
+    /// TOML config file (configs/tiny.toml, configs/demo.toml, configs/paper.toml).
+    #[arg(long, short = 'c')]
+    pub config: Option<PathBuf>,
+    /// Override one config key, e.g. `--set data.train_clips=128`. Repeatable.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Master seed (overrides `seed` in the config).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+impl ConfigArgs {
+    pub fn load(&self) -> Result<Config> {
+        let mut sets = self.sets.clone();
+        if let Some(s) = self.seed {
+            sets.push(format!("seed={s}"));
+        }
+        Config::load(self.config.as_deref(), &sets)
+    }
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Datasets: synthesize the embedded benchmark, inspect and validate shards.
+    #[command(subcommand)]
+    Data(DataCommand),
+    /// Pictures: camera views and BEV plots of clips.
+    #[command(subcommand)]
+    Viz(VizCommand),
+    /// Fit the trajectory codebook (k-means over Δ-poses).
+    Codebook,
+    /// Train a stage: `lwm` (encoder pretraining), `0`, `1` or `2` (GRPO).
+    Train,
+    /// Evaluate a planner on a split (ADE, OffRoad, Coll, Corner Dist).
+    Eval,
+    /// Merge eval.json files into RESULTS.md tables and plots.
+    Report,
+    /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT).
+    Weights,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DataCommand {
+    /// Generate the synthetic benchmark (train and val splits) into OUT.
+    Synth {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Output dataset directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Print counts per split and scenario, and validate every shard and clip.
+    Inspect {
+        /// Dataset directory (holds manifest.json).
+        dir: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum VizCommand {
+    /// Both camera views and a BEV plot of one clip, as PNG.
+    Clip {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Clip id.
+        #[arg(long)]
+        id: String,
+        /// Split to look in.
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn not_yet(what: &str, issue: u32) -> Result<()> {
+    bail!("`lcdrive {what}` is not implemented yet (tracked in issue #{issue})")
+}
+
+pub fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Data(DataCommand::Synth { cfg, out }) => {
+            let _cfg = cfg.load()?;
+            let _ = out;
+            not_yet("data synth", 2)
+        }
+        Command::Data(DataCommand::Inspect { dir }) => {
+            let report = crate::data::inspect::inspect(&dir)?;
+            print!("{report}");
+            Ok(())
+        }
+        Command::Viz(VizCommand::Clip { .. }) => not_yet("viz clip", 2),
+        Command::Codebook => not_yet("codebook", 3),
+        Command::Train => not_yet("train", 7),
+        Command::Eval => not_yet("eval", 3),
+        Command::Report => not_yet("report", 10),
+        Command::Weights => not_yet("weights", 4),
+    }
+}

@@ -1,0 +1,264 @@
+//! Typed configuration. One TOML file per run (`configs/*.toml`), overridden by repeated
+//! `--set a.b=value`. Unknown keys are errors that name the key; `validate` checks ranges once so
+//! nothing downstream re-checks.
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+/// The whole run configuration. Sections that a pipeline stage does not use keep their defaults.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Master seed: every command derives its randomness from it.
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub data: DataConfig,
+    #[serde(default)]
+    pub world: WorldConfig,
+    #[serde(default)]
+    pub camera: CameraConfig,
+    #[serde(default)]
+    pub ego: EgoConfig,
+}
+
+/// Dataset sizes and shard layout for `data synth`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    pub train_clips: usize,
+    pub val_clips: usize,
+    /// Clips per safetensors shard.
+    pub shard_size: usize,
+    /// Agent tracks stored per clip (nearest first); the LWM encoder selects its N from these.
+    pub max_agents: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self { train_clips: 256, val_clips: 64, shard_size: 64, max_agents: 32 }
+    }
+}
+
+/// The synthetic world.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldConfig {
+    /// Fraction of clips in "General Driving"; the rest is split evenly over the 14 named
+    /// scenario categories (paper §4.1: 30 % / 70 %).
+    pub general_fraction: f64,
+    /// Simulation steps per second (the recorded clip is always 10 Hz).
+    pub sim_hz: usize,
+    /// Seconds simulated before the recorded window starts, so traffic is settled.
+    pub warmup_s: f64,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        Self { general_fraction: 0.3, sim_hz: 20, warmup_s: 2.0 }
+    }
+}
+
+/// The two front pinhole cameras (wide 120° and telephoto 30° horizontal FOV, as in the paper).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraConfig {
+    pub width: usize,
+    pub height: usize,
+    /// Frames per camera, 0.1 s apart, the last at t0 (paper: 4, at t0−0.3 … t0).
+    pub frames: usize,
+    pub wide_hfov_deg: f64,
+    pub tele_hfov_deg: f64,
+    /// Mounting height above ground (m) and forward offset from the rear axle (m).
+    pub mount_height: f64,
+    pub mount_forward: f64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            width: 64,
+            height: 40,
+            frames: 2,
+            wide_hfov_deg: 120.0,
+            tele_hfov_deg: 30.0,
+            mount_height: 1.5,
+            mount_forward: 1.8,
+        }
+    }
+}
+
+/// The ego footprint used by the metrics (OffRoad, Coll, Corner Dist) and by the synthetic ego.
+/// Defaults follow NAVSIM's ego box: 5.176 × 2.297 m, centre 1.461 m ahead of the rear axle.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EgoConfig {
+    pub length: f64,
+    pub width: f64,
+    pub rear_axle_to_center: f64,
+}
+
+impl Default for EgoConfig {
+    fn default() -> Self {
+        Self { length: 5.176, width: 2.297, rear_axle_to_center: 1.461 }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            data: DataConfig::default(),
+            world: WorldConfig::default(),
+            camera: CameraConfig::default(),
+            ego: EgoConfig::default(),
+        }
+    }
+}
+
+impl Config {
+    /// Load `path` (or the defaults when `None`), apply `--set` overrides, validate.
+    pub fn load(path: Option<&Path>, sets: &[String]) -> Result<Self> {
+        let (mut table, origin) = match path {
+            Some(p) => {
+                let text =
+                    std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
+                let t: toml::Table =
+                    toml::from_str(&text).with_context(|| format!("parsing config {}", p.display()))?;
+                (t, p.display().to_string())
+            }
+            None => (toml::Table::new(), "<defaults>".to_string()),
+        };
+        for s in sets {
+            apply_set(&mut table, s)?;
+        }
+        Self::from_table(table, &origin)
+    }
+
+    /// Parse a TOML string (tests, embedded configs).
+    pub fn from_toml_str(text: &str, origin: &str) -> Result<Self> {
+        let t: toml::Table = toml::from_str(text).with_context(|| format!("parsing config {origin}"))?;
+        Self::from_table(t, origin)
+    }
+
+    fn from_table(table: toml::Table, origin: &str) -> Result<Self> {
+        let value = toml::Value::Table(table);
+        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+            let path = e.path().to_string();
+            anyhow::anyhow!("config {origin}: key `{path}`: {}", e.into_inner())
+        })?;
+        cfg.validate().with_context(|| format!("config {origin}"))?;
+        Ok(cfg)
+    }
+
+    /// Range checks; each message names the key.
+    pub fn validate(&self) -> Result<()> {
+        let d = &self.data;
+        check(d.shard_size > 0, "data.shard_size", "must be > 0")?;
+        check(d.train_clips + d.val_clips > 0, "data.train_clips", "no clips requested")?;
+        check(d.max_agents > 0, "data.max_agents", "must be > 0")?;
+        let w = &self.world;
+        check((0.0..=1.0).contains(&w.general_fraction), "world.general_fraction", "must be in [0, 1]")?;
+        check(w.sim_hz >= 10 && w.sim_hz % 10 == 0, "world.sim_hz", "must be a multiple of 10")?;
+        check(w.warmup_s >= 0.0, "world.warmup_s", "must be >= 0")?;
+        let c = &self.camera;
+        check(c.width >= 8 && c.height >= 8, "camera.width", "camera must be at least 8×8 pixels")?;
+        check((1..=16).contains(&c.frames), "camera.frames", "must be in 1..=16")?;
+        check(
+            c.wide_hfov_deg > 1.0 && c.wide_hfov_deg < 170.0,
+            "camera.wide_hfov_deg",
+            "must be in (1, 170)",
+        )?;
+        check(
+            c.tele_hfov_deg > 1.0 && c.tele_hfov_deg < 170.0,
+            "camera.tele_hfov_deg",
+            "must be in (1, 170)",
+        )?;
+        let e = &self.ego;
+        check(e.length > 0.0 && e.width > 0.0, "ego.length", "ego box must have positive size")?;
+        Ok(())
+    }
+
+    /// Stable hash of the whole config (checkpoints and artefacts record it).
+    pub fn hash(&self) -> String {
+        crate::data::shard::sha256_hex(toml::to_string(self).expect("config serialises").as_bytes())
+    }
+}
+
+fn check(ok: bool, key: &str, msg: &str) -> Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        bail!("key `{key}`: {msg}")
+    }
+}
+
+/// Apply one `a.b.c=value` override. The value is read as TOML (numbers, booleans, arrays,
+/// quoted strings) and falls back to a bare string.
+pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
+    let (key, raw) = set.split_once('=').with_context(|| format!("--set `{set}`: expected KEY=VALUE"))?;
+    let key = key.trim();
+    let parts: Vec<&str> = key.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        bail!("--set `{set}`: empty key segment");
+    }
+    let value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").expect("parsed key"),
+        Err(_) => toml::Value::String(raw.to_string()),
+    };
+    let mut cur = table;
+    for p in &parts[..parts.len() - 1] {
+        let entry = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        cur = entry.as_table_mut().with_context(|| format!("--set `{set}`: `{p}` is not a table"))?;
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_key_names_the_path() {
+        let err = Config::from_toml_str("[data]\ntrain_clipz = 3\n", "t.toml").unwrap_err();
+        let msg = format!("{err:#}");
+        assert!(msg.contains("data.train_clipz"), "{msg}");
+        assert!(msg.contains("t.toml"), "{msg}");
+    }
+
+    #[test]
+    fn set_overrides_and_validates() {
+        let mut t = toml::Table::new();
+        apply_set(&mut t, "data.train_clips=7").unwrap();
+        apply_set(&mut t, "seed=42").unwrap();
+        let c = Config::from_table(t, "x").unwrap();
+        assert_eq!(c.data.train_clips, 7);
+        assert_eq!(c.seed, 42);
+        let mut t = toml::Table::new();
+        apply_set(&mut t, "data.shard_size=0").unwrap();
+        let msg = format!("{:#}", Config::from_table(t, "x").unwrap_err());
+        assert!(msg.contains("data.shard_size"), "{msg}");
+    }
+
+    #[test]
+    fn wrong_type_names_the_key() {
+        let msg = format!("{:#}", Config::from_toml_str("[camera]\nwidth = \"wide\"\n", "c").unwrap_err());
+        assert!(msg.contains("camera.width"), "{msg}");
+    }
+
+    #[test]
+    fn shipped_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                Config::load(Some(&p), &[]).unwrap_or_else(|e| panic!("{}: {e:#}", p.display()));
+                n += 1;
+            }
+        }
+        assert!(n >= 2, "expected at least tiny.toml and demo.toml in {}", dir.display());
+    }
+}

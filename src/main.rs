@@ -1,0 +1,10 @@
+//! The `lcdrive` binary: parse, dispatch, map errors to an exit code. All logic is in the library.
+use clap::Parser;
+
+fn main() {
+    let cli = lcdrive::cli::Cli::parse();
+    if let Err(e) = lcdrive::cli::run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

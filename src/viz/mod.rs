@@ -1,0 +1,1 @@
+//! Pictures (PNG): camera views, BEV plots.

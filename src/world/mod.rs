@@ -1,0 +1,1 @@
+//! The embedded synthetic driving benchmark (issue #2): simulator, scenarios, cameras.
