@@ -22,6 +22,8 @@ pub mod config;
 pub mod data;
 pub mod fsutil;
 pub mod geometry;
+pub mod model;
 pub mod rng;
+pub mod train;
 pub mod viz;
 pub mod world;

@@ -28,6 +28,39 @@ pub fn rng_for(seed: u64, stream: &str, index: u64) -> Rng {
     Rng::seed_from_u64(derive_seed(seed, stream, index))
 }
 
+/// The exact position of an [`Rng`], for checkpoints: restoring it continues the same stream.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    /// The 32-byte key, hex.
+    pub seed: String,
+    pub stream: u64,
+    /// Word position (u128 as a decimal string: JSON numbers cannot hold it).
+    pub word_pos: String,
+}
+
+impl RngState {
+    pub fn capture(rng: &Rng) -> Self {
+        RngState {
+            seed: rng.get_seed().iter().map(|b| format!("{b:02x}")).collect(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn restore(&self) -> anyhow::Result<Rng> {
+        anyhow::ensure!(self.seed.len() == 64, "rng state: seed must be 64 hex digits");
+        let mut key = [0u8; 32];
+        for (i, k) in key.iter_mut().enumerate() {
+            *k = u8::from_str_radix(&self.seed[2 * i..2 * i + 2], 16)
+                .map_err(|e| anyhow::anyhow!("rng state: seed: {e}"))?;
+        }
+        let mut r = Rng::from_seed(key);
+        r.set_stream(self.stream);
+        r.set_word_pos(self.word_pos.parse().map_err(|e| anyhow::anyhow!("rng state: word_pos: {e}"))?);
+        Ok(r)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -42,5 +75,19 @@ mod tests {
         let e: u64 = rng_for(2, "synth", 0).random();
         assert_eq!(a, b);
         assert!(a != c && a != d && a != e && c != d);
+    }
+
+    #[test]
+    fn rng_state_round_trip_continues_stream() {
+        let mut r = rng_for(3, "train", 0);
+        for _ in 0..17 {
+            let _: u32 = r.random();
+        }
+        let st = RngState::capture(&r);
+        let json = serde_json::to_string(&st).unwrap();
+        let mut back = serde_json::from_str::<RngState>(&json).unwrap().restore().unwrap();
+        for _ in 0..100 {
+            assert_eq!(r.random::<u64>(), back.random::<u64>());
+        }
     }
 }

@@ -2,6 +2,7 @@
 pub mod clip;
 pub mod fixtures;
 pub mod inspect;
+pub mod loader;
 pub mod shard;
 
 pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, EgoDims, Scenario};

@@ -1,0 +1,2 @@
+//! Model parts: the VLA, its token layouts, and (issue #4) the ViT and Qwen3-style decoder.
+pub mod sequence;

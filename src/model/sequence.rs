@@ -1,0 +1,360 @@
+//! Token layouts (ARCHITECTURE.md "Token layout"), built in one place so training, generation,
+//! GRPO and the cost accounting agree on where every token sits.
+//!
+//! ```text
+//! [img …] [ego …] REASON [TRAJ] a_1 … a_64
+//! none   : REASON = ∅
+//! lwm0   : REASON = [LWM0] lwm0_1 … lwm0_M
+//! latent : REASON = [LWM0] lwm0_1 … lwm0_M { [BR_i] A_0 (10) lwm_1 (M) … A_{K-1} lwm_K (M) } i = 1..B
+//! text   : REASON = [TXT] w_1 … w_n [/TXT]
+//! ```
+//! The logits at position p predict the discrete token at p + 1; the LWM head f_phi reads the
+//! hidden state at [LWM0] (→ LWM_0) and after the last token of each A_t (→ LWM_{t+1}). [TRAJ],
+//! [BR_i], [LWM0], [TXT] and [/TXT] are fixed by the format and inserted, never sampled.
+
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+/// Steps per action-proposal block (1.0 s at 10 Hz).
+pub const BLOCK: usize = 10;
+/// Final trajectory tokens (6.4 s at 10 Hz).
+pub const TRAJ_LEN: usize = 64;
+
+/// What the REASON part holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    None,
+    Lwm0,
+    Latent,
+    Text,
+}
+
+impl Variant {
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::None => "none",
+            Variant::Lwm0 => "lwm0",
+            Variant::Latent => "latent",
+            Variant::Text => "text",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Variant> {
+        [Variant::None, Variant::Lwm0, Variant::Latent, Variant::Text].into_iter().find(|v| v.name() == s)
+    }
+
+    pub fn uses_lwm(self) -> bool {
+        matches!(self, Variant::Lwm0 | Variant::Latent)
+    }
+}
+
+/// The discrete vocabulary: motion codes first, then the special tokens, then text tokens.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Vocab {
+    pub codes: usize,
+    /// Branch markers [BR_1] … [BR_max_branches].
+    pub max_branches: usize,
+    /// Text vocabulary size (0 unless the text variant is used).
+    pub text: usize,
+}
+
+impl Vocab {
+    pub fn traj(&self) -> u32 {
+        self.codes as u32
+    }
+    pub fn lwm0(&self) -> u32 {
+        self.codes as u32 + 1
+    }
+    pub fn txt(&self) -> u32 {
+        self.codes as u32 + 2
+    }
+    pub fn txt_end(&self) -> u32 {
+        self.codes as u32 + 3
+    }
+    /// [BR_i] for branch `i` (0-based).
+    pub fn branch(&self, i: usize) -> u32 {
+        assert!(i < self.max_branches, "branch {i} ≥ max_branches {}", self.max_branches);
+        (self.codes + 4 + i) as u32
+    }
+    pub fn text_offset(&self) -> usize {
+        self.codes + 4 + self.max_branches
+    }
+    pub fn size(&self) -> usize {
+        self.text_offset() + self.text
+    }
+}
+
+/// Which LWM state a slot holds: LWM_0, or LWM^{(b)}_{t+1} after proposal block t of branch b.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum LwmRef {
+    Zero,
+    Branch { b: usize, t: usize },
+}
+
+/// Which discrete token a prediction targets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TokenRef {
+    /// Step `j` (0..10) of proposal block `t` (0..K) of branch `b` (0..B).
+    Proposal { b: usize, t: usize, j: usize },
+    /// Final trajectory step `i` (0..64).
+    Final { i: usize },
+    /// Text token `i`.
+    Text { i: usize },
+}
+
+/// One input position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Slot {
+    Image(usize),
+    Ego(usize),
+    /// A fixed special token id.
+    Special(u32),
+    /// A sampled / teacher-forced discrete token.
+    Token(TokenRef),
+    /// LWM vector `m` (0..M) of a state.
+    Lwm(LwmRef, usize),
+}
+
+/// The sizes a layout depends on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LayoutSpec {
+    pub variant: Variant,
+    pub image_tokens: usize,
+    pub ego_tokens: usize,
+    /// Reasoning depth K (proposal blocks per branch).
+    pub k: usize,
+    /// Branches B.
+    pub b: usize,
+    /// LWM tokens per state M.
+    pub m: usize,
+    /// Text tokens (text variant).
+    pub text_len: usize,
+}
+
+/// A complete layout: the slots in order plus where predictions are read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Layout {
+    pub spec: LayoutSpec,
+    pub slots: Vec<Slot>,
+    /// `(position, target)`: the logits at `position` predict `target` (at `position + 1`).
+    pub predictions: Vec<(usize, TokenRef)>,
+    /// `(position, state)`: f_phi at `position` predicts the M vectors of `state`, which fill the
+    /// following M slots.
+    pub lwm_heads: Vec<(usize, LwmRef)>,
+    /// Index of the first slot after images and ego (the shared prefix ends here).
+    pub prefix_len: usize,
+    /// Index of [TRAJ].
+    pub traj_pos: usize,
+}
+
+impl LayoutSpec {
+    pub fn build(&self, vocab: &Vocab) -> Layout {
+        let mut slots: Vec<Slot> = Vec::new();
+        slots.extend((0..self.image_tokens).map(Slot::Image));
+        slots.extend((0..self.ego_tokens).map(Slot::Ego));
+        let prefix_len = slots.len();
+        let mut lwm_heads = Vec::new();
+        let push_lwm = |slots: &mut Vec<Slot>, heads: &mut Vec<(usize, LwmRef)>, r: LwmRef| {
+            heads.push((slots.len() - 1, r));
+            slots.extend((0..self.m).map(|i| Slot::Lwm(r, i)));
+        };
+        match self.variant {
+            Variant::None => {}
+            Variant::Lwm0 | Variant::Latent => {
+                slots.push(Slot::Special(vocab.lwm0()));
+                push_lwm(&mut slots, &mut lwm_heads, LwmRef::Zero);
+                if self.variant == Variant::Latent {
+                    for b in 0..self.b {
+                        slots.push(Slot::Special(vocab.branch(b)));
+                        for t in 0..self.k {
+                            slots.extend((0..BLOCK).map(|j| Slot::Token(TokenRef::Proposal { b, t, j })));
+                            push_lwm(&mut slots, &mut lwm_heads, LwmRef::Branch { b, t });
+                        }
+                    }
+                }
+            }
+            Variant::Text => {
+                slots.push(Slot::Special(vocab.txt()));
+                slots.extend((0..self.text_len).map(|i| Slot::Token(TokenRef::Text { i })));
+                slots.push(Slot::Special(vocab.txt_end()));
+            }
+        }
+        let traj_pos = slots.len();
+        slots.push(Slot::Special(vocab.traj()));
+        slots.extend((0..TRAJ_LEN).map(|i| Slot::Token(TokenRef::Final { i })));
+        let predictions = slots
+            .iter()
+            .enumerate()
+            .filter_map(|(p, s)| match s {
+                Slot::Token(r) => Some((p - 1, *r)),
+                _ => None,
+            })
+            .collect();
+        Layout { spec: *self, slots, predictions, lwm_heads, prefix_len, traj_pos }
+    }
+
+    /// Reasoning positions per clip: everything between the prefix and [TRAJ].
+    pub fn reasoning_tokens(&self) -> usize {
+        match self.variant {
+            Variant::None => 0,
+            Variant::Lwm0 => 1 + self.m,
+            Variant::Latent => 1 + self.m + self.b * (1 + self.k * (BLOCK + self.m)),
+            Variant::Text => 2 + self.text_len,
+        }
+    }
+}
+
+impl Layout {
+    pub fn len(&self) -> usize {
+        self.slots.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.slots.is_empty()
+    }
+
+    /// A compact human-readable rendering, runs of images/ego collapsed.
+    pub fn describe(&self, vocab: &Vocab) -> String {
+        let mut out = String::new();
+        let mut i = 0;
+        while i < self.slots.len() {
+            let s = self.slots[i];
+            let run = self.slots[i..]
+                .iter()
+                .take_while(|x| std::mem::discriminant(*x) == std::mem::discriminant(&s))
+                .count();
+            match s {
+                Slot::Image(_) => {
+                    write!(out, "[img×{run}] ").unwrap();
+                    i += run;
+                    continue;
+                }
+                Slot::Ego(_) => {
+                    write!(out, "[ego×{run}] ").unwrap();
+                    i += run;
+                    continue;
+                }
+                Slot::Special(t) => {
+                    let name = if t == vocab.traj() {
+                        "[TRAJ]".to_string()
+                    } else if t == vocab.lwm0() {
+                        "[LWM0]".to_string()
+                    } else if t == vocab.txt() {
+                        "[TXT]".to_string()
+                    } else if t == vocab.txt_end() {
+                        "[/TXT]".to_string()
+                    } else {
+                        format!("[BR{}]", t as usize - vocab.codes - 4 + 1)
+                    };
+                    write!(out, "{name} ").unwrap();
+                }
+                Slot::Token(TokenRef::Proposal { b, t, j }) => {
+                    if j == 0 {
+                        write!(out, "A{t}^{}(×{BLOCK}) ", b + 1).unwrap();
+                    }
+                }
+                Slot::Token(TokenRef::Final { i: k }) => {
+                    if k == 0 {
+                        write!(out, "a1…a{TRAJ_LEN} ").unwrap();
+                    }
+                }
+                Slot::Token(TokenRef::Text { i: k }) => {
+                    if k == 0 {
+                        write!(out, "w1…w{} ", self.spec.text_len).unwrap();
+                    }
+                }
+                Slot::Lwm(r, m) => {
+                    if m == 0 {
+                        match r {
+                            LwmRef::Zero => write!(out, "LWM0(×{}) ", self.spec.m).unwrap(),
+                            LwmRef::Branch { b, t } => {
+                                write!(out, "LWM{}^{}(×{}) ", t + 1, b + 1, self.spec.m).unwrap()
+                            }
+                        }
+                    }
+                }
+            }
+            i += 1;
+        }
+        out.trim_end().to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const V: Vocab = Vocab { codes: 16, max_branches: 4, text: 0 };
+
+    fn spec(variant: Variant, k: usize, b: usize) -> LayoutSpec {
+        LayoutSpec { variant, image_tokens: 3, ego_tokens: 2, k, b, m: 2, text_len: 4 }
+    }
+
+    #[test]
+    fn latent_layout_small() {
+        let s = spec(Variant::Latent, 2, 2);
+        let l = s.build(&V);
+        let d = l.describe(&V);
+        println!("{d}");
+        assert_eq!(
+            d,
+            "[img×3] [ego×2] [LWM0] LWM0(×2) [BR1] A0^1(×10) LWM1^1(×2) A1^1(×10) LWM2^1(×2) \
+             [BR2] A0^2(×10) LWM1^2(×2) A1^2(×10) LWM2^2(×2) [TRAJ] a1…a64"
+        );
+        // 5 prefix + (1 + 2) + 2 × (1 + 2 × 12) + 1 + 64.
+        assert_eq!(l.len(), 5 + 3 + 2 * 25 + 1 + 64);
+        assert_eq!(s.reasoning_tokens(), l.traj_pos - l.prefix_len);
+        // Every discrete token is predicted from the position before it.
+        assert_eq!(l.predictions.len(), 2 * 2 * BLOCK + TRAJ_LEN);
+        for (p, r) in &l.predictions {
+            assert_eq!(l.slots[p + 1], Slot::Token(*r));
+        }
+        // f_phi reads [LWM0] and the last token of each block; the M slots after it hold its output.
+        assert_eq!(l.lwm_heads.len(), 1 + 2 * 2);
+        for (p, r) in &l.lwm_heads {
+            assert_eq!(l.slots[p + 1], Slot::Lwm(*r, 0));
+            assert_eq!(l.slots[p + 2], Slot::Lwm(*r, 1));
+            match r {
+                LwmRef::Zero => assert_eq!(l.slots[*p], Slot::Special(V.lwm0())),
+                LwmRef::Branch { b, t } => {
+                    assert_eq!(l.slots[*p], Slot::Token(TokenRef::Proposal { b: *b, t: *t, j: BLOCK - 1 }))
+                }
+            }
+        }
+        // The first proposal of branch 2 is predicted from [BR2].
+        let p = l.predictions.iter().find(|(_, r)| *r == TokenRef::Proposal { b: 1, t: 0, j: 0 }).unwrap().0;
+        assert_eq!(l.slots[p], Slot::Special(V.branch(1)));
+    }
+
+    #[test]
+    fn paper_budget_matches_formula() {
+        // K = 5, B = 2, M = 2: (10 + M)·K·B reasoning tokens plus [LWM0], LWM_0 and two [BR_i].
+        let s = LayoutSpec {
+            variant: Variant::Latent,
+            image_tokens: 0,
+            ego_tokens: 0,
+            k: 5,
+            b: 2,
+            m: 2,
+            text_len: 0,
+        };
+        assert_eq!(s.reasoning_tokens(), 12 * 5 * 2 + 1 + 2 + 2);
+    }
+
+    #[test]
+    fn baselines() {
+        let l = spec(Variant::None, 5, 2).build(&V);
+        assert_eq!(l.describe(&V), "[img×3] [ego×2] [TRAJ] a1…a64");
+        assert!(l.lwm_heads.is_empty());
+        assert_eq!(l.predictions[0], (5, TokenRef::Final { i: 0 }));
+        let l = spec(Variant::Lwm0, 5, 2).build(&V);
+        assert_eq!(l.describe(&V), "[img×3] [ego×2] [LWM0] LWM0(×2) [TRAJ] a1…a64");
+        let tv = Vocab { text: 10, ..V };
+        let l = spec(Variant::Text, 5, 2).build(&tv);
+        assert_eq!(l.describe(&tv), "[img×3] [ego×2] [TXT] w1…w4 [/TXT] [TRAJ] a1…a64");
+        assert_eq!(l.predictions.len(), 4 + TRAJ_LEN);
+        assert_eq!(tv.size(), 16 + 4 + 4 + 10);
+    }
+}

@@ -1,0 +1,228 @@
+//! Checkpoints: weights + optimiser state (safetensors) and the training state (JSON: step, RNG,
+//! data cursor, config) in one directory per step, written atomically (temp dir, fsync, rename)
+//! so a killed run leaves either the previous checkpoint or the new one. The last few are kept.
+//!
+//! `RUN/checkpoints/step_NNNNNNN/{weights.safetensors, state.json}`
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+use crate::data::loader::Cursor;
+use crate::rng::RngState;
+
+/// Everything besides tensors that an exact resume needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainState {
+    /// What was trained (`lwm`, `0/none`, `1`, `2/latent`, …).
+    pub stage: String,
+    /// Optimiser steps completed.
+    pub step: u64,
+    pub cursor: Cursor,
+    pub rng: RngState,
+    /// The full config the run was started with (TOML).
+    pub config: String,
+    pub config_hash: String,
+    /// Stage-specific state (e.g. running reward statistics).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+pub fn checkpoints_dir(run: &Path) -> PathBuf {
+    run.join("checkpoints")
+}
+
+fn step_dir(run: &Path, step: u64) -> PathBuf {
+    checkpoints_dir(run).join(format!("step_{step:07}"))
+}
+
+/// Write a checkpoint atomically and prune to the newest `keep`.
+pub fn save(run: &Path, state: &TrainState, tensors: &[(String, Tensor)], keep: usize) -> Result<PathBuf> {
+    let root = checkpoints_dir(run);
+    std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
+    let final_dir = step_dir(run, state.step);
+    let tmp = root.join(format!(".tmp_step_{:07}_{}", state.step, std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    let map: std::collections::HashMap<String, Tensor> = tensors.iter().cloned().collect();
+    anyhow::ensure!(map.len() == tensors.len(), "checkpoint: duplicate tensor names");
+    let wpath = tmp.join("weights.safetensors");
+    candle_core::safetensors::save(&map, &wpath).with_context(|| format!("writing {}", wpath.display()))?;
+    std::fs::File::open(&wpath)?.sync_all()?;
+    crate::fsutil::atomic_write(&tmp.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())?;
+    if final_dir.exists() {
+        std::fs::remove_dir_all(&final_dir)?;
+    }
+    std::fs::rename(&tmp, &final_dir)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), final_dir.display()))?;
+    if let Ok(d) = std::fs::File::open(&root) {
+        let _ = d.sync_all();
+    }
+    let mut steps = list(run)?;
+    while steps.len() > keep.max(1) {
+        let s = steps.remove(0);
+        std::fs::remove_dir_all(step_dir(run, s))?;
+    }
+    Ok(final_dir)
+}
+
+/// Completed checkpoint steps, oldest first (temp dirs of killed writes are ignored).
+pub fn list(run: &Path) -> Result<Vec<u64>> {
+    let root = checkpoints_dir(run);
+    if !root.exists() {
+        return Ok(vec![]);
+    }
+    let mut steps = Vec::new();
+    for e in std::fs::read_dir(&root).with_context(|| format!("reading {}", root.display()))? {
+        let name = e?.file_name().to_string_lossy().to_string();
+        if let Some(n) = name.strip_prefix("step_").and_then(|n| n.parse::<u64>().ok()) {
+            steps.push(n);
+        }
+    }
+    steps.sort();
+    Ok(steps)
+}
+
+/// A loaded checkpoint.
+pub struct Loaded {
+    pub dir: PathBuf,
+    pub state: TrainState,
+    pub tensors: std::collections::HashMap<String, Tensor>,
+}
+
+/// Load the checkpoint in `dir` (a `step_*` directory).
+pub fn load_dir(dir: &Path, device: &Device) -> Result<Loaded> {
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).with_context(|| format!("reading {}", sp.display()))?;
+    let state: TrainState =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", sp.display()))?;
+    let wp = dir.join("weights.safetensors");
+    let tensors =
+        candle_core::safetensors::load(&wp, device).with_context(|| format!("reading {}", wp.display()))?;
+    for (name, t) in &tensors {
+        let bad = t
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?
+            .iter()
+            .any(|v| !v.is_finite());
+        if bad {
+            bail!("{}: tensor `{name}` holds NaN/inf", wp.display());
+        }
+    }
+    Ok(Loaded { dir: dir.to_path_buf(), state, tensors })
+}
+
+/// Load the newest checkpoint of a run, if any.
+pub fn load_latest(run: &Path, device: &Device) -> Result<Option<Loaded>> {
+    match list(run)?.last() {
+        Some(&s) => Ok(Some(load_dir(&step_dir(run, s), device)?)),
+        None => Ok(None),
+    }
+}
+
+/// Config keys that may change between a run and its resume (they do not alter the math of the
+/// steps already taken).
+const RESUMABLE_KEYS: &[&str] =
+    &["train.steps", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints"];
+
+fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// Refuse a checkpoint written under a different config, naming every differing key.
+pub fn check_compatible(state: &TrainState, cfg: &Config, source: &Path) -> Result<()> {
+    let old: toml::Value =
+        toml::from_str(&state.config).with_context(|| format!("{}: stored config", source.display()))?;
+    let new = toml::Value::try_from(cfg)?;
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", &old, &mut a);
+    flatten("", &new, &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let diffs: Vec<String> = keys
+        .into_iter()
+        .filter(|k| !RESUMABLE_KEYS.contains(&k.as_str()) && a.get(*k) != b.get(*k))
+        .map(|k| {
+            format!(
+                "`{k}`: checkpoint {} vs now {}",
+                a.get(k).map(String::as_str).unwrap_or("<absent>"),
+                b.get(k).map(String::as_str).unwrap_or("<absent>")
+            )
+        })
+        .collect();
+    if !diffs.is_empty() {
+        bail!("checkpoint {} was written with a different config: {}", source.display(), diffs.join("; "));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(step: u64, cfg: &Config) -> TrainState {
+        TrainState {
+            stage: "test".into(),
+            step,
+            cursor: Cursor { epoch: 1, index: 3 },
+            rng: RngState::capture(&crate::rng::rng_for(0, "t", 0)),
+            config: toml::to_string(cfg).unwrap(),
+            config_hash: cfg.hash(),
+            extra: serde_json::json!({"x": 1}),
+        }
+    }
+
+    #[test]
+    fn save_load_prune() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let t = Tensor::new(&[1.0f32, 2.0, 3.0], &Device::Cpu).unwrap();
+        for s in [10, 20, 30] {
+            save(d.path(), &state(s, &cfg), &[("model/w".into(), (&t * s as f64).unwrap())], 2).unwrap();
+        }
+        assert_eq!(list(d.path()).unwrap(), vec![20, 30]);
+        // A killed write leaves only a temp dir, which is ignored.
+        std::fs::create_dir_all(checkpoints_dir(d.path()).join(".tmp_step_0000040_1")).unwrap();
+        let l = load_latest(d.path(), &Device::Cpu).unwrap().unwrap();
+        assert_eq!(l.state, state(30, &cfg));
+        assert_eq!(l.tensors["model/w"].to_vec1::<f32>().unwrap(), vec![30.0, 60.0, 90.0]);
+    }
+
+    #[test]
+    fn refuses_other_config_naming_the_key() {
+        let cfg = Config::default();
+        let st = state(1, &cfg);
+        check_compatible(&st, &cfg, Path::new("ck")).unwrap();
+        let mut other = cfg.clone();
+        other.data.max_agents += 1;
+        let msg = format!("{:#}", check_compatible(&st, &other, Path::new("ck")).unwrap_err());
+        assert!(msg.contains("data.max_agents") && msg.contains("ck"), "{msg}");
+    }
+
+    #[test]
+    fn rejects_nan_weights() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let t = Tensor::new(&[1.0f32, f32::NAN], &Device::Cpu).unwrap();
+        let dir = save(d.path(), &state(1, &cfg), &[("model/w".into(), t)], 2).unwrap();
+        let msg = format!("{:#}", load_dir(&dir, &Device::Cpu).err().unwrap());
+        assert!(msg.contains("model/w") && msg.contains("NaN"), "{msg}");
+    }
+}

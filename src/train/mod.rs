@@ -1,0 +1,2 @@
+//! Training: the optimiser, checkpoints, and the stage loops.
+pub mod checkpoint;
