@@ -21,6 +21,8 @@ pub struct Config {
     pub camera: CameraConfig,
     #[serde(default)]
     pub ego: EgoConfig,
+    #[serde(default)]
+    pub lwm: LwmConfig,
 }
 
 /// Dataset sizes and shard layout for `data synth`.
@@ -105,6 +107,66 @@ impl Default for EgoConfig {
     }
 }
 
+/// The latent world model (paper App. A.1) and its encoder pretraining (`train --stage lwm`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct LwmConfig {
+    /// Width of agent tokens and LWM tokens.
+    pub d_lwm: usize,
+    /// N: nearest agents encoded per window (paper 64).
+    pub agents: usize,
+    /// M: LWM tokens per window (paper 2).
+    pub queries: usize,
+    /// Residual MLP blocks of the per-agent temporal encoder.
+    pub mlp_blocks: usize,
+    /// Applications of the (parameter-shared) compressor layer (paper 4).
+    pub compressor_layers: usize,
+    /// Attention heads of the temporal pooling and the compressor (paper 8).
+    pub heads: usize,
+    /// Feed-forward width as a multiple of d_lwm.
+    pub ffn_mult: usize,
+    /// Pretraining: optimiser steps, batch (clips), peak lr, warmup, weight decay, clip norm.
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    /// Pretraining forecast horizon in 0.1 s steps (from the window's last frame).
+    pub horizon: usize,
+    /// Validation every this many steps (and at the end).
+    pub eval_every: usize,
+    /// Probe (LWM → nearest agents' boxes): agents decoded, optimiser steps, lr.
+    pub probe_agents: usize,
+    pub probe_steps: usize,
+    pub probe_lr: f64,
+}
+
+impl Default for LwmConfig {
+    fn default() -> Self {
+        Self {
+            d_lwm: 128,
+            agents: 64,
+            queries: 2,
+            mlp_blocks: 2,
+            compressor_layers: 4,
+            heads: 8,
+            ffn_mult: 4,
+            steps: 2000,
+            batch: 32,
+            lr: 1e-3,
+            warmup: 100,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            horizon: 30,
+            eval_every: 500,
+            probe_agents: 8,
+            probe_steps: 1000,
+            probe_lr: 1e-3,
+        }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -113,6 +175,7 @@ impl Default for Config {
             world: WorldConfig::default(),
             camera: CameraConfig::default(),
             ego: EgoConfig::default(),
+            lwm: LwmConfig::default(),
         }
     }
 }
@@ -177,6 +240,26 @@ impl Config {
         )?;
         let e = &self.ego;
         check(e.length > 0.0 && e.width > 0.0, "ego.length", "ego box must have positive size")?;
+        let l = &self.lwm;
+        check(
+            l.heads > 0 && l.d_lwm % l.heads == 0,
+            "lwm.d_lwm",
+            "must be a positive multiple of lwm.heads",
+        )?;
+        check(l.agents > 0, "lwm.agents", "must be > 0")?;
+        check(l.queries > 0, "lwm.queries", "must be > 0")?;
+        check(l.compressor_layers > 0, "lwm.compressor_layers", "must be > 0")?;
+        check(l.ffn_mult > 0, "lwm.ffn_mult", "must be > 0")?;
+        check(l.batch > 0, "lwm.batch", "must be > 0")?;
+        check(l.lr > 0.0 && l.probe_lr > 0.0, "lwm.lr", "learning rates must be > 0")?;
+        // The last pretraining window ends at t0 + 3 s; its forecast must stay inside the clip.
+        check((1..=34).contains(&l.horizon), "lwm.horizon", "must be in 1..=34 steps")?;
+        check(l.eval_every > 0, "lwm.eval_every", "must be > 0")?;
+        check(
+            l.probe_agents > 0 && l.probe_agents <= l.agents,
+            "lwm.probe_agents",
+            "must be in 1..=lwm.agents",
+        )?;
         Ok(())
     }
 

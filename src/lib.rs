@@ -22,6 +22,7 @@ pub mod config;
 pub mod data;
 pub mod fsutil;
 pub mod geometry;
+pub mod lwm;
 pub mod model;
 pub mod rng;
 pub mod train;

@@ -1,0 +1,58 @@
+//! The per-agent temporal encoder (paper App. A.1): each agent's 10-frame window becomes one
+//! token. Agents are encoded independently; cross-agent aggregation is the [`super::Compressor`].
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder};
+
+use super::features::{WindowBatch, FEATS, WINDOW};
+use super::layers::{CrossAttention, Mlp, Norm, EMB_INIT};
+use crate::config::LwmConfig;
+use crate::data::AgentClass;
+
+pub struct AgentEncoder {
+    input: Linear,
+    /// Learned timestep embedding `[WINDOW, d]`, added along the temporal axis.
+    time: Tensor,
+    /// Agent-type embedding, shared over timesteps.
+    agent_type: Embedding,
+    blocks: Vec<Mlp>,
+    /// Temporal pooling: one learned query attends over the agent's valid timesteps.
+    pool_query: Tensor,
+    pool_norm: Norm,
+    pool: CrossAttention,
+    out_norm: Norm,
+    d: usize,
+}
+
+impl AgentEncoder {
+    pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> Result<Self> {
+        let d = cfg.d_lwm;
+        Ok(Self {
+            input: candle_nn::linear(FEATS, d, vb.pp("input"))?,
+            time: vb.get_with_hints((WINDOW, d), "time_emb", EMB_INIT)?,
+            agent_type: Embedding::new(vb.get_with_hints((AgentClass::COUNT, d), "type_emb", EMB_INIT)?, d),
+            blocks: (0..cfg.mlp_blocks)
+                .map(|i| Mlp::new(d, d * cfg.ffn_mult, vb.pp(format!("blocks.{i}"))))
+                .collect::<Result<_>>()?,
+            pool_query: vb.get_with_hints((1, 1, d), "pool_query", EMB_INIT)?,
+            pool_norm: Norm::new(d, vb.pp("pool_norm"))?,
+            pool: CrossAttention::new(d, cfg.heads, vb.pp("pool"))?,
+            out_norm: Norm::new(d, vb.pp("out_norm"))?,
+            d,
+        })
+    }
+
+    /// Agent tokens `[B, N, d]`; padding agents come out exactly zero.
+    pub fn forward(&self, w: &WindowBatch) -> Result<Tensor> {
+        let (b, n, t, _) = w.feats.dims4()?;
+        let d = self.d;
+        let typ = self.agent_type.forward(&w.class)?.unsqueeze(2)?;
+        let mut x = self.input.forward(&w.feats)?.broadcast_add(&self.time)?.broadcast_add(&typ)?;
+        for blk in &self.blocks {
+            x = (&x + blk.forward(&x)?)?;
+        }
+        let kv = self.pool_norm.forward(&x)?.reshape((b * n, t, d))?;
+        let q = self.pool_query.broadcast_as((b * n, 1, d))?.contiguous()?;
+        let pooled = self.pool.forward(&q, &kv, &w.step_valid.reshape((b * n, t))?)?.reshape((b, n, d))?;
+        self.out_norm.forward(&pooled)?.broadcast_mul(&w.agent_valid.unsqueeze(2)?)
+    }
+}

@@ -1,0 +1,94 @@
+//! Differentiable building blocks of the LWM (no fused candle ops: those drop gradients).
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Init, Linear, VarBuilder};
+
+/// Small-normal init for embeddings, queries and positional tables (candle's default is N(0, 1)).
+pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
+
+/// Large negative additive bias for masked keys: exp underflows to exactly 0 next to any unmasked
+/// key, and stays finite (no NaN) when a row is fully masked.
+const MASKED: f64 = -1e9;
+
+/// LayerNorm through `layer_norm_slow` (the fused `LayerNorm::forward` has no backward).
+#[derive(Debug, Clone)]
+pub struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Norm {
+    pub fn new(d: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(d, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(d, "bias", Init::Const(0.0))?,
+        })
+    }
+}
+
+impl Module for Norm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+    }
+}
+
+/// Pre-norm feed-forward `fc2(gelu(fc1(norm(x))))` (the residual is added by the caller).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    norm: Norm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(d: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: Norm::new(d, vb.pp("norm"))?,
+            fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(&self.norm.forward(x)?)?.gelu()?)
+    }
+}
+
+/// Multi-head cross-attention with an additive key mask.
+#[derive(Debug, Clone)]
+pub struct CrossAttention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    heads: usize,
+}
+
+impl CrossAttention {
+    pub fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            q: candle_nn::linear(d, d, vb.pp("q"))?,
+            k: candle_nn::linear(d, d, vb.pp("k"))?,
+            v: candle_nn::linear(d, d, vb.pp("v"))?,
+            o: candle_nn::linear(d, d, vb.pp("o"))?,
+            heads,
+        })
+    }
+
+    /// `query [B, Lq, d]` attends to `kv [B, Lk, d]`; `key_valid [B, Lk]` (1 keep, 0 mask).
+    pub fn forward(&self, query: &Tensor, kv: &Tensor, key_valid: &Tensor) -> Result<Tensor> {
+        let (b, lq, d) = query.dims3()?;
+        let lk = kv.dim(1)?;
+        let (h, dh) = (self.heads, d / self.heads);
+        let split = |x: Tensor, l: usize| x.reshape((b, l, h, dh))?.transpose(1, 2)?.contiguous();
+        let q = split(self.q.forward(query)?, lq)?;
+        let k = split(self.k.forward(kv)?, lk)?;
+        let v = split(self.v.forward(kv)?, lk)?;
+        let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())?;
+        let bias = key_valid.affine(-MASKED, MASKED)?.reshape((b, 1, 1, lk))?;
+        let attn = candle_nn::ops::softmax(&scores.broadcast_add(&bias)?, D::Minus1)?;
+        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, lq, d))?;
+        self.o.forward(&out)
+    }
+}
