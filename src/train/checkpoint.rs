@@ -158,7 +158,7 @@ pub fn check_compatible(state: &TrainState, cfg: &Config, source: &Path) -> Resu
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
     let diffs: Vec<String> = keys
         .into_iter()
-        .filter(|k| !RESUMABLE_KEYS.contains(&k.as_str()) && a.get(*k) != b.get(*k))
+        .filter(|k| !resumable(k) && a.get(*k) != b.get(*k))
         .map(|k| {
             format!(
                 "`{k}`: checkpoint {} vs now {}",

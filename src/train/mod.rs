@@ -3,6 +3,7 @@
 //! save/load of parameters, the optimiser ([`optim`]) and run checkpoints ([`checkpoint`]).
 pub mod checkpoint;
 pub mod optim;
+pub mod runner;
 
 use std::collections::HashMap;
 use std::path::Path;
