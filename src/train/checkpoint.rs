@@ -128,10 +128,14 @@ pub fn load_latest(run: &Path, device: &Device) -> Result<Option<Loaded>> {
     }
 }
 
-/// Config keys that may change between a run and its resume (they do not alter the math of the
-/// steps already taken).
-const RESUMABLE_KEYS: &[&str] =
-    &["train.steps", "train.log_every", "train.checkpoint_every", "train.keep_checkpoints"];
+/// Config keys (last segment) that may change between a run and its resume: they do not alter
+/// the math of the steps already taken (a longer schedule does change the lr curve, which the
+/// user asked for by extending it).
+const RESUMABLE_KEYS: &[&str] = &["steps", "log_every", "val_every", "checkpoint_every", "keep_checkpoints"];
+
+fn resumable(key: &str) -> bool {
+    RESUMABLE_KEYS.contains(&key.rsplit('.').next().unwrap_or(key))
+}
 
 fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
     match v {
