@@ -1,3 +1,50 @@
-//! Model parts: the VLA, its token layouts, and (issue #4) the ViT and Qwen3-style decoder.
+//! The backbone: a DINOv2-style ViT image encoder and a Qwen3-style decoder, trainable on candle
+//! (every op has a backward), loadable from and savable to HF-format directories.
+//!
+//! Public API (what the VLA builds on):
+//! - [`decoder::Decoder`]: `new(&Qwen3Config, vb)`; `embed(ids)`; `forward_embeds(embeds, offset,
+//!   cache)` → final hidden states `(B, T, hidden)` for *any* input embeddings at positions
+//!   `offset..offset+T` (causal), appending to an optional [`kv_cache::KvCache`];
+//!   `forward_ids(ids, offset, cache)`; `logits(hidden)`; `new_cache(batch, capacity)`;
+//!   `generate(prompt_ids, n, &mut Sampler)`.
+//! - [`kv_cache::KvCache`]: `fork(n)` (row r → rows r·n..r·n+n, prefix copied once, nothing
+//!   recomputed), `select(rows)`, `truncate(len)` (rollback), `len()`.
+//! - [`sampling::Sampler`]: batched temperature/top-p with a seeded RNG, returns token ids and
+//!   their log-probs; `Sampler::greedy()`.
+//! - [`vit::Vit`]: `forward(pixel_values (B, 3, H, W))` → `(B, 1 + registers + patches, hidden)`
+//!   after the final LayerNorm (HF `last_hidden_state`).
+//! - [`inputs`]: camera batches and egomotion features for the VLA.
+//! - [`sequence`]: token layouts of the VLA (issue #7's piece).
+//! - [`hf`]: `config.json` + `model.safetensors` in/out under HF names.
+//! - [`ops`]: the fused differentiable ops (RMSNorm, LayerNorm, RoPE, SwiGLU, attention).
+//!
+//! Build trainable models with `crate::train::seeded_varbuilder(&varmap, seed, &dev)`; the
+//! parameters are `crate::train::sorted_params(&varmap)`. Devices: the fused kernels run on CPU f32; other devices/dtypes (CUDA) take the
+//! same functions' composite path, so one code path serves both.
+pub mod decoder;
+pub mod hf;
 pub mod inputs;
+pub mod kv_cache;
+pub mod ops;
+pub mod sampling;
 pub mod sequence;
+pub mod vit;
+
+use candle_core::Device;
+
+/// `cuda:N` / `cpu` / `auto` (CUDA if available, else CPU).
+pub fn device_from_str(s: &str) -> anyhow::Result<Device> {
+    match s {
+        "cpu" => Ok(Device::Cpu),
+        "auto" => Ok(Device::cuda_if_available(0)?),
+        s if s.starts_with("cuda") => {
+            let i = s.strip_prefix("cuda").and_then(|r| r.strip_prefix(':')).unwrap_or("0");
+            let i: usize = i.parse().map_err(|_| anyhow::anyhow!("device `{s}`: expected cuda:N"))?;
+            Ok(Device::new_cuda(i)?)
+        }
+        other => anyhow::bail!("device `{other}`: expected cpu, cuda:N or auto"),
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,465 @@
+//! Qwen3-style decoder: RMSNorm, q/k RMSNorm, grouped-query attention with RoPE, SwiGLU MLP,
+//! optional tied embeddings. It runs over arbitrary input embeddings (`forward_embeds`), so the
+//! VLA can interleave continuous and discrete tokens; parameter names are the HF
+//! `Qwen3ForCausalLM` names, so released checkpoints load and saved ones open in transformers.
+use candle_core::{bail, DType, Device, Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::kv_cache::KvCache;
+use super::ops;
+use super::sampling::Sampler;
+
+/// Mirrors the fields of HF `Qwen3Config` (`config.json`) that shape the model. Unknown keys in
+/// `config.json` are ignored (HF files carry many).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Qwen3Config {
+    pub vocab_size: usize,
+    pub hidden_size: usize,
+    pub intermediate_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    pub num_key_value_heads: usize,
+    #[serde(default)]
+    pub head_dim: Option<usize>,
+    #[serde(default = "default_max_pos")]
+    pub max_position_embeddings: usize,
+    #[serde(default = "default_rms_eps")]
+    pub rms_norm_eps: f64,
+    /// transformers < 5 writes `rope_theta` at the top level …
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_theta: Option<f64>,
+    /// … transformers ≥ 5 inside `rope_parameters`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_parameters: Option<RopeParameters>,
+    #[serde(default)]
+    pub tie_word_embeddings: bool,
+    #[serde(default)]
+    pub attention_bias: bool,
+    #[serde(default = "default_act")]
+    pub hidden_act: String,
+    #[serde(default = "default_init_range")]
+    pub initializer_range: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RopeParameters {
+    pub rope_theta: f64,
+    #[serde(default = "default_rope_type")]
+    pub rope_type: String,
+}
+
+fn default_max_pos() -> usize {
+    4096
+}
+fn default_rms_eps() -> f64 {
+    1e-6
+}
+fn default_act() -> String {
+    "silu".into()
+}
+fn default_init_range() -> f64 {
+    0.02
+}
+fn default_rope_type() -> String {
+    "default".into()
+}
+
+impl Qwen3Config {
+    pub fn head_dim(&self) -> usize {
+        self.head_dim.unwrap_or(self.hidden_size / self.num_attention_heads)
+    }
+
+    pub fn rope_theta(&self) -> f64 {
+        self.rope_parameters.as_ref().map(|p| p.rope_theta).or(self.rope_theta).unwrap_or(10_000.0)
+    }
+
+    /// Shape checks, each naming the field.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let c =
+            |ok: bool, what: &str| if ok { Ok(()) } else { Err(anyhow::anyhow!("decoder config: {what}")) };
+        c(self.vocab_size > 0, "`vocab_size` must be > 0")?;
+        c(self.num_hidden_layers > 0, "`num_hidden_layers` must be > 0")?;
+        c(self.num_attention_heads > 0 && self.num_key_value_heads > 0, "heads must be > 0")?;
+        c(
+            self.num_attention_heads % self.num_key_value_heads == 0,
+            "`num_attention_heads` must be a multiple of `num_key_value_heads`",
+        )?;
+        c(self.head_dim() % 2 == 0, "`head_dim` must be even (RoPE)")?;
+        c(self.hidden_act == "silu", "only `hidden_act = \"silu\"` is supported")?;
+        if let Some(p) = &self.rope_parameters {
+            c(p.rope_type == "default", "only `rope_parameters.rope_type = \"default\"` is supported")?;
+        }
+        Ok(())
+    }
+
+    /// Trainable parameters (tied embeddings counted once).
+    pub fn num_parameters(&self) -> usize {
+        let (d, hd) = (self.hidden_size, self.head_dim());
+        let (q, kv) = (self.num_attention_heads * hd, self.num_key_value_heads * hd);
+        let bias = if self.attention_bias { q + 2 * kv + d } else { 0 };
+        let layer = d * (q + 2 * kv) + q * d + bias + 2 * hd + 3 * d * self.intermediate_size + 2 * d;
+        let head = if self.tie_word_embeddings { 0 } else { self.vocab_size * d };
+        self.vocab_size * d + self.num_hidden_layers * layer + d + head
+    }
+}
+
+/// `y = x Wᵀ (+ b)` over the last dimension, for `(…, in)` inputs.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool, std: f64) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?) } else { None };
+        Ok(Self { weight, bias })
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim;
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
+
+/// RMSNorm with a learned scale (differentiable fused op).
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self { weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?, eps })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        ops::rms_norm(x, &self.weight, self.eps)
+    }
+}
+
+/// cos/sin tables for every position up to `max_position_embeddings`, built once.
+#[derive(Debug, Clone)]
+struct RopeTable {
+    cos: Tensor,
+    sin: Tensor,
+}
+
+impl RopeTable {
+    fn new(cfg: &Qwen3Config, dtype: DType, dev: &Device) -> Result<Self> {
+        let hd = cfg.head_dim();
+        let half = hd / 2;
+        let theta = cfg.rope_theta();
+        // As HF: inv_freq in f32, angle = pos · inv_freq in f32.
+        let inv: Vec<f32> =
+            (0..half).map(|i| (1.0 / theta.powf(2.0 * i as f64 / hd as f64)) as f32).collect();
+        let n = cfg.max_position_embeddings;
+        let mut cos = Vec::with_capacity(n * half);
+        let mut sin = Vec::with_capacity(n * half);
+        for p in 0..n {
+            for &f in &inv {
+                let a = p as f32 * f;
+                cos.push(a.cos());
+                sin.push(a.sin());
+            }
+        }
+        Ok(Self {
+            cos: Tensor::from_vec(cos, (n, half), dev)?.to_dtype(dtype)?,
+            sin: Tensor::from_vec(sin, (n, half), dev)?.to_dtype(dtype)?,
+        })
+    }
+
+    fn at(&self, offset: usize, len: usize) -> Result<(Tensor, Tensor)> {
+        let n = self.cos.dim(0)?;
+        if offset + len > n {
+            bail!("positions {offset}..{} exceed max_position_embeddings = {n}", offset + len);
+        }
+        Ok((self.cos.narrow(0, offset, len)?, self.sin.narrow(0, offset, len)?))
+    }
+}
+
+#[derive(Debug, Clone)]
+struct SelfAttention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    q_norm: RmsNorm,
+    k_norm: RmsNorm,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+}
+
+impl SelfAttention {
+    fn new(cfg: &Qwen3Config, vb: VarBuilder) -> Result<Self> {
+        let (d, hd) = (cfg.hidden_size, cfg.head_dim());
+        let (h, kvh) = (cfg.num_attention_heads, cfg.num_key_value_heads);
+        let std = cfg.initializer_range;
+        let b = cfg.attention_bias;
+        Ok(Self {
+            q_proj: Linear::new(vb.pp("q_proj"), d, h * hd, b, std)?,
+            k_proj: Linear::new(vb.pp("k_proj"), d, kvh * hd, b, std)?,
+            v_proj: Linear::new(vb.pp("v_proj"), d, kvh * hd, b, std)?,
+            o_proj: Linear::new(vb.pp("o_proj"), h * hd, d, b, std)?,
+            q_norm: RmsNorm::new(vb.pp("q_norm"), hd, cfg.rms_norm_eps)?,
+            k_norm: RmsNorm::new(vb.pp("k_norm"), hd, cfg.rms_norm_eps)?,
+            heads: h,
+            kv_heads: kvh,
+            head_dim: hd,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        cache: Option<(&mut KvCache, usize)>,
+    ) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let hd = self.head_dim;
+        let q = self.q_proj.forward(x)?.reshape((b, t, self.heads, hd))?;
+        let k = self.k_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
+        let v = self.v_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
+        let q = ops::rope(&self.q_norm.forward(&q)?, cos, sin)?;
+        let k = ops::rope(&self.k_norm.forward(&k)?, cos, sin)?;
+        let (k, v) = match cache {
+            Some((c, layer)) => c.append(layer, &k, &v)?,
+            None => (k, v),
+        };
+        let a = ops::attention(&q, &k, &v, true, 1.0 / (hd as f64).sqrt())?;
+        self.o_proj.forward(&a.reshape((b, t, self.heads * hd))?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl Mlp {
+    fn new(cfg: &Qwen3Config, vb: VarBuilder) -> Result<Self> {
+        let (d, i, std) = (cfg.hidden_size, cfg.intermediate_size, cfg.initializer_range);
+        Ok(Self {
+            gate_proj: Linear::new(vb.pp("gate_proj"), d, i, false, std)?,
+            up_proj: Linear::new(vb.pp("up_proj"), d, i, false, std)?,
+            down_proj: Linear::new(vb.pp("down_proj"), i, d, false, std)?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
+        self.down_proj.forward(&h)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    self_attn: SelfAttention,
+    mlp: Mlp,
+    input_layernorm: RmsNorm,
+    post_attention_layernorm: RmsNorm,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &Qwen3Config, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: SelfAttention::new(cfg, vb.pp("self_attn"))?,
+            mlp: Mlp::new(cfg, vb.pp("mlp"))?,
+            input_layernorm: RmsNorm::new(vb.pp("input_layernorm"), cfg.hidden_size, cfg.rms_norm_eps)?,
+            post_attention_layernorm: RmsNorm::new(
+                vb.pp("post_attention_layernorm"),
+                cfg.hidden_size,
+                cfg.rms_norm_eps,
+            )?,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        cache: Option<(&mut KvCache, usize)>,
+    ) -> Result<Tensor> {
+        let h = self.self_attn.forward(&self.input_layernorm.forward(x)?, cos, sin, cache)?;
+        let x = (x + h)?;
+        let h = self.mlp.forward(&self.post_attention_layernorm.forward(&x)?)?;
+        x + h
+    }
+}
+
+/// The decoder (`Qwen3ForCausalLM`): `model.embed_tokens`, `model.layers.N.*`, `model.norm`,
+/// `lm_head` (absent when tied).
+#[derive(Debug, Clone)]
+pub struct Decoder {
+    embed_tokens: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    lm_head: Tensor,
+    rope: RopeTable,
+    cfg: Qwen3Config,
+}
+
+impl Decoder {
+    /// Build under HF names from `vb` (a `VarMap` for training, safetensors for loading).
+    pub fn new(cfg: &Qwen3Config, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(|e| candle_core::Error::Msg(format!("{e:#}")))?;
+        let m = vb.pp("model");
+        let d = cfg.hidden_size;
+        let embed_tokens = m.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, d),
+            "weight",
+            Init::Randn { mean: 0.0, stdev: cfg.initializer_range },
+        )?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| DecoderLayer::new(cfg, m.pp("layers").pp(i)))
+            .collect::<Result<Vec<_>>>()?;
+        let norm = RmsNorm::new(m.pp("norm"), d, cfg.rms_norm_eps)?;
+        let lm_head = if cfg.tie_word_embeddings {
+            embed_tokens.clone()
+        } else {
+            vb.pp("lm_head").get_with_hints(
+                (cfg.vocab_size, d),
+                "weight",
+                Init::Randn { mean: 0.0, stdev: cfg.initializer_range },
+            )?
+        };
+        let rope = RopeTable::new(cfg, vb.dtype(), vb.device())?;
+        Ok(Self { embed_tokens, layers, norm, lm_head, rope, cfg: cfg.clone() })
+    }
+
+    pub fn config(&self) -> &Qwen3Config {
+        &self.cfg
+    }
+
+    pub fn device(&self) -> &Device {
+        self.embed_tokens.device()
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.embed_tokens.dtype()
+    }
+
+    /// Token embeddings of `ids: (B, T)` → `(B, T, hidden)`.
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        let (b, t) = ids.dims2()?;
+        self.embed_tokens.index_select(&ids.flatten_all()?, 0)?.reshape((b, t, self.cfg.hidden_size))
+    }
+
+    /// An empty KV cache for `batch` rows with room for `capacity` positions.
+    pub fn new_cache(&self, batch: usize, capacity: usize) -> Result<KvCache> {
+        KvCache::new(
+            self.layers.len(),
+            batch,
+            capacity,
+            self.cfg.num_key_value_heads,
+            self.cfg.head_dim(),
+            self.dtype(),
+            self.device(),
+        )
+    }
+
+    /// Final hidden states `(B, T, hidden)` (after `model.norm`, like HF `last_hidden_state`) for
+    /// input embeddings `(B, T, hidden)` at positions `offset .. offset+T`, causal. With a cache,
+    /// `offset` must equal `cache.len()`; the new keys/values are appended.
+    pub fn forward_embeds(
+        &self,
+        x: &Tensor,
+        offset: usize,
+        mut cache: Option<&mut KvCache>,
+    ) -> Result<Tensor> {
+        let (_, t, _) = x.dims3()?;
+        if let Some(c) = cache.as_deref() {
+            if c.len() != offset {
+                bail!("forward_embeds: offset {offset} but the cache holds {} positions", c.len());
+            }
+        }
+        let (cos, sin) = self.rope.at(offset, t)?;
+        let mut h = x.clone();
+        for (i, layer) in self.layers.iter().enumerate() {
+            h = layer.forward(&h, &cos, &sin, cache.as_deref_mut().map(|c| (c, i)))?;
+        }
+        if let Some(c) = cache {
+            c.advance(t);
+        }
+        self.norm.forward(&h)
+    }
+
+    /// [`Decoder::forward_embeds`] over token ids `(B, T)`.
+    pub fn forward_ids(&self, ids: &Tensor, offset: usize, cache: Option<&mut KvCache>) -> Result<Tensor> {
+        self.forward_embeds(&self.embed(ids)?, offset, cache)
+    }
+
+    /// Logits over the vocabulary for hidden states `(…, hidden)`.
+    pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
+        let dims = h.dims().to_vec();
+        let d = self.cfg.hidden_size;
+        let y = h.reshape((h.elem_count() / d, d))?.matmul(&self.lm_head.t()?)?;
+        let mut out = dims;
+        *out.last_mut().expect("rank ≥ 1") = self.cfg.vocab_size;
+        y.reshape(out)
+    }
+
+    /// Autoregressive sampling of `max_new` tokens after `prompt: (B, T)` ids, with a fresh cache.
+    /// Returns per-row tokens and their log-probabilities (see [`Sampler`]).
+    pub fn generate(
+        &self,
+        prompt: &Tensor,
+        max_new: usize,
+        sampler: &mut Sampler,
+    ) -> Result<(Vec<Vec<u32>>, Vec<Vec<f32>>)> {
+        let (b, t) = prompt.dims2()?;
+        let mut cache = self.new_cache(b, t + max_new)?;
+        let h = self.forward_ids(prompt, 0, Some(&mut cache))?;
+        let mut last = h.narrow(1, t - 1, 1)?;
+        let mut toks = vec![Vec::with_capacity(max_new); b];
+        let mut lps = vec![Vec::with_capacity(max_new); b];
+        for step in 0..max_new {
+            let logits = self.logits(&last)?.squeeze(1)?;
+            let (next, lp) = sampler.sample(&logits)?;
+            for r in 0..b {
+                toks[r].push(next[r]);
+                lps[r].push(lp[r]);
+            }
+            if step + 1 == max_new {
+                break;
+            }
+            let ids = Tensor::from_vec(next, (b, 1), self.device())?;
+            last = self.forward_ids(&ids, cache.len(), Some(&mut cache))?;
+        }
+        Ok((toks, lps))
+    }
+}
+
+/// Mean token cross-entropy of `logits: (N, V)` against `targets: (N,)` (differentiable).
+pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let picked = lsm.gather(&targets.unsqueeze(1)?, 1)?;
+    picked.mean_all()?.neg()
+}
