@@ -297,13 +297,13 @@ class ChunkFiles:
         data = self.read_member(feature, alias, clip_id)
         name = self.m.member(feature, alias, clip_id)
         try:
-            t = pq.read_table(io.BytesIO(data)).to_pydict()
+            t = pq.read_table(io.BytesIO(data), columns=None)
         except Exception as e:
             raise Skip("corrupt_member", f"{self.m.feature_file(feature, self.chunk)}: member {name}: {e}")
-        missing = [c for c in cols if c not in t]
+        missing = [c for c in cols if c not in t.column_names]
         if missing:
             raise Skip("bad_schema", f"member {name}: missing column(s) {', '.join(missing)}")
-        return t
+        return {c: t.column(c).to_numpy() for c in cols}  # numpy columns: real tables are large
 
     def table_row(self, feature: str, clip_id: str, cols) -> dict:
         if feature not in self.tables:
@@ -434,6 +434,33 @@ def ego_tracks(ego: Egomotion, t0: int, where: str):
     return hist.astype(np.float32), fut.astype(np.float32), r0, p0
 
 
+def resample(tt: np.ndarray, vals: np.ndarray, g: np.ndarray, max_gap_us: int):
+    """One track onto the grid `g`: linear interpolation of [x, y, yaw, length, width] between
+    observations at times `tt` (sorted, unique), never outside [tt[0], tt[-1]] and never across a
+    gap longer than `max_gap_us`. vx, vy = the slope of the interpolating segment (at an
+    observation: the segment after it, else the one before; a lone observation has 0)."""
+    n = len(tt)
+    states = np.zeros((len(g), 7), np.float32)
+    j = np.clip(np.searchsorted(tt, g, side="right") - 1, 0, n - 1)
+    b = np.minimum(j + 1, n - 1)
+    exact = tt[j] == g
+    span = (tt[b] - tt[j]).astype(np.float64)
+    valid = (g >= tt[0]) & (g <= tt[-1]) & (exact | (span <= max_gap_us))
+    w = np.where(exact | (span == 0), 0.0, (g - tt[j]) / np.where(span == 0, 1, span))
+    v = vals[j] + w[:, None] * (vals[b] - vals[j])
+    ok_after = (j + 1 < n) & (span <= max_gap_us)
+    ok_before = (j >= 1) & ((tt[j] - tt[np.maximum(j - 1, 0)]) <= max_gap_us)
+    seg = np.where(ok_after, j, np.where(exact & ok_before, j - 1, -1))
+    s0, s1 = np.maximum(seg, 0), np.minimum(np.maximum(seg, 0) + 1, n - 1)
+    dt = np.where(seg >= 0, (tt[s1] - tt[s0]) / US, 1.0)
+    vel = np.where((seg >= 0)[:, None], (vals[s1, :2] - vals[s0, :2]) / dt[:, None], 0.0)
+    states[:, :5] = v
+    states[:, 2] = wrap(v[:, 2])
+    states[:, 5:] = vel
+    states[~valid] = 0
+    return states, valid
+
+
 OBST_COLS = (
     "timestamp_us", "track_id", "label_class", "center_x", "center_y", "center_z", "size_x", "size_y",
     "orientation_x", "orientation_y", "orientation_z", "orientation_w", "reference_frame",
@@ -453,14 +480,15 @@ def agent_tracks(t: dict, ego: Egomotion, t0: int, r0, p0, ego_dims, max_agents,
     tref = np.asarray(t["reference_frame_timestamp_us"], dtype=np.int64)
     inside = (tref >= ego.t_first) & (tref <= ego.t_last)
     stats["obstacle_rows_outside_egomotion"] += int((~inside).sum())
-    idx = np.nonzero(inside)[0]
+    num = np.stack([np.asarray(t[k], dtype=np.float64) for k in (
+        "center_x", "center_y", "center_z", "orientation_x", "orientation_y", "orientation_z", "orientation_w",
+        "size_x", "size_y")], -1)
+    good = np.all(np.isfinite(num), 1) & (num[:, 7] > 0) & (num[:, 8] > 0) & (np.linalg.norm(num[:, 3:7], axis=1) > 0.5)
+    stats["obstacle_rows_bad_values"] += int((inside & ~good).sum())  # NaN / null / non-positive size
+    idx = np.nonzero(inside & good)[0]
     if len(idx) == 0:
         return empty
-    c = np.stack([np.asarray(t[k], dtype=np.float64)[idx] for k in ("center_x", "center_y", "center_z")], -1)
-    q = np.stack([np.asarray(t[k], dtype=np.float64)[idx] for k in ("orientation_x", "orientation_y", "orientation_z", "orientation_w")], -1)
-    size = np.stack([np.asarray(t[k], dtype=np.float64)[idx] for k in ("size_x", "size_y")], -1)
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(q)) and np.all(np.isfinite(size))):
-        raise Skip("bad_data", f"{where}: non-finite obstacle centre, size or orientation")
+    c, q, size = num[idx, 0:3], num[idx, 3:7], num[idx, 7:9]
     # rig(t_ref) -> anchor -> rig(t0).
     r_ref = ego.rot(tref[idx])
     r0inv = r0.inv()
@@ -471,6 +499,7 @@ def agent_tracks(t: dict, ego: Egomotion, t0: int, r0, p0, ego_dims, max_agents,
     tsi = ts[idx]
     g = grid_times(t0)
     ego_box = box_corners(ego_dims[2], 0.0, 0.0, ego_dims[0], ego_dims[1])
+    raw_yaw = yaw_of(Rotation.from_quat(q))  # in each row's own rig(t_ref)
     tracks = {}
     for k, tid in enumerate(tids):
         tracks.setdefault(tid, []).append(k)
@@ -478,51 +507,27 @@ def agent_tracks(t: dict, ego: Egomotion, t0: int, r0, p0, ego_dims, max_agents,
     for tid in sorted(tracks):
         rows = np.array(tracks[tid])
         rows = rows[np.argsort(tsi[rows], kind="stable")]
-        tt = tsi[rows]
-        keep = np.concatenate([[True], np.diff(tt) > 0])  # drop duplicate timestamps
-        rows, tt = rows[keep], tt[keep]
+        keep = np.concatenate([[True], np.diff(tsi[rows]) > 0])  # drop duplicate timestamps
+        rows = rows[keep]
         label = labels[rows[0]]
         stats["class_counts"][label] = stats["class_counts"].get(label, 0) + 1
-        x, y = pos[rows, 0], pos[rows, 1]
-        yw = np.unwrap(yaw[rows])
-        ln, wd = size[rows, 0], size[rows, 1]
-        states = np.zeros((ls.STEPS, 7), np.float32)
-        valid = np.zeros(ls.STEPS, bool)
-        for s, gt in enumerate(g):
-            if gt < tt[0] or gt > tt[-1]:
-                continue  # no extrapolation
-            j = int(np.searchsorted(tt, gt, side="right")) - 1
-            if tt[j] == gt:
-                a = b = j
-            else:
-                a, b = j, j + 1
-                if tt[b] - tt[a] > max_gap_us:
-                    continue  # a gap in the track
-            w = 0.0 if a == b else (gt - tt[a]) / (tt[b] - tt[a])
-            # Velocity: the slope of the interpolating segment (at an observation: the segment
-            # after it, else before it; a lone observation has none).
-            seg = None
-            for lo in ((a,) if a != b else (j, j - 1)):
-                if 0 <= lo and lo + 1 < len(tt) and tt[lo + 1] - tt[lo] <= max_gap_us:
-                    seg = lo
-                    break
-            if seg is None:
-                vx = vy = 0.0
-            else:
-                dt = (tt[seg + 1] - tt[seg]) / US
-                vx, vy = (x[seg + 1] - x[seg]) / dt, (y[seg + 1] - y[seg]) / dt
-            lerp = lambda v: v[a] + w * (v[b] - v[a])  # noqa: E731
-            states[s] = [lerp(x), lerp(y), wrap(lerp(yw)), lerp(ln), lerp(wd), vx, vy]
-            valid[s] = True
+        vals = np.stack([pos[rows, 0], pos[rows, 1], np.unwrap(yaw[rows]), size[rows, 0], size[rows, 1]], -1)
+        states, valid = resample(tsi[rows], vals, g, max_gap_us)
         if not valid.any():
             stats["tracks_outside_window"] += 1
             continue
+        # Ego self-label: the box overlaps the ego footprint at t0 (or, for a track not seen at
+        # t0, in the rig frame of its observation nearest t0).
         if valid[ls.HIST - 1]:
-            st = states[ls.HIST - 1]
-            if boxes_overlap(ego_box, box_corners(st[0], st[1], st[2], st[3], st[4])):
-                stats["ego_self_label_tracks_dropped"] += 1
-                continue
-            dist = math.hypot(st[0], st[1])
+            box = states[ls.HIST - 1, :5]
+        else:
+            r = rows[np.argmin(np.abs(tsi[rows] - t0))]
+            box = (c[r, 0], c[r, 1], raw_yaw[r], size[r, 0], size[r, 1])
+        if boxes_overlap(ego_box, box_corners(*box)):
+            stats["ego_self_label_tracks_dropped"] += 1
+            continue
+        if valid[ls.HIST - 1]:
+            dist = math.hypot(states[ls.HIST - 1, 0], states[ls.HIST - 1, 1])
         else:
             dist = float(np.hypot(states[valid, 0], states[valid, 1]).min())
         out.append((dist, tid, CLASS_MAP.get(label, ls.OTHER), states, valid))
@@ -724,6 +729,7 @@ def import_sample(m: Mirror, files: ChunkFiles, clip_id: str, t0: int, opts: dic
 def new_stats() -> dict:
     return {
         "obstacle_rows_outside_egomotion": 0,
+        "obstacle_rows_bad_values": 0,
         "tracks_outside_window": 0,
         "ego_self_label_tracks_dropped": 0,
         "tracks_beyond_max_agents": 0,

@@ -109,6 +109,7 @@ def agents_for(motion: str):
         "1": ("automobile", lambda t: (15 + 9 * t, 0.2, 0.0), (4.6, 1.9), [(0.0, 20.0)]),
         "2": ("bus", lambda t: (80 - 10 * t, 3.6, math.pi), (12.0, 2.5), [(0.0, 20.0)]),
         "4": ("automobile", None, (4.8, 2.0), [(0.0, 20.0)]),
+        "8": ("automobile", None, (4.8, 2.0), [(0.0, 4.5), (6.0, 20.0)]),  # a self-label unseen at t0
     }
 
 
@@ -153,6 +154,16 @@ def obstacle_table(motion: str) -> pa.Table:
             q = Rotation.from_euler("z", ryaw).as_quat()
             tu = int(round(t * US))
             rows.append((tu, tid, cls, rx, ry, 0.8, ln, wd, 1.5, *q, "rig", tu, "autolabel"))
+    if motion == "circle":  # rows a reader must drop (and count): NaN centre, zero size, beyond egomotion
+        nan_row = list(rows[0])
+        nan_row[0] = nan_row[14] = 7_050_000
+        nan_row[3] = float("nan")
+        zero_row = list(rows[1])
+        zero_row[0] = zero_row[14] = 7_060_000
+        zero_row[6] = 0.0
+        late_row = list(rows[2])
+        late_row[0] = late_row[14] = 25_000_000
+        rows += [tuple(nan_row), tuple(zero_row), tuple(late_row)]
     names = ["timestamp_us", "track_id", "label_class", "center_x", "center_y", "center_z", "size_x", "size_y", "size_z",
              "orientation_x", "orientation_y", "orientation_z", "orientation_w", "reference_frame",
              "reference_frame_timestamp_us", "source"]

@@ -243,10 +243,12 @@ def main() -> int:
 
     @test
     def self_label_dropped_and_classes_mapped():
-        assert report["agents"]["ego_self_label_tracks_dropped"] == 3, report["agents"]
+        assert report["agents"]["ego_self_label_tracks_dropped"] == 5, report["agents"]
         assert sorted(clips["circle"]["agent_class"].tolist()) == [0, 1, 2, 3, 4, 5]
         assert sorted(clips["straight"]["agent_class"].tolist()) == [0, 1]
         assert report["agents"]["class_counts"]["mystery_class"] == 1
+        assert report["agents"]["obstacle_rows_bad_values"] == 2, report["agents"]
+        assert report["agents"]["obstacle_rows_outside_egomotion"] == 1, report["agents"]
 
     @test
     def agents_sorted_nearest_first():
