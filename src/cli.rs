@@ -94,6 +94,9 @@ pub enum VizCommand {
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,
+        /// Show every camera frame (default: only the t0 frame).
+        #[arg(long)]
+        all_frames: bool,
     },
 }
 
@@ -113,7 +116,9 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{report}");
             Ok(())
         }
-        Command::Viz(VizCommand::Clip { .. }) => not_yet("viz clip", 2),
+        Command::Viz(VizCommand::Clip { dir, id, split, out, all_frames }) => {
+            crate::viz::viz_clip(&dir, &split, &id, &out, all_frames)
+        }
         Command::Codebook => not_yet("codebook", 3),
         Command::Train => not_yet("train", 7),
         Command::Eval => not_yet("eval", 3),

@@ -1,4 +1,10 @@
-//! Pictures (PNG): camera views, BEV plots.
+//! Pictures (PNG): camera views, BEV plots of clips with overlaid trajectories.
+pub mod bev;
+pub mod canvas;
+pub mod picture;
 pub mod png_io;
 
+pub use bev::{bev_plot, BevFrame, Trajectory};
+pub use canvas::Canvas;
+pub use picture::{clip_picture, viz_clip};
 pub use png_io::{decode_png, encode_png, write_png};
