@@ -39,11 +39,18 @@ W, H = 64, 40
 results = []
 
 
+class SkipTest(Exception):
+    pass
+
+
 def test(fn):
     try:
         fn()
         results.append((fn.__name__, None))
         print(f"ok   {fn.__name__}")
+    except SkipTest as e:
+        results.append((fn.__name__, "skip"))
+        print(f"skip {fn.__name__}: {e}")
     except Exception:
         results.append((fn.__name__, traceback.format_exc()))
         print(f"FAIL {fn.__name__}\n{traceback.format_exc()}")
@@ -369,8 +376,25 @@ def main() -> int:
         assert r2.stdout.count("all validated") == 2 and "2 cams × 4 frames × 40×64" in r2.stdout, r2.stdout
         print(r2.stdout)
 
-    failed = [n for n, e in results if e]
-    print(f"{len(results) - len(failed)} passed, {len(failed)} failed")
+    @test
+    def lcdrive_eval_constant_velocity_on_imported_data():
+        exe = Path(a.lcdrive)
+        h = subprocess.run([str(exe), "eval", "--help"], capture_output=True, text=True)
+        if "--planner" not in h.stdout:
+            raise SkipTest("this lcdrive has no `eval --planner` yet (issue #3)")
+        ev = tmp / "eval"
+        r2 = subprocess.run([str(exe), "eval", "--data", str(out), "--split", "val", "--planner", "constant-velocity",
+                             "--out", str(ev)], capture_output=True, text=True)
+        assert r2.returncode == 0, r2.stdout + r2.stderr
+        o = json.loads((ev / "eval.json").read_text())["overall"]
+        # Both val clips accelerate at 0.5 m/s^2 along x: constant velocity misses by 0.25 tau^2,
+        # so FDE = 0.25 * 6.4^2 = 10.24 m and ADE = 0.25 * mean(tau^2, tau = 0.1 .. 6.4) = 3.49375 m.
+        close([o["fde"], o["ade"]], [10.24, 0.25 * np.mean((0.1 * np.arange(1, 65)) ** 2)], 1e-3, "constant-velocity FDE/ADE")
+        assert o["clips"] == 2 and o.get("no_map_clips") == 1, o  # `plain` has no drivable area
+
+    failed = [n for n, e in results if e and e != "skip"]
+    skipped = [n for n, e in results if e == "skip"]
+    print(f"{len(results) - len(failed) - len(skipped)} passed, {len(failed)} failed" + (f", {len(skipped)} skipped" if skipped else ""))
     return 1 if failed else 0
 
 
