@@ -130,6 +130,8 @@ def load_config(path: str | None, sets: list[str]) -> dict:
         if "=" not in s:
             raise SystemExit(f"--set `{s}`: expected KEY=VALUE")
         key, raw = s.split("=", 1)
+        if key.strip() not in CONFIG_DEFAULTS:  # a typo must not be ignored silently
+            raise SystemExit(f"--set `{s}`: the importer reads only {', '.join(CONFIG_DEFAULTS)}")
         try:
             val = tomllib.loads(f"v = {raw}")["v"]
         except tomllib.TOMLDecodeError:

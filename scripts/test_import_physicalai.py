@@ -366,6 +366,8 @@ def main() -> int:
         assert r2.returncode == 1 and "no clip could be imported" in r2.stderr, r2.stderr
         r2 = run_import(mirror, tmp / "x", "--set", "camera.width=wide")
         assert r2.returncode != 0 and "camera.width" in r2.stderr, r2.stderr
+        r2 = run_import(mirror, tmp / "x", "--set", "camera.widht=32")
+        assert r2.returncode != 0 and "camera.widht" in r2.stderr, r2.stderr
 
     @test
     def lcdrive_inspect_validates_the_shards():
