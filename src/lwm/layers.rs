@@ -69,7 +69,9 @@ impl CrossAttention {
     pub fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             q: candle_nn::linear(d, d, vb.pp("q"))?,
-            k: candle_nn::linear(d, d, vb.pp("k"))?,
+            // No key bias: it shifts every score of a query equally, so softmax cancels it and it
+            // could never receive a gradient.
+            k: candle_nn::linear_no_bias(d, d, vb.pp("k"))?,
             v: candle_nn::linear(d, d, vb.pp("v"))?,
             o: candle_nn::linear(d, d, vb.pp("o"))?,
             heads,

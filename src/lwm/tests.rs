@@ -152,10 +152,11 @@ fn compressor_shares_one_set_of_layer_weights() {
     assert_eq!(n4, n1, "4 applications must not add parameters");
     assert_eq!(names4, names1);
     // By hand: queries + query_pos (2·M·d), agent_pos (N·d), out_norm (2d), and one layer:
-    // two norms (4d), q/k/v/o (4(d² + d)), FFN norm + d→h→d (2d + dh + h + hd + d).
+    // two norms (4d), q/k/v/o (4d² + 3d: the key projection has no bias), FFN norm + d→h→d
+    // (2d + dh + h + hd + d).
     let c = cfg();
     let (d, h, m, n) = (c.d_lwm, c.d_lwm * c.ffn_mult, c.queries, c.agents);
-    let want = 2 * m * d + n * d + 2 * d + 4 * d + 4 * (d * d + d) + 2 * d + d * h + h + h * d + d;
+    let want = 2 * m * d + n * d + 2 * d + 4 * d + 4 * d * d + 3 * d + 2 * d + d * h + h + h * d + d;
     assert_eq!(n4, want);
 }
 

@@ -22,6 +22,7 @@
 //! parameters are `crate::train::sorted_params(&varmap)`. Devices: the fused kernels run on CPU f32; other devices/dtypes (CUDA) take the
 //! same functions' composite path, so one code path serves both.
 pub mod decoder;
+pub mod generate;
 pub mod hf;
 pub mod inputs;
 pub mod kv_cache;
@@ -29,6 +30,7 @@ pub mod ops;
 pub mod sampling;
 pub mod sequence;
 pub mod vit;
+pub mod vla;
 
 use candle_core::Device;
 
