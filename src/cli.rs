@@ -53,13 +53,49 @@ pub enum Command {
     /// Fit the trajectory codebook (k-means over Δ-poses).
     Codebook,
     /// Train a stage: `lwm` (encoder pretraining), `0`, `1` or `2` (GRPO).
-    Train,
+    Train(TrainArgs),
     /// Evaluate a planner on a split (ADE, OffRoad, Coll, Corner Dist).
     Eval,
     /// Merge eval.json files into RESULTS.md tables and plots.
     Report,
     /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT).
     Weights,
+}
+
+/// What `lcdrive train` trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Stage {
+    /// LWM agent-encoder pretraining by trajectory forecasting.
+    Lwm,
+    /// Stage 0: non-reasoning SFT.
+    #[value(name = "0")]
+    S0,
+    /// Stage 1: latent-CoT cold start.
+    #[value(name = "1")]
+    S1,
+    /// Stage 2: GRPO.
+    #[value(name = "2")]
+    S2,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    #[arg(long, value_enum)]
+    pub stage: Stage,
+    /// Model variant where a stage has several (e.g. `none`, `lwm0`, `latent`, `text`).
+    #[arg(long)]
+    pub variant: Option<String>,
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Dataset directory (holds manifest.json).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run directory for checkpoints, weights and reports.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue from the newest checkpoint in `--out`.
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -120,7 +156,20 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::viz::viz_clip(&dir, &split, &id, &out, all_frames)
         }
         Command::Codebook => not_yet("codebook", 3),
-        Command::Train => not_yet("train", 7),
+        Command::Train(a) => match a.stage {
+            Stage::Lwm => {
+                if let Some(v) = &a.variant {
+                    bail!("`train --stage lwm` has no variants (got `--variant {v}`)");
+                }
+                let cfg = a.cfg.load()?;
+                let report = crate::lwm::pretrain::run(&cfg, &a.data, &a.out, a.resume)?;
+                print!("{}", report.summary());
+                Ok(())
+            }
+            Stage::S0 => not_yet("train --stage 0", 7),
+            Stage::S1 => not_yet("train --stage 1", 7),
+            Stage::S2 => not_yet("train --stage 2", 8),
+        },
         Command::Eval => not_yet("eval", 3),
         Command::Report => not_yet("report", 10),
         Command::Weights => not_yet("weights", 4),

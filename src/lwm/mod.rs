@@ -8,6 +8,8 @@ pub mod compressor;
 pub mod encoder;
 pub mod features;
 pub mod layers;
+pub mod pretrain;
+pub mod probe;
 pub mod targets;
 
 use std::path::Path;

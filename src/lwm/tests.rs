@@ -295,3 +295,162 @@ fn save_and_load_round_trip() {
     let w = history_window(&busy_clip(), c.agents);
     assert_eq!(flat(&m.encode(&batch(&[&w])).unwrap()), flat(&m2.encode(&batch(&[&w])).unwrap()));
 }
+
+mod pretraining {
+    use super::*;
+    use crate::config::Config;
+    use crate::data::clip::{AgentClass, AgentTrack, DT, STEPS, T0};
+    use crate::data::{Manifest, ShardWriter};
+    use crate::lwm::pretrain::{forecast_sample, ForecastBatch, Forecaster, DISP_SCALE};
+
+    /// Toy clips with an extra agent that brakes, so a forecaster has something to beat CV on.
+    fn clips(n: usize, offset: usize) -> Vec<crate::data::Clip> {
+        (0..n)
+            .map(|i| {
+                let k = (i + offset) as f32;
+                let mut c = toy_clip(
+                    &format!("c{}", i + offset),
+                    6.0 + (k * 1.7) % 8.0,
+                    ((k * 0.37) % 0.2) - 0.1,
+                    None,
+                );
+                let v0 = 8.0 + k % 5.0;
+                let brake = AgentTrack {
+                    class: AgentClass::Vehicle,
+                    states: (0..STEPS)
+                        .map(|s| {
+                            let t = (s as f32 - T0 as f32) * DT as f32 + 1.5;
+                            let v = (v0 - 2.0 * t).max(0.0);
+                            let x = if v > 0.0 { v0 * t - t * t } else { v0 * v0 / 4.0 };
+                            [-15.0 + x, 3.5, 0.0, 4.5, 1.9, v, 0.0]
+                        })
+                        .collect(),
+                    valid: vec![true; STEPS],
+                };
+                c.agents.push(brake);
+                c
+            })
+            .collect()
+    }
+
+    fn dataset(dir: &std::path::Path) {
+        let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
+        for (split, cl) in [("train", clips(12, 0)), ("val", clips(4, 100))] {
+            let mut w = ShardWriter::new(dir, split);
+            w.write(&cl).unwrap();
+            let (name, info) = w.finish();
+            m.splits.insert(name, info);
+        }
+        m.write(dir).unwrap();
+    }
+
+    fn tiny_cfg() -> Config {
+        let mut c = Config::default();
+        c.lwm = LwmConfig {
+            d_lwm: 16,
+            agents: 4,
+            heads: 2,
+            mlp_blocks: 1,
+            ffn_mult: 2,
+            steps: 12,
+            batch: 8,
+            warmup: 2,
+            horizon: 10,
+            eval_every: 6,
+            probe_agents: 2,
+            probe_steps: 5,
+            ..LwmConfig::default()
+        };
+        c
+    }
+
+    #[test]
+    fn forecast_targets_by_hand() {
+        // Straight 10 m/s ego, lead at the same speed: every displacement is 1 m per step forward
+        // and constant velocity is exact (also for the pedestrian drifting at 0.1 m/s).
+        let clip = toy_clip("c", 10.0, 0.0, None);
+        for anchor in [0, 1, 3] {
+            let s = forecast_sample(&clip, anchor, 4, 5);
+            let lead = s.window.agent_ids.iter().position(|&i| i == 0).unwrap();
+            for j in 0..5 {
+                let o = (lead * 5 + j) * 2;
+                assert!(
+                    (s.target[o] - (j + 1) as f32).abs() < 1e-3 && s.target[o + 1].abs() < 1e-4,
+                    "{anchor} {j}"
+                );
+                assert!((s.ego_target[2 * j] - (j + 1) as f32).abs() < 1e-3);
+                assert!((s.ego_cv[2 * j] - s.ego_target[2 * j]).abs() < 1e-3);
+            }
+            for (t, c) in s.target.iter().zip(&s.cv) {
+                assert!((t - c).abs() < 1e-3, "anchor {anchor}: CV should be exact here");
+            }
+            assert_eq!(s.target_valid.iter().sum::<f32>(), 10.0, "lead + pedestrian, 5 steps each");
+        }
+    }
+
+    #[test]
+    fn forecaster_gets_gradients_everywhere() {
+        let c = LwmConfig { probe_agents: 2, ..tiny_cfg().lwm };
+        let vm = VarMap::new();
+        let f = Forecaster::new(&c, seeded_varbuilder(&vm, 0, &Device::Cpu)).unwrap();
+        let cl = clips(3, 0);
+        let samples: Vec<_> =
+            cl.iter().enumerate().map(|(i, x)| forecast_sample(x, i, c.agents, c.horizon)).collect();
+        let refs: Vec<_> = samples.iter().collect();
+        let b = ForecastBatch::new(&refs, c.horizon, &Device::Cpu).unwrap();
+        // Targets are scaled into DISP_SCALE units.
+        let t: Vec<f32> = flat(&b.target);
+        assert!((t[0] as f64 * DISP_SCALE - samples[0].target[0] as f64).abs() < 1e-5);
+        let grads = f.loss(&b).unwrap().backward().unwrap();
+        for (name, v) in sorted_params(&vm) {
+            let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            assert!(
+                g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0,
+                "{name}: zero gradient"
+            );
+        }
+    }
+
+    #[test]
+    fn pretrain_runs_saves_and_resumes_exactly() {
+        let d = tempfile::tempdir().unwrap();
+        let data = d.path().join("data");
+        dataset(&data);
+        let cfg = tiny_cfg();
+        let full = d.path().join("full");
+        let r = crate::lwm::pretrain::run(&cfg, &data, &full, false).unwrap();
+        assert_eq!(r.history.len(), 2);
+        assert!(r.val.pairs > 0 && r.val.ade.is_finite() && r.val.cv_ade > 0.0);
+        assert!(r.probe.val_present > 0 && r.probe.pos_err_m.is_finite());
+        assert!(r.parameters_lwm > 0 && r.parameters_head > 0);
+        for f in ["lwm.safetensors", "lwm_config.json", "probe.safetensors", "pretrain_report.json"] {
+            assert!(full.join(f).exists(), "{f}");
+        }
+        // The saved encoder loads for Stage 1.
+        let m = LatentWorldModel::load(&full, &VarMap::new(), &Device::Cpu).unwrap();
+        assert_eq!(m.cfg, cfg.lwm);
+        // Interrupted after step 6: only that checkpoint survives; resuming gives the same weights.
+        let part = d.path().join("part");
+        std::fs::create_dir_all(part.join("checkpoints")).unwrap();
+        let src = full.join("checkpoints/step_0000006");
+        let dst = part.join("checkpoints/step_0000006");
+        std::fs::create_dir_all(&dst).unwrap();
+        for e in std::fs::read_dir(&src).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
+        }
+        let r2 = crate::lwm::pretrain::run(&cfg, &data, &part, true).unwrap();
+        assert_eq!(
+            std::fs::read(full.join("lwm.safetensors")).unwrap(),
+            std::fs::read(part.join("lwm.safetensors")).unwrap(),
+            "resume diverged from the uninterrupted run"
+        );
+        assert_eq!(r2.val, r.val);
+        assert_eq!(r2.history.len(), 2);
+        // A different config is refused, naming the key.
+        let mut other = cfg.clone();
+        other.lwm.lr *= 2.0;
+        let msg = format!("{:#}", crate::lwm::pretrain::run(&other, &data, &part, true).unwrap_err());
+        assert!(msg.contains("lwm.lr"), "{msg}");
+    }
+}

@@ -1,0 +1,509 @@
+//! Encoder pretraining (`lcdrive train --stage lwm`). The paper initialises its agent encoder
+//! from an internal trajectory-prediction model trained end-to-end on forecasting (App. A.1);
+//! we pretrain ours the same way: a small head forecasts every encoded agent's (and the ego's)
+//! future positions from the agent tokens and the LWM tokens, and the val forecast ADE is
+//! compared with a constant-velocity extrapolation of the same agents.
+//!
+//! Samples are windows ending at t0 + 0, 1, 2, 3 s ([`ANCHORS`]): the first is exactly the LWM_0
+//! window (rig(t0)); the others re-centre each frame into the GT ego pose of that frame, as
+//! action-conditioned targets do with the GT actions, so the encoder sees both kinds of window.
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{Linear, VarBuilder, VarMap};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::features::{build_window, gt_ego_pose, recentre, Window, WindowBatch, WINDOW};
+use super::probe::{self, ProbeReport};
+use super::{LatentWorldModel, PREFIX};
+use crate::config::{Config, LwmConfig};
+use crate::data::clip::{Clip, DT, T0};
+use crate::data::loader::BatchSampler;
+use crate::geometry::Pose2;
+use crate::train::checkpoint::{self, TrainState};
+use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
+use crate::train::{seeded_varbuilder, sorted_params};
+
+/// Windows per clip: ending at t0, t0 + 1 s, t0 + 2 s, t0 + 3 s.
+pub const ANCHORS: usize = 4;
+/// Forecast displacements are predicted in units of this many metres.
+pub const DISP_SCALE: f64 = 10.0;
+/// Ego input: its pose at each window frame in the reference frame (x, y, sin, cos).
+pub const EGO_IN: usize = 4 * WINDOW;
+
+/// One pretraining sample: a window and the futures to forecast, in the window's reference
+/// frame (the ego pose at its last frame). Agent targets are displacements from the agent's
+/// last observed position in the window.
+#[derive(Debug, Clone)]
+pub struct ForecastSample {
+    pub window: Window,
+    pub ego_in: Vec<f32>,
+    /// `[N, H, 2]` metres, and its mask `[N, H]`.
+    pub target: Vec<f32>,
+    pub target_valid: Vec<f32>,
+    /// Constant-velocity prediction of the same displacements `[N, H, 2]`.
+    pub cv: Vec<f32>,
+    /// Ego future positions `[H, 2]` and their constant-velocity prediction.
+    pub ego_target: Vec<f32>,
+    pub ego_cv: Vec<f32>,
+}
+
+/// The sample of `clip` for window `anchor` (0 … ANCHORS−1), `n` agents, `h` future steps.
+pub fn forecast_sample(clip: &Clip, anchor: usize, n: usize, h: usize) -> ForecastSample {
+    let e = T0 + WINDOW * anchor;
+    let steps: [usize; WINDOW] = std::array::from_fn(|k| e + 1 - WINDOW + k);
+    let (frames, reference) = if anchor == 0 {
+        ([Pose2::IDENTITY; WINDOW], Pose2::IDENTITY)
+    } else {
+        (std::array::from_fn(|k| gt_ego_pose(clip, steps[k])), gt_ego_pose(clip, e))
+    };
+    let window = build_window(&clip.agents, &steps, &frames, n);
+    let inv = reference.inverse();
+    let local = |s: usize| inv.compose(&gt_ego_pose(clip, s));
+    let mut ego_in = Vec::with_capacity(EGO_IN);
+    for &s in &steps {
+        let p = local(s);
+        ego_in.extend([
+            (p.x / DISP_SCALE) as f32,
+            (p.y / DISP_SCALE) as f32,
+            p.yaw.sin() as f32,
+            p.yaw.cos() as f32,
+        ]);
+    }
+    let prev = local(e - 1);
+    let mut ego_target = Vec::with_capacity(2 * h);
+    let mut ego_cv = Vec::with_capacity(2 * h);
+    for j in 1..=h {
+        let p = local(e + j);
+        ego_target.extend([p.x as f32, p.y as f32]);
+        ego_cv.extend([(-prev.x * j as f64) as f32, (-prev.y * j as f64) as f32]);
+    }
+    let mut target = vec![0f32; n * h * 2];
+    let mut target_valid = vec![0f32; n * h];
+    let mut cv = vec![0f32; n * h * 2];
+    for (slot, &i) in window.agent_ids.iter().enumerate() {
+        let a = &clip.agents[i];
+        let last = *steps.iter().rev().find(|&&s| a.valid[s]).expect("selected agents are observed");
+        let r = recentre(&a.states[last], &reference);
+        for j in 1..=h {
+            let s = e + j;
+            if !a.valid[s] {
+                continue;
+            }
+            let (x, y) = reference.to_local(a.states[s][0] as f64, a.states[s][1] as f64);
+            let o = (slot * h + j - 1) * 2;
+            target[o] = (x - r[0]) as f32;
+            target[o + 1] = (y - r[1]) as f32;
+            let dt = (s - last) as f64 * DT;
+            cv[o] = (r[5] * dt) as f32;
+            cv[o + 1] = (r[6] * dt) as f32;
+            target_valid[slot * h + j - 1] = 1.0;
+        }
+    }
+    ForecastSample { window, ego_in, target, target_valid, cv, ego_target, ego_cv }
+}
+
+/// The forecasting head: per agent, its token plus a context vector from the LWM tokens; for the
+/// ego, its own recent poses plus the same context.
+pub struct ForecastHead {
+    ctx: Linear,
+    agent1: Linear,
+    agent2: Linear,
+    ego_in: Linear,
+    ego1: Linear,
+    ego2: Linear,
+    horizon: usize,
+}
+
+impl ForecastHead {
+    pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (d, h) = (cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult);
+        Ok(Self {
+            ctx: candle_nn::linear(cfg.queries * d, d, vb.pp("ctx"))?,
+            agent1: candle_nn::linear(2 * d, h, vb.pp("agent1"))?,
+            agent2: candle_nn::linear(h, 2 * cfg.horizon, vb.pp("agent2"))?,
+            ego_in: candle_nn::linear(EGO_IN, d, vb.pp("ego_in"))?,
+            ego1: candle_nn::linear(2 * d, h, vb.pp("ego1"))?,
+            ego2: candle_nn::linear(h, 2 * cfg.horizon, vb.pp("ego2"))?,
+            horizon: cfg.horizon,
+        })
+    }
+
+    /// `agents [B, N, d]`, `lwm [B, M, d]`, `ego [B, EGO_IN]` → agent displacements
+    /// `[B, N, H, 2]` and ego positions `[B, H, 2]`, both in units of [`DISP_SCALE`].
+    pub fn forward(
+        &self,
+        agents: &Tensor,
+        lwm: &Tensor,
+        ego: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (b, n, d) = agents.dims3()?;
+        let ctx = self.ctx.forward(&lwm.flatten_from(1)?)?.gelu()?;
+        let a = Tensor::cat(&[agents, &ctx.unsqueeze(1)?.broadcast_as((b, n, d))?.contiguous()?], D::Minus1)?;
+        let a = self.agent2.forward(&self.agent1.forward(&a)?.gelu()?)?.reshape((b, n, self.horizon, 2))?;
+        let e = Tensor::cat(&[&self.ego_in.forward(ego)?.gelu()?, &ctx], D::Minus1)?;
+        let e = self.ego2.forward(&self.ego1.forward(&e)?.gelu()?)?.reshape((b, self.horizon, 2))?;
+        Ok((a, e))
+    }
+}
+
+/// A batch of samples as tensors (targets in units of [`DISP_SCALE`]).
+pub struct ForecastBatch {
+    pub windows: WindowBatch,
+    pub ego_in: Tensor,
+    pub target: Tensor,
+    pub target_valid: Tensor,
+    pub ego_target: Tensor,
+}
+
+impl ForecastBatch {
+    pub fn new(samples: &[&ForecastSample], h: usize, dev: &Device) -> candle_core::Result<Self> {
+        let b = samples.len();
+        let n = samples.first().map_or(0, |s| s.window.n);
+        let cat = |f: fn(&ForecastSample) -> &Vec<f32>, scale: f64| -> Vec<f32> {
+            samples.iter().flat_map(|s| f(s).iter().map(move |&v| (v as f64 / scale) as f32)).collect()
+        };
+        let windows: Vec<&Window> = samples.iter().map(|s| &s.window).collect();
+        Ok(Self {
+            windows: WindowBatch::new(&windows, dev)?,
+            ego_in: Tensor::from_vec(cat(|s| &s.ego_in, 1.0), (b, EGO_IN), dev)?,
+            target: Tensor::from_vec(cat(|s| &s.target, DISP_SCALE), (b, n, h, 2), dev)?,
+            target_valid: Tensor::from_vec(cat(|s| &s.target_valid, 1.0), (b, n, h), dev)?,
+            ego_target: Tensor::from_vec(cat(|s| &s.ego_target, DISP_SCALE), (b, h, 2), dev)?,
+        })
+    }
+}
+
+/// LWM + forecasting head.
+pub struct Forecaster {
+    pub lwm: LatentWorldModel,
+    pub head: ForecastHead,
+}
+
+impl Forecaster {
+    pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Self {
+            lwm: LatentWorldModel::new(cfg, vb.pp(PREFIX))?,
+            head: ForecastHead::new(cfg, vb.pp("head"))?,
+        })
+    }
+
+    /// Predictions (agents `[B, N, H, 2]`, ego `[B, H, 2]`, in units of DISP_SCALE).
+    pub fn forward(&self, b: &ForecastBatch) -> candle_core::Result<(Tensor, Tensor)> {
+        let (agents, lwm) = self.lwm.forward(&b.windows)?;
+        self.head.forward(&agents, &lwm, &b.ego_in)
+    }
+
+    /// Masked mean squared error over agent coordinates plus the ego's.
+    pub fn loss(&self, b: &ForecastBatch) -> candle_core::Result<Tensor> {
+        let (pa, pe) = self.forward(b)?;
+        let sq = (pa - &b.target)?.sqr()?.sum(D::Minus1)?;
+        let count = b.target_valid.sum_all()?.affine(2.0, 2.0)?; // +2: never divide by zero
+        let agent = (sq * &b.target_valid)?.sum_all()?.div(&count)?;
+        let ego = (pe - &b.ego_target)?.sqr()?.mean_all()?;
+        agent + ego
+    }
+}
+
+/// Val forecast errors (metres) of the model and of constant velocity on the same pairs.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ForecastMetrics {
+    /// Valid (agent, future step) pairs averaged over.
+    pub pairs: usize,
+    pub ade: f64,
+    pub cv_ade: f64,
+    /// At the horizon, over agents observed there.
+    pub fde: f64,
+    pub cv_fde: f64,
+    pub ego_ade: f64,
+    pub ego_cv_ade: f64,
+}
+
+#[derive(Default)]
+struct Acc {
+    pairs: usize,
+    ade: f64,
+    cv: f64,
+    finals: usize,
+    fde: f64,
+    cv_fde: f64,
+    ego_n: usize,
+    ego: f64,
+    ego_cv: f64,
+}
+
+impl Acc {
+    fn finish(&self) -> ForecastMetrics {
+        let d = |a: f64, n: usize| if n == 0 { 0.0 } else { a / n as f64 };
+        ForecastMetrics {
+            pairs: self.pairs,
+            ade: d(self.ade, self.pairs),
+            cv_ade: d(self.cv, self.pairs),
+            fde: d(self.fde, self.finals),
+            cv_fde: d(self.cv_fde, self.finals),
+            ego_ade: d(self.ego, self.ego_n),
+            ego_cv_ade: d(self.ego_cv, self.ego_n),
+        }
+    }
+}
+
+/// Forecast metrics over `samples` (batched, no gradients): all windows, and LWM_0 windows only.
+pub fn evaluate(
+    model: &Forecaster,
+    samples: &[ForecastSample],
+    anchors: &[usize],
+    h: usize,
+    dev: &Device,
+) -> Result<(ForecastMetrics, ForecastMetrics)> {
+    let (mut all, mut first) = (Acc::default(), Acc::default());
+    for (chunk, anc) in samples.chunks(64).zip(anchors.chunks(64)) {
+        let refs: Vec<&ForecastSample> = chunk.iter().collect();
+        let (pa, pe) = model.forward(&ForecastBatch::new(&refs, h, dev)?)?;
+        let pa: Vec<f32> = pa.flatten_all()?.to_vec1()?;
+        let pe: Vec<f32> = pe.flatten_all()?.to_vec1()?;
+        let n = chunk[0].window.n;
+        for (bi, (s, &a)) in chunk.iter().zip(anc).enumerate() {
+            for acc in if a == 0 { vec![&mut all, &mut first] } else { vec![&mut all] } {
+                for slot in 0..n {
+                    for j in 0..h {
+                        if s.target_valid[slot * h + j] == 0.0 {
+                            continue;
+                        }
+                        let o = (slot * h + j) * 2;
+                        let p = ((bi * n + slot) * h + j) * 2;
+                        let err = f64::hypot(
+                            (pa[p] as f64) * DISP_SCALE - s.target[o] as f64,
+                            (pa[p + 1] as f64) * DISP_SCALE - s.target[o + 1] as f64,
+                        );
+                        let cv = f64::hypot(
+                            (s.cv[o] - s.target[o]) as f64,
+                            (s.cv[o + 1] - s.target[o + 1]) as f64,
+                        );
+                        acc.pairs += 1;
+                        acc.ade += err;
+                        acc.cv += cv;
+                        if j == h - 1 {
+                            acc.finals += 1;
+                            acc.fde += err;
+                            acc.cv_fde += cv;
+                        }
+                    }
+                }
+                for j in 0..h {
+                    let p = (bi * h + j) * 2;
+                    let (tx, ty) = (s.ego_target[2 * j] as f64, s.ego_target[2 * j + 1] as f64);
+                    acc.ego_n += 1;
+                    acc.ego += f64::hypot(pe[p] as f64 * DISP_SCALE - tx, pe[p + 1] as f64 * DISP_SCALE - ty);
+                    acc.ego_cv += f64::hypot(s.ego_cv[2 * j] as f64 - tx, s.ego_cv[2 * j + 1] as f64 - ty);
+                }
+            }
+        }
+    }
+    Ok((all.finish(), first.finish()))
+}
+
+/// One logged evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalPoint {
+    pub step: u64,
+    pub lr: f64,
+    /// Mean training loss since the previous point.
+    pub train_loss: f64,
+    pub grad_norm: f64,
+    pub val: ForecastMetrics,
+}
+
+/// `RUN/pretrain_report.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PretrainReport {
+    pub stage: String,
+    pub seed: u64,
+    pub config_hash: String,
+    pub steps: u64,
+    pub train_clips: usize,
+    pub val_clips: usize,
+    pub parameters_lwm: usize,
+    pub parameters_head: usize,
+    /// Val forecasts over all windows, and over LWM_0 (history) windows only.
+    pub val: ForecastMetrics,
+    pub val_lwm0: ForecastMetrics,
+    pub history: Vec<EvalPoint>,
+    pub probe: ProbeReport,
+    pub train_seconds: f64,
+    /// Training throughput: windows encoded per second, forward + backward + AdamW.
+    pub train_windows_per_s: f64,
+}
+
+fn samples_for(clips: &[Clip], cfg: &LwmConfig) -> (Vec<ForecastSample>, Vec<usize>) {
+    let idx: Vec<(usize, usize)> = (0..clips.len()).flat_map(|c| (0..ANCHORS).map(move |a| (c, a))).collect();
+    let s = idx.par_iter().map(|&(c, a)| forecast_sample(&clips[c], a, cfg.agents, cfg.horizon)).collect();
+    (s, idx.iter().map(|p| p.1).collect())
+}
+
+/// Pretrain the encoder on `data`'s train split, evaluate on val, fit the probe, and write
+/// `OUT/{lwm.safetensors, lwm_config.json, probe.safetensors, pretrain_report.json}` plus
+/// resumable checkpoints under `OUT/checkpoints/`.
+pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<PretrainReport> {
+    let c = &cfg.lwm;
+    let dev = Device::cuda_if_available(0)?;
+    let ds = crate::data::Dataset::open(data)?;
+    let train = ds.load_split("train")?;
+    let val = ds.load_split("val")?;
+    if train.is_empty() || val.is_empty() {
+        bail!("{}: train --stage lwm needs clips in both `train` and `val`", data.display());
+    }
+    let (train_s, _) = samples_for(&train, c);
+    let (val_s, val_anchor) = samples_for(&val, c);
+    eprintln!("lwm pretrain: {} train windows, {} val windows, device {:?}", train_s.len(), val_s.len(), dev);
+
+    let varmap = VarMap::new();
+    let model = Forecaster::new(c, seeded_varbuilder(&varmap, cfg.seed, &dev))?;
+    let params = sorted_params(&varmap);
+    let count = |pre: &str| {
+        params.iter().filter(|(n, _)| n.starts_with(pre)).map(|(_, v)| v.elem_count()).sum::<usize>()
+    };
+    let (parameters_lwm, parameters_head) = (count("lwm."), count("head."));
+    let adam = AdamWConfig { weight_decay: c.weight_decay, ..AdamWConfig::default() };
+    let mut opt = AdamW::new(params.clone(), adam)?;
+    let sched =
+        CosineSchedule { base_lr: c.lr, min_lr: c.lr * 0.05, warmup: c.warmup as u64, total: c.steps as u64 };
+    let mut sampler = BatchSampler::new(
+        train_s.len(),
+        c.batch.min(train_s.len()),
+        crate::rng::derive_seed(cfg.seed, "lwm-pretrain", 0),
+    );
+    let mut history: Vec<EvalPoint> = Vec::new();
+    let mut seconds = 0.0;
+    if resume {
+        match checkpoint::load_latest(out, &dev)? {
+            Some(l) => {
+                checkpoint::check_compatible(&l.state, cfg, &l.dir)?;
+                if l.state.stage != "lwm" {
+                    bail!("{}: a checkpoint of stage `{}`, not `lwm`", l.dir.display(), l.state.stage);
+                }
+                for (n, v) in &params {
+                    let t = l
+                        .tensors
+                        .get(&format!("model/{n}"))
+                        .with_context(|| format!("{}: missing `model/{n}`", l.dir.display()))?;
+                    v.set(t)?;
+                }
+                opt.load_state_tensors(&l.tensors, "optim/", l.state.step)?;
+                sampler = sampler.at(l.state.cursor);
+                history = serde_json::from_value(l.state.extra["history"].clone()).unwrap_or_default();
+                seconds = l.state.extra["train_seconds"].as_f64().unwrap_or(0.0);
+                eprintln!("lwm pretrain: resumed from {} (step {})", l.dir.display(), l.state.step);
+            }
+            None => eprintln!(
+                "lwm pretrain: --resume given but {} has no checkpoint; starting fresh",
+                out.display()
+            ),
+        }
+    }
+
+    let (mut loss_sum, mut loss_n) = (0.0, 0usize);
+    let total = c.steps as u64;
+    while opt.step_count() < total {
+        let t = Instant::now();
+        let step = opt.step_count();
+        let idx = sampler.next_batch();
+        let refs: Vec<&ForecastSample> = idx.iter().map(|&i| &train_s[i]).collect();
+        let batch = ForecastBatch::new(&refs, c.horizon, &dev)?;
+        let loss = model.loss(&batch)?;
+        let lv = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        if !lv.is_finite() {
+            bail!("lwm pretrain: loss is {lv} at step {step}");
+        }
+        let grads = loss.backward()?;
+        let lr = sched.lr(step);
+        let last_norm = opt.clip_and_step(&grads, lr, Some(c.grad_clip))?;
+        seconds += t.elapsed().as_secs_f64();
+        loss_sum += lv;
+        loss_n += 1;
+        let done = opt.step_count();
+        if done % c.eval_every as u64 == 0 || done == total {
+            let (v, _) = evaluate(&model, &val_s, &val_anchor, c.horizon, &dev)?;
+            eprintln!(
+                "step {done:>6}  lr {lr:.2e}  loss {:.4}  |g| {last_norm:.3}  val ADE {:.3} m (CV {:.3})  FDE {:.3} (CV {:.3})  ego ADE {:.3} (CV {:.3})",
+                loss_sum / loss_n as f64, v.ade, v.cv_ade, v.fde, v.cv_fde, v.ego_ade, v.ego_cv_ade
+            );
+            history.push(EvalPoint {
+                step: done,
+                lr,
+                train_loss: loss_sum / loss_n as f64,
+                grad_norm: last_norm,
+                val: v,
+            });
+            (loss_sum, loss_n) = (0.0, 0);
+            let mut tensors: Vec<(String, Tensor)> =
+                params.iter().map(|(n, v)| (format!("model/{n}"), v.as_tensor().clone())).collect();
+            tensors.extend(opt.state_tensors("optim/"));
+            let state = TrainState {
+                stage: "lwm".into(),
+                step: done,
+                cursor: sampler.cursor,
+                rng: crate::rng::RngState::capture(&crate::rng::rng_for(cfg.seed, "lwm-pretrain", 0)),
+                config: toml::to_string(cfg)?,
+                config_hash: cfg.hash(),
+                extra: serde_json::json!({ "history": history, "train_seconds": seconds }),
+            };
+            checkpoint::save(out, &state, &tensors, 2)?;
+        }
+    }
+
+    let (val_m, val_lwm0) = evaluate(&model, &val_s, &val_anchor, c.horizon, &dev)?;
+    model.lwm.save(out, &varmap)?;
+    // The probe reads frozen LWM tokens of the final encoder.
+    let probe = probe::fit(&model.lwm, &train_s, &val_s, c, cfg.seed, out, &dev)?;
+    let report = PretrainReport {
+        stage: "lwm".into(),
+        seed: cfg.seed,
+        config_hash: cfg.hash(),
+        steps: total,
+        train_clips: train.len(),
+        val_clips: val.len(),
+        parameters_lwm,
+        parameters_head,
+        val: val_m,
+        val_lwm0,
+        history,
+        probe,
+        train_seconds: seconds,
+        train_windows_per_s: (total as f64 * c.batch.min(train_s.len()) as f64) / seconds.max(1e-9),
+    };
+    crate::fsutil::atomic_write(
+        &out.join("pretrain_report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    Ok(report)
+}
+
+impl PretrainReport {
+    /// A short human summary.
+    pub fn summary(&self) -> String {
+        let (v, p) = (&self.val, &self.probe);
+        let mut s = String::new();
+        use std::fmt::Write as _;
+        let _ = writeln!(
+            s,
+            "LWM pretraining: {} steps on {} train clips ({:.0} s, {:.0} windows/s)",
+            self.steps, self.train_clips, self.train_seconds, self.train_windows_per_s
+        );
+        let _ = writeln!(
+            s,
+            "val agent forecast ({} pairs): ADE {:.3} m vs constant velocity {:.3} m; FDE {:.3} vs {:.3}",
+            v.pairs, v.ade, v.cv_ade, v.fde, v.cv_fde
+        );
+        let _ = writeln!(
+            s,
+            "val LWM_0 windows only: ADE {:.3} m vs CV {:.3} m",
+            self.val_lwm0.ade, self.val_lwm0.cv_ade
+        );
+        let _ = writeln!(s, "val ego forecast: ADE {:.3} m vs CV {:.3} m", v.ego_ade, v.ego_cv_ade);
+        let _ = writeln!(s, "probe (LWM tokens → {} nearest boxes): position error {:.2} m (mean-box baseline {:.2} m), heading error {:.1}° (baseline {:.1}°), existence accuracy {:.3} (baseline {:.3})", p.agents, p.pos_err_m, p.baseline_pos_err_m, p.heading_err_deg, p.baseline_heading_err_deg, p.existence_acc, p.baseline_existence_acc);
+        s
+    }
+}

@@ -1,0 +1,217 @@
+//! The probe (beyond the paper): the paper's stated limitation is that LWM tokens cannot be
+//! turned back into something a person can look at. A small decoder from LWM_t (M × d) to the
+//! boxes of the P nearest agents at the window's reference frame, trained on frozen tokens,
+//! measures what the two tokens retain; its weights let `viz` draw what a token "sees".
+use std::path::Path;
+
+use anyhow::Result;
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{Linear, VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use super::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
+use super::pretrain::ForecastSample;
+use super::LatentWorldModel;
+use crate::config::LwmConfig;
+use crate::data::loader::BatchSampler;
+use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
+use crate::train::{save_params, seeded_varbuilder, sorted_params};
+
+/// Decoded per agent: x, y, sin ψ, cos ψ, length, width (the encoder's normalisation).
+pub const BOX: usize = 6;
+pub const WEIGHTS_FILE: &str = "probe.safetensors";
+
+pub struct Probe {
+    fc1: Linear,
+    fc2: Linear,
+    boxes: Linear,
+    exists: Linear,
+    agents: usize,
+}
+
+impl Probe {
+    pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let (i, h, p) = (cfg.queries * cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult, cfg.probe_agents);
+        Ok(Self {
+            fc1: candle_nn::linear(i, h, vb.pp("fc1"))?,
+            fc2: candle_nn::linear(h, h, vb.pp("fc2"))?,
+            boxes: candle_nn::linear(h, p * BOX, vb.pp("boxes"))?,
+            exists: candle_nn::linear(h, p, vb.pp("exists"))?,
+            agents: p,
+        })
+    }
+
+    /// `lwm [B, M, d]` → boxes `[B, P, BOX]` and existence logits `[B, P]`.
+    pub fn forward(&self, lwm: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let b = lwm.dim(0)?;
+        let h = self.fc2.forward(&self.fc1.forward(&lwm.flatten_from(1)?)?.gelu()?)?.gelu()?;
+        Ok((self.boxes.forward(&h)?.reshape((b, self.agents, BOX))?, self.exists.forward(&h)?))
+    }
+}
+
+/// Probe targets of a window: slot boxes at the last frame (`[P, BOX]`) and presence (`[P]`).
+pub fn targets(w: &Window, p: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut boxes = vec![0f32; p * BOX];
+    let mut present = vec![0f32; p];
+    for a in 0..p.min(w.n) {
+        if w.step_valid[a * WINDOW + WINDOW - 1] > 0.0 {
+            present[a] = 1.0;
+            boxes[a * BOX..(a + 1) * BOX].copy_from_slice(&w.feat(a, WINDOW - 1)[..BOX]);
+        }
+    }
+    (boxes, present)
+}
+
+/// Val reconstruction errors of the probe and of a per-slot mean-box / majority baseline.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProbeReport {
+    pub agents: usize,
+    pub steps: usize,
+    /// Present (slot, window) pairs in val.
+    pub val_present: usize,
+    pub pos_err_m: f64,
+    pub baseline_pos_err_m: f64,
+    pub heading_err_deg: f64,
+    pub baseline_heading_err_deg: f64,
+    /// Mean absolute length/width error.
+    pub size_err_m: f64,
+    pub baseline_size_err_m: f64,
+    pub existence_acc: f64,
+    pub baseline_existence_acc: f64,
+}
+
+struct Data {
+    tokens: Tensor,
+    boxes: Vec<f32>,
+    present: Vec<f32>,
+}
+
+fn encode_all(lwm: &LatentWorldModel, samples: &[ForecastSample], p: usize, dev: &Device) -> Result<Data> {
+    let mut toks = Vec::new();
+    let (mut boxes, mut present) = (Vec::new(), Vec::new());
+    for chunk in samples.chunks(128) {
+        let ws: Vec<&Window> = chunk.iter().map(|s| &s.window).collect();
+        toks.push(lwm.encode(&WindowBatch::new(&ws, dev)?)?.detach());
+        for s in chunk {
+            let (b, e) = targets(&s.window, p);
+            boxes.extend(b);
+            present.extend(e);
+        }
+    }
+    Ok(Data { tokens: Tensor::cat(&toks, 0)?, boxes, present })
+}
+
+fn loss(probe: &Probe, tok: &Tensor, boxes: &Tensor, present: &Tensor) -> candle_core::Result<Tensor> {
+    let (pb, logit) = probe.forward(tok)?;
+    let sq = (pb - boxes)?.sqr()?.sum(D::Minus1)?;
+    let box_loss = (sq * present)?.sum_all()?.div(&present.sum_all()?.affine(1.0, 1.0)?)?;
+    // Binary cross-entropy with logits, written with differentiable ops:
+    // softplus(z) − y z = max(z, 0) + log(1 + e^{−|z|}) − y z.
+    let bce =
+        ((logit.relu()? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)? - (&logit * present)?)?.mean_all()?;
+    box_loss + bce
+}
+
+fn errors(pb: &[f32], logit: &[f32], boxes: &[f32], present: &[f32]) -> (usize, f64, f64, f64, f64) {
+    let (mut n, mut pos, mut head, mut size, mut correct) = (0usize, 0.0, 0.0, 0.0, 0usize);
+    for (i, &e) in present.iter().enumerate() {
+        if (logit[i] > 0.0) == (e > 0.0) {
+            correct += 1;
+        }
+        if e == 0.0 {
+            continue;
+        }
+        let (p, t) = (&pb[i * BOX..(i + 1) * BOX], &boxes[i * BOX..(i + 1) * BOX]);
+        n += 1;
+        pos += f64::hypot((p[0] - t[0]) as f64, (p[1] - t[1]) as f64) * POS_SCALE;
+        let dy = (p[2] as f64).atan2(p[3] as f64) - (t[2] as f64).atan2(t[3] as f64);
+        head += crate::geometry::wrap_angle(dy).abs().to_degrees();
+        size += ((p[4] - t[4]).abs() + (p[5] - t[5]).abs()) as f64 / 2.0 * SIZE_SCALE;
+    }
+    let d = |a: f64| if n == 0 { 0.0 } else { a / n as f64 };
+    (n, d(pos), d(head), d(size), correct as f64 / present.len().max(1) as f64)
+}
+
+/// Train the probe on frozen LWM tokens of `train`, report on `val`, save it to `out`.
+pub fn fit(
+    lwm: &LatentWorldModel,
+    train: &[ForecastSample],
+    val: &[ForecastSample],
+    cfg: &LwmConfig,
+    seed: u64,
+    out: &Path,
+    dev: &Device,
+) -> Result<ProbeReport> {
+    let p = cfg.probe_agents;
+    let tr = encode_all(lwm, train, p, dev)?;
+    let va = encode_all(lwm, val, p, dev)?;
+    let varmap = VarMap::new();
+    let probe = Probe::new(
+        cfg,
+        seeded_varbuilder(&varmap, crate::rng::derive_seed(seed, "lwm-probe", 0), dev).pp("probe"),
+    )?;
+    let params = sorted_params(&varmap);
+    let mut opt = AdamW::new(params.clone(), AdamWConfig::default())?;
+    let sched = CosineSchedule {
+        base_lr: cfg.probe_lr,
+        min_lr: cfg.probe_lr * 0.05,
+        warmup: 50.min(cfg.probe_steps as u64 / 10),
+        total: cfg.probe_steps as u64,
+    };
+    let s = train.len();
+    let boxes_t = Tensor::from_vec(tr.boxes.clone(), (s, p, BOX), dev)?;
+    let present_t = Tensor::from_vec(tr.present.clone(), (s, p), dev)?;
+    let mut sampler = BatchSampler::new(s, 256.min(s), crate::rng::derive_seed(seed, "lwm-probe-batches", 0));
+    for step in 0..cfg.probe_steps as u64 {
+        let idx = Tensor::from_vec(
+            sampler.next_batch().iter().map(|&i| i as u32).collect::<Vec<_>>(),
+            (256.min(s),),
+            dev,
+        )?;
+        let l = loss(
+            &probe,
+            &tr.tokens.index_select(&idx, 0)?,
+            &boxes_t.index_select(&idx, 0)?,
+            &present_t.index_select(&idx, 0)?,
+        )?;
+        opt.clip_and_step(&l.backward()?, sched.lr(step), Some(1.0))?;
+    }
+    let (pb, logit) = probe.forward(&va.tokens)?;
+    let pb: Vec<f32> = pb.flatten_all()?.to_vec1()?;
+    let logit: Vec<f32> = logit.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let (n, pos, head, size, acc) = errors(&pb, &logit, &va.boxes, &va.present);
+    // Baseline: each slot's mean train box (heading via the mean sin/cos) and majority presence.
+    let mut mean = vec![0f64; p * BOX];
+    let mut cnt = vec![0f64; p];
+    for i in 0..s * p {
+        if tr.present[i] > 0.0 {
+            cnt[i % p] += 1.0;
+            for k in 0..BOX {
+                mean[(i % p) * BOX + k] += tr.boxes[i * BOX + k] as f64;
+            }
+        }
+    }
+    let vn = val.len();
+    let base_b: Vec<f32> = (0..vn * p)
+        .flat_map(|i| (0..BOX).map(move |k| (i, k)))
+        .map(|(i, k)| (mean[(i % p) * BOX + k] / cnt[i % p].max(1.0)) as f32)
+        .collect();
+    let base_l: Vec<f32> =
+        (0..vn * p).map(|i| if cnt[i % p] * 2.0 > s as f64 { 1.0 } else { -1.0 }).collect();
+    let (_, bpos, bhead, bsize, bacc) = errors(&base_b, &base_l, &va.boxes, &va.present);
+    let meta = std::collections::HashMap::from([("agents".to_string(), p.to_string())]);
+    save_params(&out.join(WEIGHTS_FILE), &params, &meta)?;
+    Ok(ProbeReport {
+        agents: p,
+        steps: cfg.probe_steps,
+        val_present: n,
+        pos_err_m: pos,
+        baseline_pos_err_m: bpos,
+        heading_err_deg: head,
+        baseline_heading_err_deg: bhead,
+        size_err_m: size,
+        baseline_size_err_m: bsize,
+        existence_acc: acc,
+        baseline_existence_acc: bacc,
+    })
+}
