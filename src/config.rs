@@ -125,17 +125,10 @@ pub struct LwmConfig {
     pub heads: usize,
     /// Feed-forward width as a multiple of d_lwm.
     pub ffn_mult: usize,
-    /// Pretraining: optimiser steps, batch (clips), peak lr, warmup, weight decay, clip norm.
-    pub steps: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub warmup: usize,
-    pub weight_decay: f64,
-    pub grad_clip: f64,
     /// Pretraining forecast horizon in 0.1 s steps (from the window's last frame).
     pub horizon: usize,
-    /// Validation every this many steps (and at the end).
-    pub eval_every: usize,
+    /// Pretraining optimisation (`[lwm.pretrain]`; its batch counts windows, 4 per clip).
+    pub pretrain: crate::train::runner::RunConfig,
     /// Probe (LWM → nearest agents' boxes): agents decoded, optimiser steps, lr.
     pub probe_agents: usize,
     pub probe_steps: usize,
@@ -152,14 +145,18 @@ impl Default for LwmConfig {
             compressor_layers: 4,
             heads: 8,
             ffn_mult: 4,
-            steps: 2000,
-            batch: 32,
-            lr: 1e-3,
-            warmup: 100,
-            weight_decay: 0.01,
-            grad_clip: 1.0,
             horizon: 30,
-            eval_every: 500,
+            pretrain: crate::train::runner::RunConfig {
+                steps: 2000,
+                batch: 32,
+                lr: 1e-3,
+                warmup: 100,
+                min_lr_ratio: 0.05,
+                log_every: 50,
+                val_every: 500,
+                checkpoint_every: 500,
+                ..Default::default()
+            },
             probe_agents: 8,
             probe_steps: 1000,
             probe_lr: 1e-3,
@@ -250,11 +247,10 @@ impl Config {
         check(l.queries > 0, "lwm.queries", "must be > 0")?;
         check(l.compressor_layers > 0, "lwm.compressor_layers", "must be > 0")?;
         check(l.ffn_mult > 0, "lwm.ffn_mult", "must be > 0")?;
-        check(l.batch > 0, "lwm.batch", "must be > 0")?;
-        check(l.lr > 0.0 && l.probe_lr > 0.0, "lwm.lr", "learning rates must be > 0")?;
+        l.pretrain.validate("lwm.pretrain")?;
+        check(l.probe_lr > 0.0, "lwm.probe_lr", "must be > 0")?;
         // The last pretraining window ends at t0 + 3 s; its forecast must stay inside the clip.
         check((1..=34).contains(&l.horizon), "lwm.horizon", "must be in 1..=34 steps")?;
-        check(l.eval_every > 0, "lwm.eval_every", "must be > 0")?;
         check(
             l.probe_agents > 0 && l.probe_agents <= l.agents,
             "lwm.probe_agents",

@@ -1,15 +1,15 @@
 //! The per-agent temporal encoder (paper App. A.1): each agent's 10-frame window becomes one
 //! token. Agents are encoded independently; cross-agent aggregation is the [`super::Compressor`].
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 
 use super::features::{WindowBatch, FEATS, WINDOW};
-use super::layers::{CrossAttention, Mlp, Norm, EMB_INIT};
+use super::layers::{CrossAttention, Dense, Mlp, Norm, EMB_INIT};
 use crate::config::LwmConfig;
 use crate::data::AgentClass;
 
 pub struct AgentEncoder {
-    input: Linear,
+    input: Dense,
     /// Learned timestep embedding `[WINDOW, d]`, added along the temporal axis.
     time: Tensor,
     /// Agent-type embedding, shared over timesteps.
@@ -27,7 +27,7 @@ impl AgentEncoder {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.d_lwm;
         Ok(Self {
-            input: candle_nn::linear(FEATS, d, vb.pp("input"))?,
+            input: Dense::new(FEATS, d, vb.pp("input"))?,
             time: vb.get_with_hints((WINDOW, d), "time_emb", EMB_INIT)?,
             agent_type: Embedding::new(vb.get_with_hints((AgentClass::COUNT, d), "type_emb", EMB_INIT)?, d),
             blocks: (0..cfg.mlp_blocks)

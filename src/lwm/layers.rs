@@ -9,6 +9,34 @@ pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 /// key, and stays finite (no NaN) when a row is fully masked.
 const MASKED: f64 = -1e9;
 
+/// A linear layer applied to the last axis of any-rank input as ONE 2-D matmul (candle's
+/// `Linear` runs rank-3/4 input as many small batched matmuls against a broadcast weight, which
+/// was ~10× slower here for the [B, N, T, d] agent features).
+#[derive(Debug, Clone)]
+pub struct Dense(Linear);
+
+impl Dense {
+    pub fn new(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self(candle_nn::linear(i, o, vb)?))
+    }
+
+    pub fn new_no_bias(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self(candle_nn::linear_no_bias(i, o, vb)?))
+    }
+}
+
+impl Module for Dense {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let i = dims[dims.len() - 1];
+        let rows = x.elem_count() / i.max(1);
+        let y = self.0.forward(&x.reshape((rows, i))?)?;
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("rank ≥ 1") = y.dim(1)?;
+        y.reshape(out)
+    }
+}
+
 /// LayerNorm through `layer_norm_slow` (the fused `LayerNorm::forward` has no backward).
 #[derive(Debug, Clone)]
 pub struct Norm {
@@ -31,49 +59,50 @@ impl Module for Norm {
     }
 }
 
-/// Pre-norm feed-forward `fc2(gelu(fc1(norm(x))))` (the residual is added by the caller).
+/// Pre-norm feed-forward `fc2(relu(fc1(norm(x))))` (the residual is added by the caller). ReLU:
+/// candle's CPU `gelu` cost 14× a ReLU here and dominated the encoder.
 #[derive(Debug, Clone)]
 pub struct Mlp {
     norm: Norm,
-    fc1: Linear,
-    fc2: Linear,
+    fc1: Dense,
+    fc2: Dense,
 }
 
 impl Mlp {
     pub fn new(d: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             norm: Norm::new(d, vb.pp("norm"))?,
-            fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))?,
+            fc1: Dense::new(d, hidden, vb.pp("fc1"))?,
+            fc2: Dense::new(hidden, d, vb.pp("fc2"))?,
         })
     }
 }
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(&self.norm.forward(x)?)?.gelu()?)
+        self.fc2.forward(&self.fc1.forward(&self.norm.forward(x)?)?.relu()?)
     }
 }
 
 /// Multi-head cross-attention with an additive key mask.
 #[derive(Debug, Clone)]
 pub struct CrossAttention {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    o: Linear,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    o: Dense,
     heads: usize,
 }
 
 impl CrossAttention {
     pub fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            q: candle_nn::linear(d, d, vb.pp("q"))?,
+            q: Dense::new(d, d, vb.pp("q"))?,
             // No key bias: it shifts every score of a query equally, so softmax cancels it and it
             // could never receive a gradient.
-            k: candle_nn::linear_no_bias(d, d, vb.pp("k"))?,
-            v: candle_nn::linear(d, d, vb.pp("v"))?,
-            o: candle_nn::linear(d, d, vb.pp("o"))?,
+            k: Dense::new_no_bias(d, d, vb.pp("k"))?,
+            v: Dense::new(d, d, vb.pp("v"))?,
+            o: Dense::new(d, d, vb.pp("o"))?,
             heads,
         })
     }

@@ -7,12 +7,15 @@
 //! Samples are windows ending at t0 + 0, 1, 2, 3 s ([`ANCHORS`]): the first is exactly the LWM_0
 //! window (rig(t0)); the others re-centre each frame into the GT ego pose of that frame, as
 //! action-conditioned targets do with the GT actions, so the encoder sees both kinds of window.
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder, VarMap};
+use anyhow::{bail, Result};
+use candle_core::{Device, Module, Tensor, D};
+use candle_nn::{VarBuilder, VarMap};
+
+use super::layers::Dense;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -21,10 +24,8 @@ use super::probe::{self, ProbeReport};
 use super::{LatentWorldModel, PREFIX};
 use crate::config::{Config, LwmConfig};
 use crate::data::clip::{Clip, DT, T0};
-use crate::data::loader::BatchSampler;
 use crate::geometry::Pose2;
-use crate::train::checkpoint::{self, TrainState};
-use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
+use crate::train::runner::{self, Runner};
 use crate::train::{seeded_varbuilder, sorted_params};
 
 /// Windows per clip: ending at t0, t0 + 1 s, t0 + 2 s, t0 + 3 s.
@@ -109,12 +110,12 @@ pub fn forecast_sample(clip: &Clip, anchor: usize, n: usize, h: usize) -> Foreca
 /// The forecasting head: per agent, its token plus a context vector from the LWM tokens; for the
 /// ego, its own recent poses plus the same context.
 pub struct ForecastHead {
-    ctx: Linear,
-    agent1: Linear,
-    agent2: Linear,
-    ego_in: Linear,
-    ego1: Linear,
-    ego2: Linear,
+    ctx: Dense,
+    agent1: Dense,
+    agent2: Dense,
+    ego_in: Dense,
+    ego1: Dense,
+    ego2: Dense,
     horizon: usize,
 }
 
@@ -122,12 +123,12 @@ impl ForecastHead {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, h) = (cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult);
         Ok(Self {
-            ctx: candle_nn::linear(cfg.queries * d, d, vb.pp("ctx"))?,
-            agent1: candle_nn::linear(2 * d, h, vb.pp("agent1"))?,
-            agent2: candle_nn::linear(h, 2 * cfg.horizon, vb.pp("agent2"))?,
-            ego_in: candle_nn::linear(EGO_IN, d, vb.pp("ego_in"))?,
-            ego1: candle_nn::linear(2 * d, h, vb.pp("ego1"))?,
-            ego2: candle_nn::linear(h, 2 * cfg.horizon, vb.pp("ego2"))?,
+            ctx: Dense::new(cfg.queries * d, d, vb.pp("ctx"))?,
+            agent1: Dense::new(2 * d, h, vb.pp("agent1"))?,
+            agent2: Dense::new(h, 2 * cfg.horizon, vb.pp("agent2"))?,
+            ego_in: Dense::new(EGO_IN, d, vb.pp("ego_in"))?,
+            ego1: Dense::new(2 * d, h, vb.pp("ego1"))?,
+            ego2: Dense::new(h, 2 * cfg.horizon, vb.pp("ego2"))?,
             horizon: cfg.horizon,
         })
     }
@@ -141,11 +142,11 @@ impl ForecastHead {
         ego: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
         let (b, n, d) = agents.dims3()?;
-        let ctx = self.ctx.forward(&lwm.flatten_from(1)?)?.gelu()?;
+        let ctx = self.ctx.forward(&lwm.flatten_from(1)?)?.relu()?;
         let a = Tensor::cat(&[agents, &ctx.unsqueeze(1)?.broadcast_as((b, n, d))?.contiguous()?], D::Minus1)?;
-        let a = self.agent2.forward(&self.agent1.forward(&a)?.gelu()?)?.reshape((b, n, self.horizon, 2))?;
-        let e = Tensor::cat(&[&self.ego_in.forward(ego)?.gelu()?, &ctx], D::Minus1)?;
-        let e = self.ego2.forward(&self.ego1.forward(&e)?.gelu()?)?.reshape((b, self.horizon, 2))?;
+        let a = self.agent2.forward(&self.agent1.forward(&a)?.relu()?)?.reshape((b, n, self.horizon, 2))?;
+        let e = Tensor::cat(&[&self.ego_in.forward(ego)?.relu()?, &ctx], D::Minus1)?;
+        let e = self.ego2.forward(&self.ego1.forward(&e)?.relu()?)?.reshape((b, self.horizon, 2))?;
         Ok((a, e))
     }
 }
@@ -305,18 +306,7 @@ pub fn evaluate(
     Ok((all.finish(), first.finish()))
 }
 
-/// One logged evaluation.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct EvalPoint {
-    pub step: u64,
-    pub lr: f64,
-    /// Mean training loss since the previous point.
-    pub train_loss: f64,
-    pub grad_norm: f64,
-    pub val: ForecastMetrics,
-}
-
-/// `RUN/pretrain_report.json`.
+/// `RUN/pretrain_report.json` (the per-step curve is in `RUN/metrics.jsonl`).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PretrainReport {
     pub stage: String,
@@ -330,11 +320,24 @@ pub struct PretrainReport {
     /// Val forecasts over all windows, and over LWM_0 (history) windows only.
     pub val: ForecastMetrics,
     pub val_lwm0: ForecastMetrics,
-    pub history: Vec<EvalPoint>,
     pub probe: ProbeReport,
+    /// Wall time of the training loop in this process (validation and checkpoints included) and
+    /// its throughput in windows per second; `benches/lwm.rs` measures the steps alone.
     pub train_seconds: f64,
-    /// Training throughput: windows encoded per second, forward + backward + AdamW.
     pub train_windows_per_s: f64,
+}
+
+impl ForecastMetrics {
+    fn to_map(&self) -> BTreeMap<String, f64> {
+        BTreeMap::from([
+            ("ade".to_string(), self.ade),
+            ("cv_ade".to_string(), self.cv_ade),
+            ("fde".to_string(), self.fde),
+            ("cv_fde".to_string(), self.cv_fde),
+            ("ego_ade".to_string(), self.ego_ade),
+            ("ego_cv_ade".to_string(), self.ego_cv_ade),
+        ])
+    }
 }
 
 fn samples_for(clips: &[Clip], cfg: &LwmConfig) -> (Vec<ForecastSample>, Vec<usize>) {
@@ -343,9 +346,42 @@ fn samples_for(clips: &[Clip], cfg: &LwmConfig) -> (Vec<ForecastSample>, Vec<usi
     (s, idx.iter().map(|p| p.1).collect())
 }
 
+/// The forecasting objective for [`Runner`]: batches index windows.
+struct Objective<'a> {
+    model: &'a Forecaster,
+    train: &'a [ForecastSample],
+    val: &'a [ForecastSample],
+    val_anchor: &'a [usize],
+    horizon: usize,
+    agents: usize,
+    dev: Device,
+    steps: u64,
+}
+
+impl runner::Objective for Objective<'_> {
+    fn loss(
+        &mut self,
+        batch: &[usize],
+        _rng: &mut crate::rng::Rng,
+    ) -> Result<(Tensor, BTreeMap<String, f64>)> {
+        let refs: Vec<&ForecastSample> = batch.iter().map(|&i| &self.train[i]).collect();
+        let loss = self.model.loss(&ForecastBatch::new(&refs, self.horizon, &self.dev)?)?;
+        self.steps += 1;
+        Ok((loss, BTreeMap::new()))
+    }
+
+    fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
+        Ok(evaluate(self.model, self.val, self.val_anchor, self.horizon, &self.dev)?.0.to_map())
+    }
+
+    fn tokens_per_clip(&self) -> usize {
+        self.agents * WINDOW
+    }
+}
+
 /// Pretrain the encoder on `data`'s train split, evaluate on val, fit the probe, and write
-/// `OUT/{lwm.safetensors, lwm_config.json, probe.safetensors, pretrain_report.json}` plus
-/// resumable checkpoints under `OUT/checkpoints/`.
+/// `OUT/{lwm.safetensors, lwm_config.json, probe.safetensors, pretrain_report.json,
+/// metrics.jsonl}` plus resumable checkpoints under `OUT/checkpoints/`.
 pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<PretrainReport> {
     let c = &cfg.lwm;
     let dev = Device::cuda_if_available(0)?;
@@ -362,98 +398,28 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<Pretra
     let varmap = VarMap::new();
     let model = Forecaster::new(c, seeded_varbuilder(&varmap, cfg.seed, &dev))?;
     let params = sorted_params(&varmap);
-    let count = |pre: &str| {
-        params.iter().filter(|(n, _)| n.starts_with(pre)).map(|(_, v)| v.elem_count()).sum::<usize>()
-    };
+    let count =
+        |pre: &str| params.iter().filter(|(n, _)| n.starts_with(pre)).map(|(_, v)| v.elem_count()).sum();
     let (parameters_lwm, parameters_head) = (count("lwm."), count("head."));
-    let adam = AdamWConfig { weight_decay: c.weight_decay, ..AdamWConfig::default() };
-    let mut opt = AdamW::new(params.clone(), adam)?;
-    let sched =
-        CosineSchedule { base_lr: c.lr, min_lr: c.lr * 0.05, warmup: c.warmup as u64, total: c.steps as u64 };
-    let mut sampler = BatchSampler::new(
-        train_s.len(),
-        c.batch.min(train_s.len()),
-        crate::rng::derive_seed(cfg.seed, "lwm-pretrain", 0),
-    );
-    let mut history: Vec<EvalPoint> = Vec::new();
-    let mut seconds = 0.0;
-    if resume {
-        match checkpoint::load_latest(out, &dev)? {
-            Some(l) => {
-                checkpoint::check_compatible(&l.state, cfg, &l.dir)?;
-                if l.state.stage != "lwm" {
-                    bail!("{}: a checkpoint of stage `{}`, not `lwm`", l.dir.display(), l.state.stage);
-                }
-                for (n, v) in &params {
-                    let t = l
-                        .tensors
-                        .get(&format!("model/{n}"))
-                        .with_context(|| format!("{}: missing `model/{n}`", l.dir.display()))?;
-                    v.set(t)?;
-                }
-                opt.load_state_tensors(&l.tensors, "optim/", l.state.step)?;
-                sampler = sampler.at(l.state.cursor);
-                history = serde_json::from_value(l.state.extra["history"].clone()).unwrap_or_default();
-                seconds = l.state.extra["train_seconds"].as_f64().unwrap_or(0.0);
-                eprintln!("lwm pretrain: resumed from {} (step {})", l.dir.display(), l.state.step);
-            }
-            None => eprintln!(
-                "lwm pretrain: --resume given but {} has no checkpoint; starting fresh",
-                out.display()
-            ),
-        }
+    let mut run_cfg = c.pretrain.clone();
+    run_cfg.batch = run_cfg.batch.min(train_s.len());
+    let mut runner = Runner::new(out, "lwm", &run_cfg, cfg, params, train_s.len(), resume)?;
+    let mut obj = Objective {
+        model: &model,
+        train: &train_s,
+        val: &val_s,
+        val_anchor: &val_anchor,
+        horizon: c.horizon,
+        agents: c.agents,
+        dev: dev.clone(),
+        steps: 0,
+    };
+    let t = Instant::now();
+    let last = runner.run(&mut obj)?;
+    let secs = t.elapsed().as_secs_f64();
+    if let (Some(a), Some(b)) = (last.get("ade"), last.get("cv_ade")) {
+        eprintln!("lwm pretrain: val ADE {a:.3} m vs constant velocity {b:.3} m");
     }
-
-    let (mut loss_sum, mut loss_n) = (0.0, 0usize);
-    let total = c.steps as u64;
-    while opt.step_count() < total {
-        let t = Instant::now();
-        let step = opt.step_count();
-        let idx = sampler.next_batch();
-        let refs: Vec<&ForecastSample> = idx.iter().map(|&i| &train_s[i]).collect();
-        let batch = ForecastBatch::new(&refs, c.horizon, &dev)?;
-        let loss = model.loss(&batch)?;
-        let lv = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        if !lv.is_finite() {
-            bail!("lwm pretrain: loss is {lv} at step {step}");
-        }
-        let grads = loss.backward()?;
-        let lr = sched.lr(step);
-        let last_norm = opt.clip_and_step(&grads, lr, Some(c.grad_clip))?;
-        seconds += t.elapsed().as_secs_f64();
-        loss_sum += lv;
-        loss_n += 1;
-        let done = opt.step_count();
-        if done % c.eval_every as u64 == 0 || done == total {
-            let (v, _) = evaluate(&model, &val_s, &val_anchor, c.horizon, &dev)?;
-            eprintln!(
-                "step {done:>6}  lr {lr:.2e}  loss {:.4}  |g| {last_norm:.3}  val ADE {:.3} m (CV {:.3})  FDE {:.3} (CV {:.3})  ego ADE {:.3} (CV {:.3})",
-                loss_sum / loss_n as f64, v.ade, v.cv_ade, v.fde, v.cv_fde, v.ego_ade, v.ego_cv_ade
-            );
-            history.push(EvalPoint {
-                step: done,
-                lr,
-                train_loss: loss_sum / loss_n as f64,
-                grad_norm: last_norm,
-                val: v,
-            });
-            (loss_sum, loss_n) = (0.0, 0);
-            let mut tensors: Vec<(String, Tensor)> =
-                params.iter().map(|(n, v)| (format!("model/{n}"), v.as_tensor().clone())).collect();
-            tensors.extend(opt.state_tensors("optim/"));
-            let state = TrainState {
-                stage: "lwm".into(),
-                step: done,
-                cursor: sampler.cursor,
-                rng: crate::rng::RngState::capture(&crate::rng::rng_for(cfg.seed, "lwm-pretrain", 0)),
-                config: toml::to_string(cfg)?,
-                config_hash: cfg.hash(),
-                extra: serde_json::json!({ "history": history, "train_seconds": seconds }),
-            };
-            checkpoint::save(out, &state, &tensors, 2)?;
-        }
-    }
-
     let (val_m, val_lwm0) = evaluate(&model, &val_s, &val_anchor, c.horizon, &dev)?;
     model.lwm.save(out, &varmap)?;
     // The probe reads frozen LWM tokens of the final encoder.
@@ -462,17 +428,16 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<Pretra
         stage: "lwm".into(),
         seed: cfg.seed,
         config_hash: cfg.hash(),
-        steps: total,
+        steps: runner.step,
         train_clips: train.len(),
         val_clips: val.len(),
         parameters_lwm,
         parameters_head,
         val: val_m,
         val_lwm0,
-        history,
         probe,
-        train_seconds: seconds,
-        train_windows_per_s: (total as f64 * c.batch.min(train_s.len()) as f64) / seconds.max(1e-9),
+        train_seconds: secs,
+        train_windows_per_s: (obj.steps as f64 * run_cfg.batch as f64) / secs.max(1e-9),
     };
     crate::fsutil::atomic_write(
         &out.join("pretrain_report.json"),

@@ -6,7 +6,9 @@ use std::path::Path;
 
 use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Linear, VarBuilder, VarMap};
+use candle_nn::{VarBuilder, VarMap};
+
+use super::layers::Dense;
 use serde::{Deserialize, Serialize};
 
 use super::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
@@ -22,10 +24,10 @@ pub const BOX: usize = 6;
 pub const WEIGHTS_FILE: &str = "probe.safetensors";
 
 pub struct Probe {
-    fc1: Linear,
-    fc2: Linear,
-    boxes: Linear,
-    exists: Linear,
+    fc1: Dense,
+    fc2: Dense,
+    boxes: Dense,
+    exists: Dense,
     agents: usize,
 }
 
@@ -33,10 +35,10 @@ impl Probe {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (i, h, p) = (cfg.queries * cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult, cfg.probe_agents);
         Ok(Self {
-            fc1: candle_nn::linear(i, h, vb.pp("fc1"))?,
-            fc2: candle_nn::linear(h, h, vb.pp("fc2"))?,
-            boxes: candle_nn::linear(h, p * BOX, vb.pp("boxes"))?,
-            exists: candle_nn::linear(h, p, vb.pp("exists"))?,
+            fc1: Dense::new(i, h, vb.pp("fc1"))?,
+            fc2: Dense::new(h, h, vb.pp("fc2"))?,
+            boxes: Dense::new(h, p * BOX, vb.pp("boxes"))?,
+            exists: Dense::new(h, p, vb.pp("exists"))?,
             agents: p,
         })
     }
@@ -44,7 +46,7 @@ impl Probe {
     /// `lwm [B, M, d]` → boxes `[B, P, BOX]` and existence logits `[B, P]`.
     pub fn forward(&self, lwm: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let b = lwm.dim(0)?;
-        let h = self.fc2.forward(&self.fc1.forward(&lwm.flatten_from(1)?)?.gelu()?)?.gelu()?;
+        let h = self.fc2.forward(&self.fc1.forward(&lwm.flatten_from(1)?)?.relu()?)?.relu()?;
         Ok((self.boxes.forward(&h)?.reshape((b, self.agents, BOX))?, self.exists.forward(&h)?))
     }
 }

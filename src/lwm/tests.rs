@@ -352,11 +352,16 @@ mod pretraining {
             heads: 2,
             mlp_blocks: 1,
             ffn_mult: 2,
-            steps: 12,
-            batch: 8,
-            warmup: 2,
             horizon: 10,
-            eval_every: 6,
+            pretrain: crate::train::runner::RunConfig {
+                steps: 12,
+                batch: 8,
+                warmup: 2,
+                log_every: 3,
+                val_every: 6,
+                checkpoint_every: 6,
+                ..Default::default()
+            },
             probe_agents: 2,
             probe_steps: 5,
             ..LwmConfig::default()
@@ -419,7 +424,12 @@ mod pretraining {
         let cfg = tiny_cfg();
         let full = d.path().join("full");
         let r = crate::lwm::pretrain::run(&cfg, &data, &full, false).unwrap();
-        assert_eq!(r.history.len(), 2);
+        let vals = |dir: &std::path::Path| {
+            let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+            text.lines().filter(|l| l.contains("val_ade")).count()
+        };
+        assert_eq!(vals(&full), 2);
+        assert_eq!(r.steps, 12);
         assert!(r.val.pairs > 0 && r.val.ade.is_finite() && r.val.cv_ade > 0.0);
         assert!(r.probe.val_present > 0 && r.probe.pos_err_m.is_finite());
         assert!(r.parameters_lwm > 0 && r.parameters_head > 0);
@@ -446,11 +456,13 @@ mod pretraining {
             "resume diverged from the uninterrupted run"
         );
         assert_eq!(r2.val, r.val);
-        assert_eq!(r2.history.len(), 2);
+        assert_eq!(vals(&part), 1, "the resumed run validates once more, at step 12");
+        // Without --resume an existing run directory is refused.
+        assert!(crate::lwm::pretrain::run(&cfg, &data, &part, false).is_err());
         // A different config is refused, naming the key.
         let mut other = cfg.clone();
-        other.lwm.lr *= 2.0;
+        other.lwm.pretrain.lr *= 2.0;
         let msg = format!("{:#}", crate::lwm::pretrain::run(&other, &data, &part, true).unwrap_err());
-        assert!(msg.contains("lwm.lr"), "{msg}");
+        assert!(msg.contains("lwm.pretrain.lr"), "{msg}");
     }
 }
