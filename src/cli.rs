@@ -58,8 +58,9 @@ pub enum Command {
     Eval,
     /// Merge eval.json files into RESULTS.md tables and plots.
     Report,
-    /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT).
-    Weights,
+    /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT); build the `[model]` backbone.
+    #[command(subcommand)]
+    Weights(WeightsCommand),
 }
 
 /// What `lcdrive train` trains.
@@ -112,6 +113,36 @@ pub enum DataCommand {
     Inspect {
         /// Dataset directory (holds manifest.json).
         dir: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum WeightsCommand {
+    /// Print an HF directory's config and parameter count; with `--inputs` and `--out`, run it
+    /// (Qwen3: `input_ids` → `last_hidden_state`, `logits`; DINOv2: `pixel_values` →
+    /// `last_hidden_state`) and write the outputs.
+    Inspect {
+        /// HF-format directory (config.json + model.safetensors).
+        dir: PathBuf,
+        /// safetensors file with `input_ids` or `pixel_values`.
+        #[arg(long, requires = "out")]
+        inputs: Option<PathBuf>,
+        /// safetensors file to write the outputs to.
+        #[arg(long, requires = "inputs")]
+        out: Option<PathBuf>,
+        /// cpu, cuda:N or auto.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+    /// Build the config's `[model]` backbone: parameter counts, optionally one forward
+    /// (`--forward`) and HF directories of the initial weights (`--out DIR`).
+    Init {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        #[arg(long)]
+        forward: bool,
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -172,6 +203,20 @@ pub fn run(cli: Cli) -> Result<()> {
         },
         Command::Eval => not_yet("eval", 3),
         Command::Report => not_yet("report", 10),
-        Command::Weights => not_yet("weights", 4),
+        Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {
+            let dev = crate::model::device_from_str(&device)?;
+            print!("{}", crate::model::hf::inspect(&dir, &dev)?);
+            if let (Some(i), Some(o)) = (inputs, out) {
+                for (name, shape) in crate::model::hf::run_inputs(&dir, &i, &o, &dev)? {
+                    println!("wrote {name} {shape:?} to {}", o.display());
+                }
+            }
+            Ok(())
+        }
+        Command::Weights(WeightsCommand::Init { cfg, forward, out }) => {
+            let cfg = cfg.load()?;
+            print!("{}", crate::model::hf::init_report(&cfg, forward, out.as_deref())?);
+            Ok(())
+        }
     }
 }

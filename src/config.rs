@@ -23,6 +23,8 @@ pub struct Config {
     pub ego: EgoConfig,
     #[serde(default)]
     pub lwm: LwmConfig,
+    #[serde(default)]
+    pub model: ModelConfig,
 }
 
 /// Dataset sizes and shard layout for `data synth`.
@@ -164,6 +166,57 @@ impl Default for LwmConfig {
     }
 }
 
+/// The backbone (paper §4.1 "Implementation"): a DINOv2-style ViT and a Qwen3-style decoder.
+/// Each part is given inline with the keys of its HF `config.json` (`[model.decoder]`,
+/// `[model.vit]`), or read, with its weights, from an HF directory (`decoder_hf_dir`,
+/// `vit_hf_dir`, which then take precedence). Inline parts start from a seeded initialisation.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// `cpu`, `cuda:N`, or `auto` (CUDA when built with `--features cuda` and available).
+    pub device: String,
+    pub decoder_hf_dir: Option<std::path::PathBuf>,
+    pub vit_hf_dir: Option<std::path::PathBuf>,
+    pub decoder: crate::model::decoder::Qwen3Config,
+    pub vit: crate::model::vit::Dinov2Config,
+}
+
+impl ModelConfig {
+    /// `[model.decoder]` / `[model.vit]` mirror HF config.json structs, which have required
+    /// keys; keys a TOML table (or `--set`) leaves out take the default part's values.
+    fn fill_defaults(table: &mut toml::Table) {
+        let Some(toml::Value::Table(model)) = table.get_mut("model") else { return };
+        let d = Self::default();
+        for (key, def) in
+            [("decoder", toml::Value::try_from(&d.decoder)), ("vit", toml::Value::try_from(&d.vit))]
+        {
+            if let (Some(toml::Value::Table(t)), Ok(toml::Value::Table(def))) = (model.get_mut(key), def) {
+                for (k, v) in def {
+                    t.entry(k).or_insert(v);
+                }
+            }
+        }
+    }
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        // The decoder of the benchmarks in BENCHMARKS.md; a small ViT for the 64×40 cameras.
+        let decoder = serde_json::from_value(serde_json::json!({
+            "vocab_size": 1152, "hidden_size": 192, "intermediate_size": 512, "num_hidden_layers": 4,
+            "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 48,
+            "max_position_embeddings": 4096, "rope_theta": 10000.0, "tie_word_embeddings": true
+        }))
+        .expect("default decoder config");
+        let vit = serde_json::from_value(serde_json::json!({
+            "hidden_size": 192, "num_hidden_layers": 4, "num_attention_heads": 3, "mlp_ratio": 4,
+            "image_size": 64, "patch_size": 8
+        }))
+        .expect("default vit config");
+        Self { device: "cpu".into(), decoder_hf_dir: None, vit_hf_dir: None, decoder, vit }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -173,6 +226,7 @@ impl Default for Config {
             camera: CameraConfig::default(),
             ego: EgoConfig::default(),
             lwm: LwmConfig::default(),
+            model: ModelConfig::default(),
         }
     }
 }
@@ -202,7 +256,8 @@ impl Config {
         Self::from_table(t, origin)
     }
 
-    fn from_table(table: toml::Table, origin: &str) -> Result<Self> {
+    fn from_table(mut table: toml::Table, origin: &str) -> Result<Self> {
+        ModelConfig::fill_defaults(&mut table);
         let value = toml::Value::Table(table);
         let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
@@ -244,6 +299,14 @@ impl Config {
             "must be a positive multiple of lwm.heads",
         )?;
         check(l.agents > 0, "lwm.agents", "must be > 0")?;
+        let m = &self.model;
+        check(
+            m.device == "cpu" || m.device == "auto" || m.device.starts_with("cuda"),
+            "model.device",
+            "must be cpu, cuda:N or auto",
+        )?;
+        m.decoder.validate().context("key `model.decoder`")?;
+        m.vit.validate().context("key `model.vit`")?;
         check(l.queries > 0, "lwm.queries", "must be > 0")?;
         check(l.compressor_layers > 0, "lwm.compressor_layers", "must be > 0")?;
         check(l.ffn_mult > 0, "lwm.ffn_mult", "must be > 0")?;

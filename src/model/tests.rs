@@ -264,3 +264,53 @@ fn generation_is_seeded_and_greedy_matches_argmax() {
     };
     assert_eq!(run(1), run(1));
 }
+
+#[test]
+fn weights_run_writes_transformers_matching_outputs_and_names_bad_inputs() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("out.safetensors");
+    let dir = fixtures().join("qwen3_tiny");
+    let inputs = fixtures().join("qwen3_tiny_io.safetensors");
+    let shapes = hf::run_inputs(&dir, &inputs, &out, &Device::Cpu).unwrap();
+    assert_eq!(shapes[1], ("logits".to_string(), vec![2, 11, 64]));
+    let got = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+    assert!(max_diff(&got["logits"], &io("qwen3_tiny_io.safetensors")["logits"]) <= 1e-4);
+    // A DINOv2 directory wants pixel_values: the error names the file and the key.
+    let msg = format!(
+        "{:#}",
+        hf::run_inputs(&fixtures().join("dinov2_tiny"), &inputs, &out, &Device::Cpu).unwrap_err()
+    );
+    assert!(msg.contains("pixel_values") && msg.contains("qwen3_tiny_io"), "{msg}");
+    let report = hf::inspect(&dir, &Device::Cpu).unwrap();
+    assert!(report.contains("qwen3 decoder") && report.contains("parameters: "), "{report}");
+}
+
+#[test]
+fn weights_init_builds_runs_and_saves_loadable_hf_dirs() {
+    let cfg = crate::config::Config::load(
+        Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")),
+        &["model.decoder.num_hidden_layers=1".into(), "model.vit.num_hidden_layers=1".into()],
+    )
+    .unwrap();
+    let d = tempfile::tempdir().unwrap();
+    let report = hf::init_report(&cfg, true, Some(d.path())).unwrap();
+    assert!(report.contains("last logits finite: true"), "{report}");
+    assert!(matches!(hf::load_any(&d.path().join("vit"), &Device::Cpu).unwrap(), hf::HfModel::Vit(..)));
+    assert!(matches!(
+        hf::load_any(&d.path().join("decoder"), &Device::Cpu).unwrap(),
+        hf::HfModel::Decoder(..)
+    ));
+}
+
+#[test]
+fn paper_config_has_qwen3_0_6b_and_dinov2_small_shapes() {
+    let cfg = crate::config::Config::load(
+        Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/paper.toml")),
+        &[],
+    )
+    .unwrap();
+    // Published sizes: Qwen3-0.6B 0.60 B (0.44 B non-embedding); dinov2-small 22.06 M w/o mask token.
+    assert_eq!(cfg.model.decoder.num_parameters(), 596_049_920);
+    assert_eq!(cfg.model.decoder.num_parameters() - 151_936 * 1024, 440_467_456);
+    assert_eq!(cfg.model.vit.num_parameters(), 22_056_192);
+}
