@@ -35,6 +35,8 @@ const GLASS: [f32; 3] = [40.0, 52.0, 68.0];
 const SKIN: [f32; 3] = [222.0, 186.0, 152.0];
 const POLE: [f32; 3] = [92.0, 94.0, 98.0];
 const HOUSING: [f32; 3] = [26.0, 26.0, 24.0];
+const TAIL_LIGHT: [f32; 3] = [190.0, 18.0, 22.0];
+const HEADLIGHT: [f32; 3] = [240.0, 236.0, 210.0];
 
 /// The camera pose in the world and its intrinsics.
 struct View {
@@ -118,7 +120,8 @@ pub fn render_camera(scene: &Scene, cam: &PinholeCamera) -> Vec<u8> {
     for l in &scene.lights {
         draw_lamp_glow(&view, l, &mut img, &mut zbuf);
     }
-    img.iter().map(|&c| c.round().clamp(0.0, 255.0) as u8).collect()
+    // `as u8` saturates; +0.5 rounds (values are never negative).
+    img.iter().map(|&c| (c + 0.5) as u8).collect()
 }
 
 fn rgb(c: [u8; 3]) -> [f32; 3] {
@@ -290,9 +293,15 @@ fn paint_interval(line: &mut [[f32; 3]], u0: f64, u1: f64, color: [f32; 3]) {
         return;
     }
     let (i0, i1) = (u0.floor() as usize, (u1.ceil() as usize).min(line.len()));
-    for (i, px) in line.iter_mut().enumerate().take(i1).skip(i0) {
+    // Partial coverage only at the two ends; the inside is a plain fill.
+    let edge = |px: &mut [f32; 3], i: usize| {
         let cov = (u1.min(i as f64 + 1.0) - u0.max(i as f64)) as f32;
         *px = mix(*px, color, cov.clamp(0.0, 1.0));
+    };
+    edge(&mut line[i0], i0);
+    if i1 > i0 + 1 {
+        line[i0 + 1..i1 - 1].fill(color);
+        edge(&mut line[i1 - 1], i1 - 1);
     }
 }
 
@@ -313,6 +322,13 @@ fn update_active<T>(
     }
 }
 
+/// Sky gradient position at image row coordinate `v`: it follows elevation, so both cameras
+/// agree on the colour at a given angle.
+fn sky_t(view: &View, v: f64) -> f32 {
+    let elev = ((view.cy - v) / view.f).atan();
+    (elev / 0.6).clamp(0.0, 1.0) as f32
+}
+
 fn draw_ground(scene: &Scene, view: &View, img: &mut [f32]) {
     let s = subrows(view.h);
     let edges = road_edges(scene, view, s);
@@ -325,16 +341,26 @@ fn draw_ground(scene: &Scene, view: &View, img: &mut [f32]) {
     let hf = view.height * view.f;
     let wgt = 1.0 / s as f32;
     for j in 0..view.h {
+        let row = &mut img[j * view.w * 3..(j + 1) * view.w * 3];
+        if (j + 1) as f64 <= view.cy {
+            // A row entirely above the horizon is one colour: average its sub-scanline samples.
+            let mut c = [0f32; 3];
+            for sub in 0..s {
+                let t = sky_t(view, ((j * s + sub) as f64 + 0.5) / s as f64);
+                let m = mix(SKY_HORIZON, SKY_ZENITH, t);
+                (0..3).for_each(|k| c[k] += m[k] * wgt);
+            }
+            row.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&c));
+            continue;
+        }
         acc.iter_mut().for_each(|p| *p = [0.0; 3]);
         for sub in 0..s {
             let k = j * s + sub;
             let v = (k as f64 + 0.5) / s as f64;
             let dv = v - view.cy;
             if dv <= 0.0 {
-                // Sky: the gradient follows elevation so both cameras agree on colour per angle.
-                let elev = (-dv / view.f).atan();
-                let t = (elev / 0.6).clamp(0.0, 1.0) as f32;
-                line.iter_mut().for_each(|p| *p = mix(SKY_HORIZON, SKY_ZENITH, t));
+                let c = mix(SKY_HORIZON, SKY_ZENITH, sky_t(view, v));
+                line.iter_mut().for_each(|p| *p = c);
             } else {
                 let d = hf / dv;
                 line.iter_mut().for_each(|p| *p = GRASS);
@@ -389,7 +415,6 @@ fn draw_ground(scene: &Scene, view: &View, img: &mut [f32]) {
                 }
             }
         }
-        let row = &mut img[j * view.w * 3..(j + 1) * view.w * 3];
         for (i, a) in acc.iter().enumerate() {
             row[i * 3..i * 3 + 3].copy_from_slice(a);
         }
@@ -456,12 +481,14 @@ fn object_faces(o: &SceneObject, out: &mut Vec<Face>) {
                 out,
             );
             push_box(&pose, (-0.58 * hl, 0.26 * hl), (-hw * 0.82, hw * 0.82), (0.94 * h, h), col, out);
+            push_lights(&pose, hl, hw, (0.44 * h, 0.56 * h), out);
         }
         AgentClass::Truck => {
             push_box(&pose, (-hl * 0.97, hl * 0.97), (-hw * 0.95, hw * 0.95), (0.0, 0.16 * h), TYRE, out);
             push_box(&pose, (-hl, 0.6 * hl), (-hw, hw), (0.16 * h, h), col, out);
             push_box(&pose, (0.64 * hl, hl), (-hw, hw), (0.16 * h, 0.55 * h), mix(col, TYRE, 0.35), out);
             push_box(&pose, (0.64 * hl, 0.9 * hl), (-hw * 0.95, hw * 0.95), (0.55 * h, 0.78 * h), GLASS, out);
+            push_lights(&pose, hl, hw, (0.2 * h, 0.28 * h), out);
         }
         AgentClass::Pedestrian => {
             let (lx, ly) = (hl.min(0.2), hw.min(0.25));
@@ -491,6 +518,16 @@ fn object_faces(o: &SceneObject, out: &mut Vec<Face>) {
         AgentClass::Static | AgentClass::Other => {
             push_box(&pose, (-hl, hl), (-hw, hw), (0.0, h), col, out);
         }
+    }
+}
+
+/// Red tail lights at the rear corners and pale headlights at the front, standing 2 cm proud of
+/// the body: they tell a leading vehicle from an oncoming one.
+fn push_lights(pose: &Pose2, hl: f64, hw: f64, z: (f64, f64), out: &mut Vec<Face>) {
+    let lw = (0.25 * hw).min(0.3);
+    for (x, color) in [((-hl - 0.02, -hl + 0.05), TAIL_LIGHT), ((hl - 0.05, hl + 0.02), HEADLIGHT)] {
+        push_box(pose, x, (hw - 0.05 - lw, hw - 0.05), z, color, out);
+        push_box(pose, x, (-hw + 0.05, -hw + 0.05 + lw), z, color, out);
     }
 }
 
@@ -592,35 +629,51 @@ fn draw_triangle(view: &View, t: [(f64, f64, f64); 3], color: [f32; 3], img: &mu
     if area.abs() < 1e-12 {
         return;
     }
-    let umin = t.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
-    let umax = t.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max);
     let vmin = t.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
     let vmax = t.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max);
-    let i0 = (umin - 0.5).ceil().max(0.0);
-    let i1 = (umax - 0.5).floor().min(view.w as f64 - 1.0);
     let j0 = (vmin - 0.5).ceil().max(0.0);
     let j1 = (vmax - 0.5).floor().min(view.h as f64 - 1.0);
-    if i0 > i1 || j0 > j1 {
+    if j0 > j1 {
         return;
     }
+    // Barycentric weight k as an affine function of the pixel centre, w_k = A_k·u + B_k·v + C_k,
+    // normalised so the three sum to one and are ≥ 0 inside (either winding).
     let inv_area = 1.0 / area;
-    // Edge function of edge (p, q) at point (u, v), scaled so the three sum to one.
-    let edge = |p: (f64, f64, f64), q: (f64, f64, f64), u: f64, v: f64| {
-        ((q.0 - p.0) * (v - p.1) - (q.1 - p.1) * (u - p.0)) * inv_area
+    let coef = |p: (f64, f64, f64), q: (f64, f64, f64)| {
+        let (a, b) = (-(q.1 - p.1) * inv_area, (q.0 - p.0) * inv_area);
+        (a, b, -(a * p.0 + b * p.1))
     };
-    const EPS: f64 = -1e-9;
+    let e = [coef(t[1], t[2]), coef(t[2], t[0]), coef(t[0], t[1])];
+    // 1/depth is affine on the screen as well: its coefficients are the weighted sums.
+    let dz = (0..3).fold((0.0, 0.0, 0.0), |acc, k| {
+        (acc.0 + e[k].0 * t[k].2, acc.1 + e[k].1 * t[k].2, acc.2 + e[k].2 * t[k].2)
+    });
+    const EPS: f64 = 1e-9;
+    let wmax = view.w as f64 - 1.0;
     for j in j0 as usize..=j1 as usize {
         let v = j as f64 + 0.5;
+        // Each weight bounds u on one side; their intersection is this row's span.
+        let (mut ulo, mut uhi) = (f64::NEG_INFINITY, f64::INFINITY);
+        for &(a, b, c) in &e {
+            let rest = b * v + c;
+            if a > 0.0 {
+                ulo = ulo.max((-EPS - rest) / a);
+            } else if a < 0.0 {
+                uhi = uhi.min((-EPS - rest) / a);
+            } else if rest < -EPS {
+                uhi = f64::NEG_INFINITY;
+            }
+        }
+        let i0 = (ulo - 0.5).ceil().max(0.0);
+        let i1 = (uhi - 0.5).floor().min(wmax);
+        if i0 > i1 {
+            continue;
+        }
+        let row = j * view.w;
         for i in i0 as usize..=i1 as usize {
             let u = i as f64 + 0.5;
-            let w0 = edge(t[1], t[2], u, v);
-            let w1 = edge(t[2], t[0], u, v);
-            let w2 = edge(t[0], t[1], u, v);
-            if w0 < EPS || w1 < EPS || w2 < EPS {
-                continue;
-            }
-            let inv = (w0 * t[0].2 + w1 * t[1].2 + w2 * t[2].2) as f32;
-            let p = j * view.w + i;
+            let inv = (dz.0 * u + dz.1 * v + dz.2) as f32;
+            let p = row + i;
             if inv > zbuf[p] {
                 zbuf[p] = inv;
                 img[p * 3..p * 3 + 3].copy_from_slice(&color);
