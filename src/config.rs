@@ -68,6 +68,8 @@ impl Default for WorldConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct CameraConfig {
+    /// Render camera frames into clips (`false`: trajectories, agents and maps only — fast).
+    pub enabled: bool,
     pub width: usize,
     pub height: usize,
     /// Frames per camera, 0.1 s apart, the last at t0 (paper: 4, at t0−0.3 … t0).
@@ -82,6 +84,7 @@ pub struct CameraConfig {
 impl Default for CameraConfig {
     fn default() -> Self {
         Self {
+            enabled: true,
             width: 64,
             height: 40,
             frames: 2,

@@ -1,0 +1,172 @@
+//! `lcdrive data synth`: simulate every clip (in parallel, one RNG stream per clip index so the
+//! result does not depend on threads) and write train/val shards plus the manifest.
+
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rayon::prelude::*;
+
+use crate::config::Config;
+use crate::data::clip::{Clip, Scenario, T0};
+use crate::data::{Manifest, ShardWriter};
+use crate::rng::rng_for;
+use crate::world::scenarios;
+use crate::world::scene::CameraKind;
+use crate::world::sim::{to_clip, World};
+
+/// The scenario of each clip of a split: `general_fraction` General Driving, the rest split evenly
+/// over the 14 named categories (remainders to randomly chosen ones), in shuffled order.
+pub fn scenario_plan(n: usize, general_fraction: f64, seed: u64, split: &str) -> Vec<Scenario> {
+    let mut rng = rng_for(seed, &format!("synth-plan-{split}"), 0);
+    let n_general = (n as f64 * general_fraction).round() as usize;
+    let rest = n - n_general;
+    let mut named: Vec<Scenario> = Scenario::ALL[1..].to_vec();
+    named.shuffle(&mut rng);
+    let mut plan = vec![Scenario::GeneralDriving; n_general];
+    for (i, &s) in named.iter().enumerate() {
+        let k = rest / 14 + usize::from(i < rest % 14);
+        plan.extend(std::iter::repeat_n(s, k));
+    }
+    plan.shuffle(&mut rng);
+    plan
+}
+
+/// Simulate one clip. `index` is global over splits (train first), so each clip has its own
+/// random stream.
+pub fn synth_clip(cfg: &Config, scenario: Scenario, index: u64, id: String) -> Clip {
+    let mut rng = rng_for(cfg.seed, "synth", index);
+    let setup = scenarios::build(scenario, cfg, &mut rng);
+    let mut world = setup.world;
+    let first_cam = T0 + 1 - cfg.camera.frames;
+    let mut scenes = Vec::new();
+    let frames = world.run(cfg, |k, w: &World| {
+        if cfg.camera.enabled && k >= first_cam && k <= T0 {
+            scenes.push((w.scene(), w.ego.pose(&w.road)));
+        }
+    });
+    let rationale = fill_rationale(&setup.rationale, setup.key, &frames, &world, cfg);
+    let mut clip = to_clip(id, scenario, &frames, &world, cfg, Some(rationale));
+    clip.cameras = render_cameras(cfg, &scenes);
+    clip
+}
+
+/// Camera frames (wide, tele) for the recorded scenes. The rasterizer (`world::render`) is not
+/// on this branch yet, so no frames are produced; clips say so with `cameras: None`.
+fn render_cameras(
+    _cfg: &Config,
+    _scenes: &[(crate::world::scene::Scene, crate::geometry::Pose2)],
+) -> Option<crate::data::CameraFrames> {
+    None
+}
+
+fn fill_rationale(
+    template: &str,
+    key: Option<usize>,
+    frames: &[crate::world::sim::Frame],
+    world: &World,
+    cfg: &Config,
+) -> String {
+    let f = &frames[T0];
+    let front = cfg.ego.rear_axle_to_center + cfg.ego.length / 2.0;
+    let mut text = template.to_string();
+    if let Some(k) = key {
+        let (p, _, _) = f.agents[k];
+        let (lx, ly) = f.ego.to_local(p.x, p.y);
+        let a = &world.agents[k];
+        let gap = (lx - front - a.length / 2.0).max(lx.hypot(ly) - front).max(0.0);
+        text = text.replace("{gap}", &format!("{:.0}", gap));
+    }
+    let stop = world
+        .road
+        .stop_lines
+        .iter()
+        .filter(|s| s.path == world.ego.path)
+        .map(|s| s.s - f.ego_s - front)
+        .find(|g| *g > -1.0)
+        .unwrap_or(0.0);
+    text.replace("{stop}", &format!("{:.0}", stop.max(0.0)))
+}
+
+/// Generate the dataset described by `cfg` into `out`.
+pub fn synth(cfg: &Config, out: &Path) -> Result<Manifest> {
+    prepare_out(out)?;
+    let splits =
+        [("train", cfg.data.train_clips, 0u64), ("val", cfg.data.val_clips, cfg.data.train_clips as u64)];
+    let total = (cfg.data.train_clips + cfg.data.val_clips) as u64;
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("synth {bar:40} {pos}/{len} clips [{elapsed_precise}<{eta_precise}]")
+            .expect("static template"),
+    );
+    let mut manifest = Manifest::new("lcdrive-synth", cfg.seed, serde_json::to_value(cfg)?, vec![]);
+    let mut any_camera = false;
+    for (split, n, base) in splits {
+        if n == 0 {
+            continue;
+        }
+        let plan = scenario_plan(n, cfg.world.general_fraction, cfg.seed, split);
+        let mut writer = ShardWriter::new(out, split);
+        for start in (0..n).step_by(cfg.data.shard_size) {
+            let end = (start + cfg.data.shard_size).min(n);
+            let clips: Vec<Clip> = (start..end)
+                .into_par_iter()
+                .map(|i| {
+                    let c = synth_clip(cfg, plan[i], base + i as u64, format!("{split}-{i:06}"));
+                    bar.inc(1);
+                    c
+                })
+                .collect();
+            any_camera |= clips.iter().any(|c| c.cameras.is_some());
+            writer.write(&clips).with_context(|| format!("writing {split} shard at clip {start}"))?;
+        }
+        let (name, info) = writer.finish();
+        manifest.splits.insert(name, info);
+    }
+    bar.finish_and_clear();
+    if any_camera {
+        manifest.camera_names = CameraKind::ALL.iter().map(|c| c.name().to_string()).collect();
+    }
+    manifest.write(out)?;
+    Ok(manifest)
+}
+
+/// `out` must be absent, empty, or an earlier dataset (whose splits are replaced).
+fn prepare_out(out: &Path) -> Result<()> {
+    if out.exists() {
+        let has_manifest = out.join("manifest.json").exists();
+        let empty =
+            std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?.next().is_none();
+        if !has_manifest && !empty {
+            bail!(
+                "{} exists and is not an lcdrive dataset (no manifest.json): refusing to overwrite",
+                out.display()
+            );
+        }
+        for split in ["train", "val"] {
+            let p = out.join(split);
+            if p.exists() {
+                std::fs::remove_dir_all(&p).with_context(|| format!("removing old {}", p.display()))?;
+            }
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plan_is_balanced() {
+        let p = scenario_plan(1000, 0.3, 3, "train");
+        assert_eq!(p.len(), 1000);
+        let g = p.iter().filter(|&&s| s == Scenario::GeneralDriving).count();
+        assert_eq!(g, 300);
+        for s in &Scenario::ALL[1..] {
+            assert_eq!(p.iter().filter(|&&x| x == *s).count(), 50, "{s}");
+        }
+    }
+}
