@@ -174,9 +174,12 @@ fn not_yet(what: &str, issue: u32) -> Result<()> {
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Data(DataCommand::Synth { cfg, out }) => {
-            let _cfg = cfg.load()?;
-            let _ = out;
-            not_yet("data synth", 2)
+            let cfg = cfg.load()?;
+            let t = std::time::Instant::now();
+            let m = crate::world::synth::synth(&cfg, &out)?;
+            let n: usize = m.splits.values().map(|s| s.clips).sum();
+            println!("wrote {n} clips to {} in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+            Ok(())
         }
         Command::Data(DataCommand::Inspect { dir }) => {
             let report = crate::data::inspect::inspect(&dir)?;
