@@ -226,7 +226,7 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::LwmConfig;
     use crate::data::fixtures::toy_clip;

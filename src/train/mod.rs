@@ -2,6 +2,7 @@
 //! parameter initialisation, parameters in a stable (name-sorted) order, atomic safetensors
 //! save/load of parameters, the optimiser ([`optim`]) and run checkpoints ([`checkpoint`]).
 pub mod checkpoint;
+pub mod grpo;
 pub mod optim;
 pub mod runner;
 

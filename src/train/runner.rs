@@ -261,7 +261,9 @@ impl Runner {
                 let lv = loss.to_scalar::<f32>()? as f64;
                 anyhow::ensure!(lv.is_finite(), "stage {} step {}: loss is {lv}", self.stage, self.step);
                 let loss = (loss / self.cfg.accum as f64)?;
+                let tb = Instant::now();
                 let g = loss.backward()?;
+                *acc.entry("backward_s".into()).or_default() += tb.elapsed().as_secs_f64();
                 grads = Some(match grads {
                     None => g,
                     Some(mut prev) => {
