@@ -25,6 +25,7 @@ pub struct Config {
     pub lwm: LwmConfig,
     #[serde(default)]
     pub model: ModelConfig,
+    #[serde(default)]
     pub grpo: GrpoConfig,
 }
 
