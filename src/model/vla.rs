@@ -263,11 +263,23 @@ impl Vla {
     /// Teacher-forced pass over whole sequences. Returns hidden states at the prediction positions
     /// (`(B, n_predictions, d)`; apply [`Vla::action_logits`]) and f_phi at the LWM heads.
     pub fn teacher_forward(&self, x: &TeacherInputs) -> Result<TeacherOutputs> {
-        let layout = x.layout;
+        let prefix = self.embed_prefix(x.images, x.ego)?;
+        self.teacher_forward_from_prefix(x.layout, &prefix, x.discrete, x.lwm)
+    }
+
+    /// [`Self::teacher_forward`] from prefix embeddings `(B, prefix_len, d)` (images then ego), so
+    /// rows that share a clip (a GRPO group) can share one ViT pass (e.g. by `index_select`).
+    pub fn teacher_forward_from_prefix(
+        &self,
+        layout: &Layout,
+        prefix: &Tensor,
+        discrete: &Tensor,
+        lwm: Option<&Tensor>,
+    ) -> Result<TeacherOutputs> {
         let dev = self.device();
-        let mut parts = vec![self.embed_images(x.images)?, self.embed_ego(x.ego)?];
-        parts.push(self.decoder.embed(x.discrete)?);
-        if let Some(l) = x.lwm {
+        let mut parts = vec![prefix.clone()];
+        parts.push(self.decoder.embed(discrete)?);
+        if let Some(l) = lwm {
             parts.push(self.embed_lwm(l)?);
         } else if !layout.lwm_heads.is_empty() {
             candle_core::bail!("teacher_forward: layout has LWM slots but no LWM inputs were given");

@@ -48,7 +48,7 @@ use crate::model::generate::{generate, GenInputs, Rollout};
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{Layout, LwmRef, TokenRef, Variant};
-use crate::model::vla::{TeacherInputs, Vla};
+use crate::model::vla::Vla;
 use crate::rng::Rng;
 
 /// Sampling used by [`Grpo::validate`] (the evaluation protocol: `[sampling]`).
@@ -255,17 +255,13 @@ impl<'a> Grpo<'a> {
         ids: &Tensor,
         probe: Option<&Tensor>,
     ) -> Result<Scored> {
-        let rows: Vec<&Clip> = rs.iter().map(|r| clips[r.clip]).collect();
-        let images = image_batch(&rows, self.dev())?;
-        let ego = ego_batch(&rows, vla.spec.vla.ego_tokens, self.dev())?;
+        // One ViT pass per clip, shared by its group through a (differentiable) index_select.
+        let images = image_batch(clips, self.dev())?;
+        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, self.dev())?;
+        let rows = Tensor::new(rs.iter().map(|r| r.clip as u32).collect::<Vec<_>>(), self.dev())?;
+        let prefix = vla.embed_prefix(&images, &ego)?.index_select(&rows, 0)?;
         let (discrete, lwm) = self.teacher_batch(rs)?;
-        let out = vla.teacher_forward(&TeacherInputs {
-            layout: &self.layout,
-            images: &images,
-            ego: &ego,
-            discrete: &discrete,
-            lwm: lwm.as_ref(),
-        })?;
+        let out = vla.teacher_forward_from_prefix(&self.layout, &prefix, &discrete, lwm.as_ref())?;
         // `probe` (zeros, a Var in tests) exposes d loss / d hidden: candle keeps only Vars' grads.
         let hidden = match probe {
             Some(p) => (out.hidden + p)?,
