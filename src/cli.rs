@@ -50,12 +50,36 @@ pub enum Command {
     /// Pictures: camera views and BEV plots of clips.
     #[command(subcommand)]
     Viz(VizCommand),
-    /// Fit the trajectory codebook (k-means over Δ-poses).
-    Codebook,
+    /// The trajectory codebook (k-means over Δ-poses).
+    #[command(subcommand)]
+    Codebook(CodebookCommand),
     /// Train a stage: `lwm` (encoder pretraining), `0`, `1` or `2` (GRPO).
     Train(TrainArgs),
-    /// Evaluate a planner on a split (ADE, OffRoad, Coll, Corner Dist).
-    Eval,
+    /// Evaluate a planner on a split (ADE, OffRoad, Coll, Corner Dist); writes OUT/eval.json.
+    Eval {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// gt | codebook-gt | constant-velocity.
+        #[arg(long)]
+        planner: String,
+        /// Codebook file (for codebook-gt).
+        #[arg(long)]
+        codebook: Option<PathBuf>,
+        /// Output directory (eval.json).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write clips, predictions and per-sample metrics as JSON (for scripts/metrics_ref.py).
+        #[arg(long)]
+        export: Option<PathBuf>,
+        /// Evaluate only the first N clips of the split.
+        #[arg(long)]
+        limit: Option<usize>,
+    },
     /// Merge eval.json files into RESULTS.md tables and plots.
     Report,
     /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT); build the `[model]` backbone.
@@ -147,6 +171,24 @@ pub enum WeightsCommand {
 }
 
 #[derive(Debug, Subcommand)]
+pub enum CodebookCommand {
+    /// k-means on the train split's Δ-poses; prints the reconstruction floor on val.
+    Fit {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output codebook (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write the scaled Δ-poses that were clustered as .npy (for scripts/kmeans_ref.py).
+        #[arg(long)]
+        export_points: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
 pub enum VizCommand {
     /// Both camera views and a BEV plot of one clip, as PNG.
     Clip {
@@ -189,7 +231,11 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Viz(VizCommand::Clip { dir, id, split, out, all_frames }) => {
             crate::viz::viz_clip(&dir, &split, &id, &out, all_frames)
         }
-        Command::Codebook => not_yet("codebook", 3),
+        Command::Codebook(CodebookCommand::Fit { cfg, data, out, export_points }) => {
+            let cfg = cfg.load()?;
+            print!("{}", crate::codebook::run_fit(&cfg, &data, &out, export_points.as_deref())?);
+            Ok(())
+        }
         Command::Train(a) => match a.stage {
             Stage::Lwm => {
                 if let Some(v) = &a.variant {
@@ -204,7 +250,20 @@ pub fn run(cli: Cli) -> Result<()> {
             Stage::S1 => not_yet("train --stage 1", 7),
             Stage::S2 => not_yet("train --stage 2", 8),
         },
-        Command::Eval => not_yet("eval", 3),
+        Command::Eval { cfg, data, split, planner, codebook, out, export, limit } => {
+            let cfg = cfg.load()?;
+            let args = crate::eval::evaluate::EvalArgs {
+                data: &data,
+                split: &split,
+                planner: &planner,
+                codebook: codebook.as_deref(),
+                out: &out,
+                export: export.as_deref(),
+                limit,
+            };
+            print!("{}", crate::eval::evaluate::run(&cfg, &args)?);
+            Ok(())
+        }
         Command::Report => not_yet("report", 10),
         Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {
             let dev = crate::model::device_from_str(&device)?;

@@ -27,6 +27,10 @@ pub struct Config {
     pub model: ModelConfig,
     #[serde(default)]
     pub grpo: GrpoConfig,
+    #[serde(default)]
+    pub codebook: CodebookConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
 }
 
 /// Dataset sizes and shard layout for `data synth`.
@@ -268,6 +272,44 @@ impl Default for ModelConfig {
     }
 }
 
+/// The trajectory codebook (paper §3.1 "Trajectory Tokenizer"): k-means over Δ-poses.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CodebookConfig {
+    /// Number of codes, including the explicit zero-motion code 0.
+    pub k: usize,
+    /// Metres per radian of Δψ in the clustering and encoding distance. 5 m ≈ the distance from
+    /// the rear axle to the footprint's front corners, so a yaw error weighs what it moves a corner.
+    pub yaw_scale: f64,
+    /// Lloyd iteration budget.
+    pub max_iters: usize,
+    /// Stop when the summed squared centre shift is ≤ `tol` × the data's mean per-axis variance
+    /// (scikit-learn's rule); 0 runs until the assignment stops changing or the budget ends.
+    pub tol: f64,
+}
+
+impl Default for CodebookConfig {
+    fn default() -> Self {
+        Self { k: 1024, yaw_scale: 5.0, max_iters: 100, tol: 1e-4 }
+    }
+}
+
+/// The open-loop evaluation protocol (paper §4.1).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Trajectories sampled per clip; every metric is averaged over them (paper: 6).
+    pub samples: usize,
+    /// Clips handed to a planner at once (model planners batch them).
+    pub batch_size: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { samples: 6, batch_size: 32 }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -279,6 +321,8 @@ impl Default for Config {
             lwm: LwmConfig::default(),
             model: ModelConfig::default(),
             grpo: GrpoConfig::default(),
+            codebook: CodebookConfig::default(),
+            eval: EvalConfig::default(),
         }
     }
 }
@@ -381,6 +425,13 @@ impl Config {
         check(g.kl_coef >= 0.0 && g.kl_coef.is_finite(), "grpo.kl_coef", "must be >= 0")?;
         check(g.temperature > 0.0 && g.temperature.is_finite(), "grpo.temperature", "must be > 0")?;
         check(g.top_p > 0.0 && g.top_p <= 1.0, "grpo.top_p", "must be in (0, 1]")?;
+        let k = &self.codebook;
+        check(k.k >= 2, "codebook.k", "must be >= 2 (code 0 is the zero-motion code)")?;
+        check(k.yaw_scale.is_finite() && k.yaw_scale > 0.0, "codebook.yaw_scale", "must be > 0")?;
+        check(k.max_iters > 0, "codebook.max_iters", "must be > 0")?;
+        check(k.tol.is_finite() && k.tol >= 0.0, "codebook.tol", "must be >= 0")?;
+        check(self.eval.samples > 0, "eval.samples", "must be > 0")?;
+        check(self.eval.batch_size > 0, "eval.batch_size", "must be > 0")?;
         Ok(())
     }
 

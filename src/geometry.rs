@@ -117,24 +117,30 @@ impl OrientedBox {
         [p(hl, hw), p(-hl, hw), p(-hl, -hw), p(hl, -hw)]
     }
 
-    /// Separating-axis test for two oriented rectangles (touching counts as overlap).
+    /// Radius of the circle through the corners.
+    pub fn circumradius(&self) -> f64 {
+        0.5 * self.length.hypot(self.width)
+    }
+
+    /// Separating-axis test for two oriented rectangles (touching counts as overlap, as shapely's
+    /// `intersects`). Boxes whose circumscribed circles are apart are rejected before any trig.
     pub fn overlaps(&self, other: &OrientedBox) -> bool {
-        let a = self.corners();
-        let b = other.corners();
-        for yaw in [self.yaw, other.yaw] {
-            let (s, c) = yaw.sin_cos();
-            for axis in [(c, s), (-s, c)] {
-                let proj = |pts: &[(f64, f64); 4]| {
-                    pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                        let v = p.0 * axis.0 + p.1 * axis.1;
-                        (lo.min(v), hi.max(v))
-                    })
-                };
-                let (alo, ahi) = proj(&a);
-                let (blo, bhi) = proj(&b);
-                if ahi < blo || bhi < alo {
-                    return false;
-                }
+        let (dx, dy) = (other.cx - self.cx, other.cy - self.cy);
+        let r = self.circumradius() + other.circumradius();
+        // The relative slack keeps the cheap reject strictly conservative under rounding.
+        if dx * dx + dy * dy > r * r * (1.0 + 1e-9) {
+            return false;
+        }
+        let (sa, ca) = self.yaw.sin_cos();
+        let (sb, cb) = other.yaw.sin_cos();
+        let (ha, wa) = (self.length / 2.0, self.width / 2.0);
+        let (hb, wb) = (other.length / 2.0, other.width / 2.0);
+        for (ux, uy) in [(ca, sa), (-sa, ca), (cb, sb), (-sb, cb)] {
+            // Half-extent of each box along the axis vs the distance of the centres along it.
+            let pa = ha * (ca * ux + sa * uy).abs() + wa * (-sa * ux + ca * uy).abs();
+            let pb = hb * (cb * ux + sb * uy).abs() + wb * (-sb * ux + cb * uy).abs();
+            if (dx * ux + dy * uy).abs() > pa + pb {
+                return false;
             }
         }
         true

@@ -18,8 +18,10 @@
 //! - [`viz`]: PNG pictures (camera views, BEV plots).
 
 pub mod cli;
+pub mod codebook;
 pub mod config;
 pub mod data;
+pub mod eval;
 pub mod fsutil;
 pub mod geometry;
 pub mod lwm;

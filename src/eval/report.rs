@@ -1,0 +1,102 @@
+//! Markdown tables in the paper's layouts: Table 1 (main metrics, one row per planner) and
+//! Table 2 (ADE per scenario category, one column per planner).
+use std::fmt::Write as _;
+
+use super::evaluate::{Evaluation, Summary};
+use crate::data::clip::Scenario;
+
+fn pct(v: Option<f64>) -> String {
+    v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "n/a".into())
+}
+
+/// Table 1: ADE, OffRoad@2.5/5.0 (%), Coll@2.5/5.0 (%), Corner Dist, plus minADE and FDE.
+pub fn table1(rows: &[(&str, &Summary)]) -> String {
+    let mut s = String::new();
+    s.push_str("| Planner | ADE ↓ | OffRoad@2.5 ↓ | OffRoad@5.0 ↓ | Coll@2.5 ↓ | Coll@5.0 ↓ | Corner Dist ↓ | minADE ↓ | FDE ↓ |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|\n");
+    for (name, m) in rows {
+        let _ = writeln!(
+            s,
+            "| {name} | {:.3} | {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} |",
+            m.ade,
+            pct(m.offroad_2_5),
+            pct(m.offroad_5_0),
+            m.coll_2_5,
+            m.coll_5_0,
+            m.corner_dist,
+            m.min_ade,
+            m.fde
+        );
+    }
+    s
+}
+
+/// Table 2: ADE @ 6.4 s per scenario category (paper row order), with an Overall row.
+pub fn table2(cols: &[&Evaluation]) -> String {
+    let mut s = String::from("| Scenario Category |");
+    for e in cols {
+        let _ = write!(s, " {} |", e.planner);
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(cols.len()));
+    s.push('\n');
+    for sc in Scenario::ALL {
+        let cells: Vec<Option<(f64, usize)>> = cols
+            .iter()
+            .map(|e| {
+                e.per_scenario
+                    .iter()
+                    .find(|r| r.scenario == sc.name())
+                    .map(|r| (r.summary.ade, r.summary.clips))
+            })
+            .collect();
+        if cells.iter().all(Option::is_none) {
+            continue;
+        }
+        let n = cells.iter().flatten().map(|c| c.1).max().unwrap_or(0);
+        let _ = write!(s, "| {} ({n}) |", sc.name());
+        for c in cells {
+            match c {
+                Some((ade, _)) => {
+                    let _ = write!(s, " {ade:.3} |");
+                }
+                None => s.push_str(" – |"),
+            }
+        }
+        s.push('\n');
+    }
+    s.push_str("| **Overall** |");
+    for e in cols {
+        let _ = write!(s, " {:.3} |", e.overall.ade);
+    }
+    s.push('\n');
+    s
+}
+
+/// Both tables with their notes, as `lcdrive eval` prints them.
+pub fn tables(evals: &[&Evaluation]) -> String {
+    let rows: Vec<(&str, &Summary)> = evals.iter().map(|e| (e.planner.as_str(), &e.overall)).collect();
+    let mut s = String::new();
+    let first = evals.first().map(|e| (e.samples, e.overall.clips, e.ego));
+    if let Some((samples, clips, ego)) = first {
+        let _ = writeln!(
+            s,
+            "Table 1 — {clips} clips × {samples} samples; rates in % (mean over clips of the fraction of samples); \
+             ego box {:.3} × {:.3} m, centre {:.3} m ahead of the rear axle; Corner Dist: LCDrive's mean over 64 steps × 4 corners.\n",
+            ego.length, ego.width, ego.rear_axle_to_center
+        );
+    }
+    s.push_str(&table1(&rows));
+    for e in evals {
+        if e.overall.no_map_clips > 0 {
+            let _ = writeln!(
+                s,
+                "\n{}: OffRoad over {} clips with a map; {} clips have none and are excluded.",
+                e.planner, e.overall.offroad_clips, e.overall.no_map_clips
+            );
+        }
+    }
+    s.push_str("\nTable 2 — ADE @ 6.4 s (m) by scenario category (clips in parentheses).\n\n");
+    s.push_str(&table2(evals));
+    s
+}

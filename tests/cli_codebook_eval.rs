@@ -1,0 +1,115 @@
+//! End-to-end runs of the built binary: `codebook fit` then `eval` with every baseline planner.
+use std::path::Path;
+use std::process::Command;
+
+use lcdrive::data::fixtures::toy_clip;
+use lcdrive::data::{Manifest, ShardWriter};
+
+fn write_dataset(dir: &Path) {
+    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
+    for (split, n) in [("train", 40), ("val", 12)] {
+        let clips: Vec<_> = (0..n)
+            .map(|i| {
+                let mut c = toy_clip(
+                    &format!("{split}{i}"),
+                    2.0 + (i % 7) as f32 * 2.0,
+                    (i % 5) as f32 * 0.04 - 0.08,
+                    None,
+                );
+                if i % 4 == 0 {
+                    c.map = None;
+                }
+                c.scenario = lcdrive::data::Scenario::ALL[i % 3];
+                c
+            })
+            .collect();
+        let mut w = ShardWriter::new(dir, split);
+        for ch in clips.chunks(8) {
+            w.write(ch).unwrap();
+        }
+        let (s, info) = w.finish();
+        m.splits.insert(s, info);
+    }
+    m.write(dir).unwrap();
+}
+
+fn lcdrive(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_lcdrive")).args(args).output().unwrap()
+}
+
+fn ok(args: &[&str]) -> String {
+    let o = lcdrive(args);
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "lcdrive {args:?} failed:\n{out}\n{err}");
+    out.into_owned()
+}
+
+fn overall(dir: &Path) -> serde_json::Value {
+    let v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("eval.json")).unwrap()).unwrap();
+    v["overall"].clone()
+}
+
+#[test]
+fn fit_then_eval_every_baseline() {
+    let t = tempfile::tempdir().unwrap();
+    let (data, runs) = (t.path().join("data"), t.path().join("runs"));
+    write_dataset(&data);
+    let d = data.to_str().unwrap();
+    let cb = runs.join("cb.safetensors");
+    let cbs = cb.to_str().unwrap();
+    let npy = runs.join("points.npy");
+    let out = ok(&[
+        "codebook",
+        "fit",
+        "--data",
+        d,
+        "--out",
+        cbs,
+        "--set",
+        "codebook.k=24",
+        "--export-points",
+        npy.to_str().unwrap(),
+    ]);
+    assert!(out.contains("split val: reconstruction") && out.contains("codes used"), "{out}");
+    // .npy: 40 train clips × 64 Δ-poses × 3 f64 after a 64-byte-aligned header.
+    let n = std::fs::read(&npy).unwrap();
+    assert_eq!(&n[..6], b"\x93NUMPY");
+    assert_eq!(n.len() - (10 + u16::from_le_bytes([n[8], n[9]]) as usize), 40 * 64 * 3 * 8);
+
+    let eval = |planner: &str, extra: &[&str]| {
+        let o = runs.join(planner);
+        let mut a =
+            vec!["eval", "--data", d, "--planner", planner, "--out", o.to_str().unwrap(), "--seed", "3"];
+        a.extend_from_slice(extra);
+        (ok(&a), overall(&o))
+    };
+    let (tables, gt) = eval("gt", &[]);
+    assert!(
+        tables.contains("| Planner | ADE ↓ | OffRoad@2.5 ↓") && tables.contains("| **Overall** |"),
+        "{tables}"
+    );
+    assert!(tables.contains("OffRoad over 9 clips with a map; 3 clips have none"), "{tables}");
+    assert_eq!(gt["ade"], 0.0);
+    assert_eq!((gt["clips"].as_u64(), gt["no_map_clips"].as_u64()), (Some(12), Some(3)));
+    let (_, cbgt) = eval("codebook-gt", &["--codebook", cbs]);
+    let ade = cbgt["ade"].as_f64().unwrap();
+    assert!(ade > 1e-4 && ade < 0.5, "codebook floor {ade}");
+    let (_, cv) = eval("constant-velocity", &[]);
+    assert!(cv["ade"].as_f64().unwrap() > 1.0, "curved toy clips are not constant velocity: {cv}");
+    // Same seed, same output.
+    let again = runs.join("gt2");
+    ok(&["eval", "--data", d, "--planner", "gt", "--out", again.to_str().unwrap(), "--seed", "3"]);
+    assert_eq!(
+        std::fs::read(runs.join("gt/eval.json")).unwrap(),
+        std::fs::read(again.join("eval.json")).unwrap()
+    );
+
+    // Clear errors.
+    let o = lcdrive(&["eval", "--data", d, "--planner", "codebook-gt", "--out", "/tmp/x"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("needs --codebook"));
+    let o = lcdrive(&["eval", "--data", d, "--planner", "oracle", "--out", "/tmp/x"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown planner `oracle`"));
+    let o = lcdrive(&["eval", "--data", d, "--split", "test", "--planner", "gt", "--out", "/tmp/x"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no split `test`"));
+}
