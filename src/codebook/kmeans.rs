@@ -262,7 +262,6 @@ pub fn fit(points: &[Point], p: &KMeansParams, rng: &mut Rng) -> KMeansResult {
 mod tests {
     use super::*;
     use crate::rng::rng_for;
-    use rand::Rng as _;
 
     fn blobs(seed: u64) -> (Vec<Point>, Vec<Point>) {
         let mut r = rng_for(seed, "blobs", 0);
@@ -320,12 +319,8 @@ mod tests {
         assert_eq!(a.centres, b.centres);
         assert_eq!(a.labels, b.labels);
         assert_eq!(a.inertia.to_bits(), b.inertia.to_bits());
-        let c = pool_free(&pts, &p, 10);
+        let c = fit(&pts, &p, &mut rng_for(10, "km", 0));
         assert_ne!(a.centres, c.centres, "a different seed should give a different seeding");
-    }
-
-    fn pool_free(pts: &[Point], p: &KMeansParams, seed: u64) -> KMeansResult {
-        fit(pts, p, &mut rng_for(seed, "km", 0))
     }
 
     #[test]
