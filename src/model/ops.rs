@@ -474,6 +474,78 @@ pub fn silu_mul_reference(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
+// GELU (exact, erf form — HF "gelu")
+
+struct Gelu;
+
+/// erf with |error| < 1.2e-7 (Numerical Recipes' erfc Chebyshev fit); candle's CPU erf is
+/// several times slower per element.
+fn erf(x: f32) -> f32 {
+    let z = (x as f64).abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t
+        * (-z * z - 1.26551223
+            + t * (1.00002368
+                + t * (0.37409196
+                    + t * (0.09678418
+                        + t * (-0.18628806
+                            + t * (0.27886807
+                                + t * (-1.13520398
+                                    + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277)))))))))
+            .exp();
+    let v = 1.0 - r;
+    (if x >= 0.0 { v } else { -v }) as f32
+}
+
+impl candle_core::CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "lcdrive-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "gelu x")?;
+        let mut out = alloc(x.len());
+        let f = |(o, &v): (&mut f32, &f32)| *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        if x.len() >= PAR_MIN {
+            out.par_iter_mut().zip(x.par_iter()).for_each(f);
+        } else {
+            out.iter_mut().zip(x.iter()).for_each(f);
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let dx = with_data(x, |x| {
+            with_data(g, |g| {
+                let mut dx = alloc(x.len());
+                let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+                let f = |(i, d): (usize, &mut f32)| {
+                    let v = x[i];
+                    let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+                    *d = g[i] * (cdf + v * inv_sqrt_2pi * (-0.5 * v * v).exp());
+                };
+                if x.len() >= PAR_MIN {
+                    dx.par_iter_mut().enumerate().for_each(f);
+                } else {
+                    dx.iter_mut().enumerate().for_each(f);
+                }
+                Ok(dx)
+            })
+        })?;
+        Ok(Some(cpu_tensor(dx, x.shape())?))
+    }
+}
+
+/// Exact (erf) GELU, as HF's `"gelu"`.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        x.gelu_erf()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
 // Attention
 
 struct Attention {
@@ -948,6 +1020,12 @@ mod tests {
         let (c, s) = (ang.cos().unwrap(), ang.sin().unwrap());
         let (c2, s2) = (c.clone(), s.clone());
         check(&[x], move |t| rope(&t[0], &c, &s).unwrap(), move |t| rope_reference(&t[0], &c2, &s2).unwrap());
+    }
+
+    #[test]
+    fn gelu_matches_candle_erf_gelu() {
+        let x = (randn(&[6, 50], 12) * 4.0).unwrap();
+        check(&[x], |t| gelu(&t[0]).unwrap(), |t| t[0].gelu_erf().unwrap());
     }
 
     #[test]

@@ -181,7 +181,7 @@ impl Module for Block {
         )?;
         let a = self.dense.forward(&a.reshape((b, t, d))?)?;
         let x = (x + a.broadcast_mul(&self.scale1)?)?;
-        let h = self.fc2.forward(&self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?)?;
+        let h = self.fc2.forward(&ops::gelu(&self.fc1.forward(&self.norm2.forward(&x)?)?)?)?;
         x + h.broadcast_mul(&self.scale2)?
     }
 }
