@@ -26,11 +26,65 @@ pub struct Config {
     #[serde(default)]
     pub model: ModelConfig,
     #[serde(default)]
+    pub vla: crate::model::vla::VlaConfig,
+    #[serde(default)]
+    pub train: TrainConfig,
+    #[serde(default)]
+    pub sampling: SamplingConfig,
+    #[serde(default)]
     pub grpo: GrpoConfig,
     #[serde(default)]
     pub codebook: CodebookConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+}
+
+/// Stage 0 / 1 / 2 optimisation and the Stage-1 objective (paper §3.3, §4.1 "Implementation").
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stage0: crate::train::runner::RunConfig,
+    pub stage1: crate::train::runner::RunConfig,
+    pub stage2: crate::train::runner::RunConfig,
+    /// λ of the Stage-1 loss L_token + λ·L_lwm (paper 0.1).
+    pub lambda_lwm: f64,
+    /// Detach the LWM targets inside the MSE (the encoder still trains through the LWM inputs).
+    pub stop_grad_targets: bool,
+    /// Train the LWM encoder and compressor jointly with the VLA (paper: yes, in Stage 1).
+    pub train_lwm: bool,
+    /// Validation clips (0: the whole val split) and batch.
+    pub val_clips: usize,
+    pub val_batch: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stage0: crate::train::runner::RunConfig::default(),
+            stage1: crate::train::runner::RunConfig::default(),
+            stage2: crate::train::runner::RunConfig { lr: 1e-6, ..Default::default() },
+            lambda_lwm: 0.1,
+            stop_grad_targets: true,
+            train_lwm: true,
+            val_clips: 0,
+            val_batch: 16,
+        }
+    }
+}
+
+/// How trajectories are sampled (paper: 6 samples per clip at temperature 0.6, top-p 0.98).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplingConfig {
+    pub temperature: f64,
+    pub top_p: f64,
+    pub samples: usize,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self { temperature: 0.6, top_p: 0.98, samples: 6 }
+    }
 }
 
 /// Dataset sizes and shard layout for `data synth`.
@@ -323,6 +377,9 @@ impl Default for Config {
             grpo: GrpoConfig::default(),
             codebook: CodebookConfig::default(),
             eval: EvalConfig::default(),
+            vla: Default::default(),
+            train: TrainConfig::default(),
+            sampling: SamplingConfig::default(),
         }
     }
 }
@@ -365,6 +422,25 @@ impl Config {
 
     /// Range checks; each message names the key.
     pub fn validate(&self) -> Result<()> {
+        let v = &self.vla;
+        check(v.image_merge > 0, "vla.image_merge", "must be > 0")?;
+        check(
+            v.ego_tokens > 0 && 16 % v.ego_tokens == 0,
+            "vla.ego_tokens",
+            "must divide the 16 history samples",
+        )?;
+        check((1..=6).contains(&v.k), "vla.k", "must be in 1..=6 (1 s blocks within the 6.4 s future)")?;
+        check(v.b >= 1 && v.b <= v.max_branches, "vla.b", "must be in 1..=vla.max_branches")?;
+        let t = &self.train;
+        t.stage0.validate("train.stage0")?;
+        t.stage1.validate("train.stage1")?;
+        t.stage2.validate("train.stage2")?;
+        check(t.lambda_lwm >= 0.0, "train.lambda_lwm", "must be >= 0")?;
+        check(t.val_batch > 0, "train.val_batch", "must be > 0")?;
+        let sm = &self.sampling;
+        check(sm.temperature >= 0.0, "sampling.temperature", "must be >= 0")?;
+        check(sm.top_p > 0.0 && sm.top_p <= 1.0, "sampling.top_p", "must be in (0, 1]")?;
+        check(sm.samples > 0, "sampling.samples", "must be > 0")?;
         let d = &self.data;
         check(d.shard_size > 0, "data.shard_size", "must be > 0")?;
         check(d.train_clips + d.val_clips > 0, "data.train_clips", "no clips requested")?;
