@@ -121,6 +121,47 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Codebook (`lcdrive codebook fit` output) the model's action tokens index (stages 0–2).
+    #[arg(long)]
+    pub codebook: Option<PathBuf>,
+    /// Pretrained LWM directory (`train --stage lwm` output) to start the encoder from.
+    #[arg(long)]
+    pub lwm_dir: Option<PathBuf>,
+    /// Run directory whose newest checkpoint initialises the model (stage 1: the Stage-0 run).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Frozen Stage-0 run that samples the Stage-1 proposal bank (default: `--init`).
+    #[arg(long)]
+    pub teacher: Option<PathBuf>,
+}
+
+impl TrainArgs {
+    fn variant(&self, default: &str) -> Result<crate::model::sequence::Variant> {
+        let v = self.variant.as_deref().unwrap_or(default);
+        crate::model::sequence::Variant::parse(v)
+            .ok_or_else(|| anyhow::anyhow!("--variant `{v}`: expected none, lwm0, latent or text"))
+    }
+
+    fn sft(&self, stage: u8, default_variant: &str) -> Result<()> {
+        let cfg = self.cfg.load()?;
+        let codebook = self.codebook.as_deref().ok_or_else(|| anyhow::anyhow!("--codebook FILE is required"))?;
+        let summary = crate::train::stages::run_sft(
+            &cfg,
+            &crate::train::stages::SftArgs {
+                stage,
+                variant: self.variant(default_variant)?,
+                data: &self.data,
+                out: &self.out,
+                codebook,
+                lwm_dir: self.lwm_dir.as_deref(),
+                init: self.init.as_deref(),
+                teacher: self.teacher.as_deref(),
+                resume: self.resume,
+            },
+        )?;
+        print!("{summary}");
+        Ok(())
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -246,8 +287,8 @@ pub fn run(cli: Cli) -> Result<()> {
                 print!("{}", report.summary());
                 Ok(())
             }
-            Stage::S0 => not_yet("train --stage 0", 7),
-            Stage::S1 => not_yet("train --stage 1", 7),
+            Stage::S0 => a.sft(0, "none"),
+            Stage::S1 => a.sft(1, "latent"),
             Stage::S2 => not_yet("train --stage 2", 8),
         },
         Command::Eval { cfg, data, split, planner, codebook, out, export, limit } => {

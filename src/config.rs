@@ -72,18 +72,18 @@ impl Default for TrainConfig {
     }
 }
 
-/// How trajectories are sampled (paper: 6 samples per clip at temperature 0.6, top-p 0.98).
+/// How tokens are sampled everywhere (eval, the Stage-1 proposal bank, GRPO rollouts): paper
+/// temperature 0.6, top-p 0.98. Samples per clip are `eval.samples`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SamplingConfig {
     pub temperature: f64,
     pub top_p: f64,
-    pub samples: usize,
 }
 
 impl Default for SamplingConfig {
     fn default() -> Self {
-        Self { temperature: 0.6, top_p: 0.98, samples: 6 }
+        Self { temperature: 0.6, top_p: 0.98 }
     }
 }
 
@@ -440,7 +440,6 @@ impl Config {
         let sm = &self.sampling;
         check(sm.temperature >= 0.0, "sampling.temperature", "must be >= 0")?;
         check(sm.top_p > 0.0 && sm.top_p <= 1.0, "sampling.top_p", "must be in (0, 1]")?;
-        check(sm.samples > 0, "sampling.samples", "must be > 0")?;
         let d = &self.data;
         check(d.shard_size > 0, "data.shard_size", "must be > 0")?;
         check(d.train_clips + d.val_clips > 0, "data.train_clips", "no clips requested")?;

@@ -4,7 +4,10 @@
 pub mod checkpoint;
 pub mod grpo;
 pub mod optim;
+pub mod bank;
 pub mod runner;
+pub mod sft;
+pub mod stages;
 
 use std::collections::HashMap;
 use std::path::Path;

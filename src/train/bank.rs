@@ -1,0 +1,151 @@
+//! The Stage-1 proposal bank (paper §3.3, App. A.2): for every training clip the *frozen* Stage-0
+//! model samples B trajectories (temperature 0.6, top-p 0.98); their first K·10 tokens become the
+//! proposal blocks the latent-CoT model imitates. Built once, written to disk, and reused by any
+//! later run whose teacher, data, (K, B), sampling and seed match.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::codebook::Codebook;
+use crate::data::Clip;
+use crate::lwm::LatentWorldModel;
+use crate::model::generate::{generate, GenInputs, LwmSource};
+use crate::model::inputs::{ego_batch, image_batch};
+use crate::model::sampling::Sampler;
+use crate::model::sequence::{Layout, BLOCK};
+use crate::model::vla::Vla;
+
+/// What a bank was built from; a bank is reused only when this matches exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BankMeta {
+    /// sha256 of the teacher checkpoint's weights file.
+    pub teacher_hash: String,
+    pub teacher_variant: String,
+    pub k: usize,
+    pub b: usize,
+    pub temperature: f64,
+    pub top_p: f64,
+    pub seed: u64,
+    /// sha256 over the training clip ids, in order.
+    pub data_hash: String,
+}
+
+pub fn clip_ids_hash(clips: &[Clip]) -> String {
+    let s: String = clips.iter().map(|c| format!("{}\n", c.id)).collect();
+    crate::data::shard::sha256_hex(s.as_bytes())
+}
+
+fn read(path: &Path) -> Result<(BankMeta, Vec<Vec<Vec<u32>>>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = SafeTensors::deserialize(&bytes).with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)?;
+    let meta: BankMeta = serde_json::from_str(
+        header.metadata().as_ref().and_then(|m| m.get("lcdrive_bank")).context("no lcdrive_bank metadata")?,
+    )
+    .with_context(|| format!("{}: bank metadata", path.display()))?;
+    let t = st.tensor("codes").with_context(|| format!("{}: no `codes` tensor", path.display()))?;
+    let s = t.shape();
+    if t.dtype() != Dtype::U32 || s.len() != 3 || s[1] != meta.b || s[2] != meta.k * BLOCK {
+        bail!("{}: `codes` is {:?} {:?}, expected U32 [N, {}, {}]", path.display(), t.dtype(), s, meta.b, meta.k * BLOCK);
+    }
+    let v: Vec<u32> = t.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let per = meta.b * meta.k * BLOCK;
+    let rows = v.chunks(per).map(|c| c.chunks(meta.k * BLOCK).map(|r| r.to_vec()).collect()).collect();
+    Ok((meta, rows))
+}
+
+fn write(path: &Path, meta: &BankMeta, bank: &[Vec<Vec<u32>>]) -> Result<()> {
+    let data: Vec<u8> = bank.iter().flatten().flatten().flat_map(|c| c.to_le_bytes()).collect();
+    let view = TensorView::new(Dtype::U32, vec![bank.len(), meta.b, meta.k * BLOCK], &data)?;
+    let info = HashMap::from([("lcdrive_bank".to_string(), serde_json::to_string(meta)?)]);
+    let bytes = safetensors::serialize([("codes", view)], Some(info))?;
+    crate::fsutil::atomic_write(path, &bytes)
+}
+
+/// Everything needed to sample proposals from the frozen teacher.
+pub struct Teacher<'a> {
+    pub vla: &'a Vla,
+    pub layout: &'a Layout,
+    pub lwm: Option<&'a LatentWorldModel>,
+    pub codebook: &'a Codebook,
+}
+
+/// Load the bank at `path` if its metadata matches `meta`, else build it and write it.
+/// Returns `bank[clip][branch]` = K·10 codes, and whether it was reused.
+pub fn build_or_load(
+    path: &Path,
+    meta: &BankMeta,
+    teacher: &Teacher,
+    clips: &[Clip],
+) -> Result<(Vec<Vec<Vec<u32>>>, bool)> {
+    if path.exists() {
+        match read(path) {
+            Ok((m, bank)) if &m == meta && bank.len() == clips.len() => return Ok((bank, true)),
+            Ok(_) => eprintln!("proposal bank {}: built for another teacher/data/config; rebuilding", path.display()),
+            Err(e) => eprintln!("proposal bank {}: unreadable ({e:#}); rebuilding", path.display()),
+        }
+    }
+    let dev = teacher.vla.device().clone();
+    let pb = indicatif::ProgressBar::new(clips.len() as u64);
+    pb.set_message("proposal bank");
+    let mut bank = Vec::with_capacity(clips.len());
+    for (i, clip) in clips.iter().enumerate() {
+        // One sampler per clip: the bank does not depend on batching or thread count.
+        let mut sampler =
+            Sampler::new(meta.temperature, meta.top_p, crate::rng::rng_for(meta.seed, "proposal-bank", i as u64));
+        let images = image_batch(&[clip], &dev)?;
+        let ego = ego_batch(&[clip], teacher.vla.spec.vla.ego_tokens, &dev)?;
+        let rolls = generate(
+            teacher.vla,
+            &GenInputs {
+                layout: teacher.layout,
+                clips: &[clip],
+                images: &images,
+                ego: &ego,
+                samples: meta.b,
+                source: LwmSource::Gt,
+                lwm: teacher.lwm,
+                code_deltas: &teacher.codebook.deltas,
+            },
+            &mut sampler,
+        )
+        .with_context(|| format!("proposal bank: clip {}", clip.id))?;
+        bank.push(rolls.into_iter().map(|r| r.codes[..meta.k * BLOCK].to_vec()).collect());
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    write(path, meta, &bank)?;
+    Ok((bank, false))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_meta_check() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("bank.safetensors");
+        let meta = BankMeta {
+            teacher_hash: "abc".into(),
+            teacher_variant: "lwm0".into(),
+            k: 2,
+            b: 2,
+            temperature: 0.6,
+            top_p: 0.98,
+            seed: 1,
+            data_hash: "d".into(),
+        };
+        let bank: Vec<Vec<Vec<u32>>> =
+            (0..3).map(|c| (0..2).map(|b| (0..20).map(|j| (c * 100 + b * 20 + j) as u32).collect()).collect()).collect();
+        write(&p, &meta, &bank).unwrap();
+        let (m, back) = read(&p).unwrap();
+        assert_eq!(m, meta);
+        assert_eq!(back, bank);
+    }
+}

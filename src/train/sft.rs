@@ -1,0 +1,262 @@
+//! Supervised stages (paper §3.3): Stage 0 — non-reasoning SFT on the 64 trajectory tokens
+//! (variants `none`, and `lwm0` conditioned on GT LWM_0) — and Stage 1 — the latent-CoT cold
+//! start, teacher-forced on [inputs, LWM_0, R^(1..B), a_1:64] with
+//! L = CE(proposals) + CE(final) + λ·MSE(LWM_0 and every LWM_{t+1}).
+//!
+//! Losses are token means: CE(proposals) averages over the B·K·10 proposal tokens and CE(final)
+//! over the 64 final tokens, so λ means the same thing for any (K, B). The MSE is the mean over
+//! every element of every predicted LWM state.
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor, D};
+
+use super::runner::Objective;
+use crate::codebook::Codebook;
+use crate::data::Clip;
+use crate::geometry::Pose2;
+use crate::lwm::features::{history_window, Window, WindowBatch};
+use crate::lwm::targets::{action_conditioned_targets, BlockRequest};
+use crate::lwm::LatentWorldModel;
+use crate::model::inputs::{ego_batch, image_batch};
+use crate::model::sequence::{Layout, LwmRef, TokenRef, Variant, BLOCK};
+use crate::model::vla::{TeacherInputs, Vla};
+use crate::rng::Rng;
+
+/// GT trajectory tokens of every clip (closed-loop encoding from the t0 pose).
+pub fn gt_codes(codebook: &Codebook, clips: &[Clip]) -> Vec<Vec<u32>> {
+    clips.iter().map(|c| codebook.encode(&Pose2::IDENTITY, &c.future_poses())).collect()
+}
+
+/// Stage-1 knobs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stage1Opts {
+    pub lambda: f64,
+    /// Detach the LWM targets in the MSE (the encoder then learns only through the LWM inputs).
+    pub stop_grad_targets: bool,
+}
+
+/// Teacher-forced SFT objective for `none`, `lwm0` (Stage 0) and `latent` (Stage 1).
+pub struct Sft<'a> {
+    pub vla: &'a Vla,
+    pub lwm: Option<&'a LatentWorldModel>,
+    pub codebook: &'a Codebook,
+    pub layout: Layout,
+    pub train: &'a [Clip],
+    pub val: &'a [Clip],
+    pub train_codes: Vec<Vec<u32>>,
+    pub val_codes: Vec<Vec<u32>>,
+    /// Stage 1: `bank[clip][branch]` = the frozen teacher's first K·10 sampled codes.
+    pub bank: Option<Vec<Vec<Vec<u32>>>>,
+    pub stage1: Stage1Opts,
+    pub val_batch: usize,
+}
+
+/// Per-batch loss parts.
+struct Parts {
+    loss: Tensor,
+    ce_final: f64,
+    ce_prop: Option<f64>,
+    mse_lwm0: Option<f64>,
+    mse_lwm: Option<f64>,
+    acc_final: f64,
+}
+
+impl<'a> Sft<'a> {
+    fn device(&self) -> &Device {
+        self.vla.device()
+    }
+
+    /// GT LWM inputs for `clips` in `layout.lwm_heads` order: `(Bc, states, M, d_lwm)`.
+    fn lwm_inputs(&self, clips: &[&Clip], bank: &[&Vec<Vec<u32>>]) -> Result<Tensor> {
+        let lwm = self.lwm.context("the lwm0/latent variants need the latent world model (--lwm-dir)")?;
+        let dev = self.device();
+        let ws: Vec<Window> = clips.iter().map(|c| history_window(c, lwm.cfg.agents)).collect();
+        let refs: Vec<&Window> = ws.iter().collect();
+        let lwm0 = lwm.encode(&WindowBatch::new(&refs, dev)?)?.unsqueeze(1)?; // (Bc, 1, M, d)
+        let branch_states: Vec<(usize, usize)> = self
+            .layout
+            .lwm_heads
+            .iter()
+            .filter_map(|(_, r)| match r {
+                LwmRef::Branch { b, t } => Some((*b, *t)),
+                LwmRef::Zero => None,
+            })
+            .collect();
+        if branch_states.is_empty() {
+            return Ok(lwm0);
+        }
+        let deltas: Vec<Vec<Vec<Pose2>>> = bank
+            .iter()
+            .map(|bk| {
+                branch_states
+                    .iter()
+                    .map(|&(b, t)| {
+                        bk[b][t * BLOCK..(t + 1) * BLOCK].iter().map(|&c| self.codebook.deltas[c as usize]).collect()
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut reqs = Vec::with_capacity(clips.len() * branch_states.len());
+        for (ci, clip) in clips.iter().enumerate() {
+            for (si, &(_, t)) in branch_states.iter().enumerate() {
+                reqs.push(BlockRequest { clip, block: t, deltas: &deltas[ci][si] });
+            }
+        }
+        let tg = action_conditioned_targets(lwm, &reqs, dev)?;
+        let (_, m, d) = tg.dims3()?;
+        let tg = tg.reshape((clips.len(), branch_states.len(), m, d))?;
+        Ok(Tensor::cat(&[lwm0, tg], 1)?)
+    }
+
+    fn parts(&self, clips: &[&Clip], codes: &[&Vec<u32>], bank: &[&Vec<Vec<u32>>]) -> Result<Parts> {
+        let dev = self.device();
+        let layout = &self.layout;
+        let images = image_batch(clips, dev)?;
+        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, dev)?;
+        let mut ids = Vec::new();
+        for (ci, code) in codes.iter().enumerate() {
+            ids.extend(self.vla.discrete_ids(layout, |r| match r {
+                TokenRef::Final { i } => code[*i],
+                TokenRef::Proposal { b, t, j } => bank[ci][*b][t * BLOCK + j],
+                TokenRef::Text { .. } => unreachable!("text layouts are trained by the text-CoT objective"),
+            }));
+        }
+        let n_disc = ids.len() / clips.len();
+        let discrete = Tensor::from_vec(ids, (clips.len(), n_disc), dev)?;
+        let lwm_in = if layout.spec.variant.uses_lwm() { Some(self.lwm_inputs(clips, bank)?) } else { None };
+        let out = self.vla.teacher_forward(&TeacherInputs {
+            layout,
+            images: &images,
+            ego: &ego,
+            discrete: &discrete,
+            lwm: lwm_in.as_ref(),
+        })?;
+        // Token CE, split into proposal and final positions.
+        let logits = self.vla.action_logits(&out.hidden)?; // (Bc, P, codes)
+        let (bc, p, k) = logits.dims3()?;
+        let lsm = candle_nn::ops::log_softmax(&logits.reshape((bc * p, k))?, D::Minus1)?;
+        let mut targets = Vec::with_capacity(bc * p);
+        for (ci, code) in codes.iter().enumerate() {
+            for (_, r) in &layout.predictions {
+                targets.push(match r {
+                    TokenRef::Final { i } => code[*i],
+                    TokenRef::Proposal { b, t, j } => bank[ci][*b][t * BLOCK + j],
+                    TokenRef::Text { .. } => unreachable!(),
+                });
+            }
+        }
+        let tgt = Tensor::new(targets.clone(), dev)?;
+        let nll = lsm.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?.neg()?.reshape((bc, p))?;
+        let is_final: Vec<bool> = layout.predictions.iter().map(|(_, r)| matches!(r, TokenRef::Final { .. })).collect();
+        let mask = |want: bool| -> Result<Option<Tensor>> {
+            let idx: Vec<u32> = (0..p).filter(|&i| is_final[i] == want).map(|i| i as u32).collect();
+            if idx.is_empty() {
+                return Ok(None);
+            }
+            Ok(Some(nll.index_select(&Tensor::new(idx, dev)?, 1)?.mean_all()?))
+        };
+        let ce_final = mask(true)?.expect("every layout ends with 64 final tokens");
+        let ce_prop = mask(false)?;
+        // Accuracy of the final tokens (argmax), for the log.
+        let pred: Vec<u32> = lsm.argmax(D::Minus1)?.to_vec1()?;
+        let (mut hit, mut tot) = (0usize, 0usize);
+        for (i, (&pv, &tv)) in pred.iter().zip(&targets).enumerate() {
+            if is_final[i % p] {
+                hit += (pv == tv) as usize;
+                tot += 1;
+            }
+        }
+        let mut loss = ce_final.clone();
+        if let Some(cp) = &ce_prop {
+            loss = (loss + cp)?;
+        }
+        let (mut mse_lwm0, mut mse_lwm) = (None, None);
+        if let (Some(pred), Some(tgt)) = (&out.lwm_pred, &lwm_in) {
+            if layout.spec.variant == Variant::Latent {
+                let tgt = if self.stage1.stop_grad_targets { tgt.detach() } else { tgt.clone() };
+                let sq = (pred - &tgt)?.sqr()?; // (Bc, S, M, d)
+                let mse = sq.mean_all()?;
+                mse_lwm0 = Some(sq.narrow(1, 0, 1)?.mean_all()?.to_scalar::<f32>()? as f64);
+                let s = sq.dim(1)?;
+                if s > 1 {
+                    mse_lwm = Some(sq.narrow(1, 1, s - 1)?.mean_all()?.to_scalar::<f32>()? as f64);
+                }
+                loss = (loss + (mse * self.stage1.lambda)?)?;
+            }
+        }
+        Ok(Parts {
+            ce_final: ce_final.to_scalar::<f32>()? as f64,
+            ce_prop: ce_prop.map(|t| t.to_scalar::<f32>().map(|v| v as f64)).transpose()?,
+            mse_lwm0,
+            mse_lwm,
+            acc_final: hit as f64 / tot.max(1) as f64,
+            loss,
+        })
+    }
+
+    fn record(p: &Parts) -> BTreeMap<String, f64> {
+        let mut m = BTreeMap::from([("ce_final".to_string(), p.ce_final), ("acc_final".to_string(), p.acc_final)]);
+        if let Some(v) = p.ce_prop {
+            m.insert("ce_prop".into(), v);
+        }
+        if let Some(v) = p.mse_lwm0 {
+            m.insert("mse_lwm0".into(), v);
+        }
+        if let Some(v) = p.mse_lwm {
+            m.insert("mse_lwm".into(), v);
+        }
+        m
+    }
+
+    fn rows<'b>(
+        &'b self,
+        clips: &'b [Clip],
+        codes: &'b [Vec<u32>],
+        idx: &[usize],
+    ) -> (Vec<&'b Clip>, Vec<&'b Vec<u32>>, Vec<&'b Vec<Vec<u32>>>) {
+        static EMPTY: Vec<Vec<u32>> = Vec::new();
+        let bank: Vec<&Vec<Vec<u32>>> = idx
+            .iter()
+            .map(|&i| self.bank.as_ref().filter(|_| std::ptr::eq(clips, self.train)).map_or(&EMPTY, |b| &b[i]))
+            .collect();
+        (idx.iter().map(|&i| &clips[i]).collect(), idx.iter().map(|&i| &codes[i]).collect(), bank)
+    }
+}
+
+impl<'a> Objective for Sft<'a> {
+    fn loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
+        let (clips, codes, bank) = self.rows(self.train, &self.train_codes, batch);
+        let p = self.parts(&clips, &codes, &bank)?;
+        let m = Self::record(&p);
+        Ok((p.loss, m))
+    }
+
+    /// Validation loss. Stage 1 validates with proposals taken from the val clip's own GT tokens
+    /// (the first K·10 codes for every branch): the val split has no proposal bank.
+    fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
+        let n = self.val.len();
+        let mut sums: BTreeMap<String, f64> = BTreeMap::new();
+        let mut batches = 0usize;
+        let b = self.layout.spec.b;
+        let gt_bank: Vec<Vec<Vec<u32>>> = self.val_codes.iter().map(|c| vec![c.clone(); b.max(1)]).collect();
+        for start in (0..n).step_by(self.val_batch.max(1)) {
+            let idx: Vec<usize> = (start..(start + self.val_batch).min(n)).collect();
+            let clips: Vec<&Clip> = idx.iter().map(|&i| &self.val[i]).collect();
+            let codes: Vec<&Vec<u32>> = idx.iter().map(|&i| &self.val_codes[i]).collect();
+            let bank: Vec<&Vec<Vec<u32>>> = idx.iter().map(|&i| &gt_bank[i]).collect();
+            let p = self.parts(&clips, &codes, &bank)?;
+            *sums.entry("loss".into()).or_default() += p.loss.to_scalar::<f32>()? as f64;
+            for (k, v) in Self::record(&p) {
+                *sums.entry(k).or_default() += v;
+            }
+            batches += 1;
+        }
+        Ok(sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect())
+    }
+
+    fn tokens_per_clip(&self) -> usize {
+        self.layout.len()
+    }
+}

@@ -1,0 +1,278 @@
+//! Stage plumbing shared by Stage 0, 1 and 2 and by model evaluation: build the VLA (+ LWM) from a
+//! config, record in the run directory what the model is (`run.json`), and rebuild a trained model
+//! from a run directory.
+//!
+//! Run directory: `run.json`, `metrics.jsonl`, `checkpoints/step_*/`, and for a Stage-0 run used
+//! as a teacher `proposal_bank/*.safetensors`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use super::bank::{self, BankMeta, Teacher};
+use super::runner::Runner;
+use super::sft::{gt_codes, Sft, Stage1Opts};
+use crate::codebook::Codebook;
+use crate::config::Config;
+use crate::data::{Clip, Dataset};
+use crate::lwm::LatentWorldModel;
+use crate::model::sequence::{Layout, Variant};
+use crate::model::vla::{Vla, VlaSpec};
+
+/// What a run directory holds, written when the run starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunInfo {
+    /// `0`, `1` or `2`.
+    pub stage: String,
+    pub variant: Variant,
+    /// The codebook the model speaks (absolute path) and its data hash.
+    pub codebook: PathBuf,
+    pub codebook_hash: String,
+    /// Image geometry the model was built for.
+    pub images_per_clip: usize,
+    pub image_hw: (usize, usize),
+    /// The full config (TOML) the model was built from.
+    pub config: String,
+    /// The run this one was initialised from, if any.
+    pub init: Option<PathBuf>,
+}
+
+pub const RUN_INFO: &str = "run.json";
+
+impl RunInfo {
+    pub fn read(run: &Path) -> Result<Self> {
+        let p = run.join(RUN_INFO);
+        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {} (is this a run directory?)", p.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
+    }
+
+    pub fn config(&self) -> Result<Config> {
+        Config::from_toml_str(&self.config, "run.json")
+    }
+}
+
+/// A VLA and its LWM in one VarMap (Stage 1 trains both).
+pub struct Model {
+    pub varmap: VarMap,
+    pub vla: Vla,
+    pub lwm: LatentWorldModel,
+}
+
+pub fn device(cfg: &Config) -> Result<Device> {
+    crate::model::device_from_str(&cfg.model.device)
+}
+
+/// Cameras × frames and image size of a split (every clip must match the first).
+pub fn image_geometry(clips: &[Clip], what: &str) -> Result<(usize, (usize, usize))> {
+    let c = clips.first().with_context(|| format!("{what}: no clips"))?;
+    let cam = c.cameras.as_ref().with_context(|| format!("{what}: clip {}: field camera: missing (the VLA needs camera frames)", c.id))?;
+    Ok((cam.cameras * cam.frames, (cam.height, cam.width)))
+}
+
+pub fn spec(cfg: &Config, codes: usize, images_per_clip: usize, image_hw: (usize, usize)) -> VlaSpec {
+    VlaSpec {
+        vla: cfg.vla.clone(),
+        decoder: cfg.model.decoder.clone(),
+        vit: cfg.model.vit.clone(),
+        codes,
+        d_lwm: cfg.lwm.d_lwm,
+        m: cfg.lwm.queries,
+        images_per_clip,
+        image_hw,
+        text_vocab: 0,
+    }
+}
+
+/// Build a fresh model (seeded init) on `dev`.
+pub fn build(cfg: &Config, spec: &VlaSpec, dev: &Device) -> Result<Model> {
+    let varmap = VarMap::new();
+    let vb = crate::train::seeded_varbuilder(&varmap, cfg.seed, dev);
+    let vla = Vla::new(spec, vb.clone())?;
+    let lwm = LatentWorldModel::new(&cfg.lwm, vb.pp(crate::lwm::PREFIX))?;
+    Ok(Model { varmap, vla, lwm })
+}
+
+/// Fill every variable of `varmap` from the newest checkpoint of `run` (names must match).
+pub fn load_weights_from_run(varmap: &VarMap, run: &Path, dev: &Device) -> Result<u64> {
+    let l = super::checkpoint::load_latest(run, dev)?
+        .with_context(|| format!("{}: no checkpoint to load", run.display()))?;
+    for (name, var) in crate::train::sorted_params(varmap) {
+        let key = format!("model/{name}");
+        let t = l.tensors.get(&key).with_context(|| {
+            format!("{}: checkpoint has no `{key}` (trained with another model config?)", l.dir.display())
+        })?;
+        if t.dims() != var.dims() {
+            bail!("{}: `{key}` has shape {:?}, this model {:?} (another model config?)", l.dir.display(), t.dims(), var.dims());
+        }
+        var.set(&t.to_device(dev)?)?;
+    }
+    Ok(l.state.step)
+}
+
+/// Rebuild a trained model from its run directory (the config it was trained with, not the
+/// current one) with the newest checkpoint's weights.
+pub fn load_run(run: &Path, dev: &Device) -> Result<(Model, RunInfo, Codebook)> {
+    let info = RunInfo::read(run)?;
+    let cfg = info.config()?;
+    let cb = Codebook::load(&info.codebook)?;
+    if cb.meta.data_hash != info.codebook_hash {
+        bail!("{}: codebook {} changed since the run was trained", run.display(), info.codebook.display());
+    }
+    let m = build(&cfg, &spec(&cfg, cb.k(), info.images_per_clip, info.image_hw), dev)?;
+    load_weights_from_run(&m.varmap, run, dev)?;
+    Ok((m, info, cb))
+}
+
+/// Everything `lcdrive train --stage 0|1` is given.
+pub struct SftArgs<'a> {
+    /// 0 or 1.
+    pub stage: u8,
+    pub variant: Variant,
+    pub data: &'a Path,
+    pub out: &'a Path,
+    pub codebook: &'a Path,
+    /// Pretrained LWM (`train --stage lwm` output); without it the LWM starts from scratch.
+    pub lwm_dir: Option<&'a Path>,
+    /// Initialise from this run's newest checkpoint (Stage 1: the Stage-0 run).
+    pub init: Option<&'a Path>,
+    /// The frozen Stage-0 run that samples the proposal bank (Stage 1; defaults to `init`).
+    pub teacher: Option<&'a Path>,
+    pub resume: bool,
+}
+
+/// Load train and val clips (val truncated to `train.val_clips` when > 0).
+pub fn load_data(cfg: &Config, data: &Path) -> Result<(Vec<Clip>, Vec<Clip>)> {
+    let ds = Dataset::open(data)?;
+    let train = ds.load_split("train")?;
+    let mut val = ds.load_split("val")?;
+    if cfg.train.val_clips > 0 {
+        val.truncate(cfg.train.val_clips);
+    }
+    Ok((train, val))
+}
+
+/// Train Stage 0 (`none`, `lwm0`) or Stage 1 (`latent`). Returns a short summary.
+pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
+    let (stage_name, run_cfg) = match (a.stage, a.variant) {
+        (0, Variant::None | Variant::Lwm0) => ("0", &cfg.train.stage0),
+        (1, Variant::Latent) => ("1", &cfg.train.stage1),
+        (0, v) | (1, v) => bail!("stage {} does not train variant `{}` (stage 0: none | lwm0; stage 1: latent)", a.stage, v.name()),
+        (s, _) => bail!("run_sft: stage {s}"),
+    };
+    run_cfg.validate(&format!("train.stage{stage_name}"))?;
+    if a.stage == 1 && a.init.is_none() {
+        bail!("stage 1 starts from a Stage-0 model: pass --init RUN_DIR");
+    }
+    let dev = device(cfg)?;
+    let (train, val) = load_data(cfg, a.data)?;
+    let (images_per_clip, image_hw) = image_geometry(&train, "train split")?;
+    let cb = Codebook::load(a.codebook)?;
+    let spec = spec(cfg, cb.k(), images_per_clip, image_hw);
+    let model = build(cfg, &spec, &dev)?;
+    if let Some(dir) = a.lwm_dir {
+        let saved = LatentWorldModel::load_config(dir)?;
+        let arch = |c: &crate::config::LwmConfig| {
+            (c.d_lwm, c.agents, c.queries, c.mlp_blocks, c.compressor_layers, c.heads, c.ffn_mult)
+        };
+        if arch(&saved) != arch(&cfg.lwm) {
+            bail!(
+                "{}: the pretrained LWM has (d_lwm, agents, queries, mlp_blocks, compressor_layers, heads, \
+                 ffn_mult) = {:?}, this run's [lwm] {:?}",
+                dir.display(),
+                arch(&saved),
+                arch(&cfg.lwm)
+            );
+        }
+        LatentWorldModel::load_weights(dir, &model.varmap)?;
+    }
+    if let Some(init) = a.init {
+        let step = load_weights_from_run(&model.varmap, init, &dev)?;
+        eprintln!("initialised from {} (step {step})", init.display());
+    }
+    std::fs::create_dir_all(a.out)?;
+    let info = RunInfo {
+        stage: stage_name.into(),
+        variant: a.variant,
+        codebook: std::fs::canonicalize(a.codebook)?,
+        codebook_hash: cb.meta.data_hash.clone(),
+        images_per_clip,
+        image_hw,
+        config: toml::to_string(cfg)?,
+        init: a.init.map(std::fs::canonicalize).transpose()?,
+    };
+    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&info)?.as_bytes())?;
+
+    let layout = spec.layout_spec(a.variant, 0).build(&spec.vocab());
+    let mut bank_note = String::new();
+    let bank = if a.stage == 1 {
+        let (bank, path, reused) = proposal_bank(cfg, a, &train, &dev)?;
+        bank_note = format!("  proposal bank {} {}\n", if reused { "reused:" } else { "built:" }, path.display());
+        Some(bank)
+    } else {
+        None
+    };
+    let mut params = crate::train::sorted_params(&model.varmap);
+    if !cfg.train.train_lwm {
+        params.retain(|(n, _)| !n.starts_with(&format!("{}.", crate::lwm::PREFIX)));
+    }
+    let mut obj = Sft {
+        vla: &model.vla,
+        lwm: if a.variant.uses_lwm() { Some(&model.lwm) } else { None },
+        codebook: &cb,
+        layout,
+        train: &train,
+        val: &val,
+        train_codes: gt_codes(&cb, &train),
+        val_codes: gt_codes(&cb, &val),
+        bank,
+        stage1: Stage1Opts { lambda: cfg.train.lambda_lwm, stop_grad_targets: cfg.train.stop_grad_targets },
+        val_batch: cfg.train.val_batch,
+    };
+    let stage = format!("{stage_name}-{}", a.variant.name());
+    let mut runner = Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?;
+    let v = runner.run(&mut obj)?;
+    let mut s = format!("stage {stage}: {} steps on {} clips → {}\n{bank_note}", runner.step, train.len(), a.out.display());
+    for (k, x) in &v {
+        s.push_str(&format!("  val {k}: {x:.4}\n"));
+    }
+    Ok(s)
+}
+
+/// The Stage-1 proposal bank: B samples per training clip from the frozen teacher run, stored
+/// in the teacher's run directory (reused by every Stage-1 run with the same teacher, data, B,
+/// sampling and seed; K only slices it).
+fn proposal_bank(cfg: &Config, a: &SftArgs, train: &[Clip], dev: &Device) -> Result<(Vec<Vec<Vec<u32>>>, PathBuf, bool)> {
+    let teacher_dir = a.teacher.or(a.init).expect("checked: stage 1 has --init");
+    let (tm, tinfo, tcb) = load_run(teacher_dir, dev)?;
+    if tinfo.variant == Variant::Latent {
+        bail!("{}: the proposal teacher must be a non-reasoning Stage-0 run (none | lwm0)", teacher_dir.display());
+    }
+    let latest = super::checkpoint::list(teacher_dir)?.last().copied().context("teacher has no checkpoint")?;
+    let wpath = super::checkpoint::checkpoints_dir(teacher_dir).join(format!("step_{latest:07}")).join("weights.safetensors");
+    let teacher_hash = crate::data::shard::sha256_hex(&std::fs::read(&wpath)?);
+    let meta = BankMeta {
+        teacher_hash,
+        teacher_variant: tinfo.variant.name().into(),
+        k: crate::model::sequence::TRAJ_LEN / crate::model::sequence::BLOCK,
+        b: cfg.vla.b,
+        temperature: cfg.sampling.temperature,
+        top_p: cfg.sampling.top_p,
+        seed: cfg.seed,
+        data_hash: bank::clip_ids_hash(train),
+    };
+    let key = crate::data::shard::sha256_hex(serde_json::to_string(&meta)?.as_bytes());
+    let path = teacher_dir.join("proposal_bank").join(format!("{}.safetensors", &key[..16]));
+    let tspec = tm.vla.spec.clone();
+    let tlayout: Layout = tspec.layout_spec(tinfo.variant, 0).build(&tspec.vocab());
+    let (bank, reused) = bank::build_or_load(
+        &path,
+        &meta,
+        &Teacher { vla: &tm.vla, layout: &tlayout, lwm: Some(&tm.lwm), codebook: &tcb },
+        train,
+    )?;
+    Ok((bank, path, reused))
+}
