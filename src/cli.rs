@@ -144,7 +144,8 @@ impl TrainArgs {
 
     fn sft(&self, stage: u8, default_variant: &str) -> Result<()> {
         let cfg = self.cfg.load()?;
-        let codebook = self.codebook.as_deref().ok_or_else(|| anyhow::anyhow!("--codebook FILE is required"))?;
+        let codebook =
+            self.codebook.as_deref().ok_or_else(|| anyhow::anyhow!("--codebook FILE is required"))?;
         let summary = crate::train::stages::run_sft(
             &cfg,
             &crate::train::stages::SftArgs {

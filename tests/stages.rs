@@ -41,7 +41,9 @@ fn losses(run: &Path, key: &str) -> Vec<f64> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64()))
+        .filter_map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64())
+        })
         .collect()
 }
 
@@ -50,7 +52,8 @@ fn stage0_and_stage1_train_and_reuse_the_bank() {
     let root = tempfile::tempdir().unwrap();
     let data = root.path().join("data");
     dataset(&data);
-    let cfg = Config::load(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")), &[]).unwrap();
+    let cfg =
+        Config::load(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")), &[]).unwrap();
     let train = lcdrive::data::Dataset::open(&data).unwrap().load_split("train").unwrap();
     let cb = Codebook::fit(&training_deltas(&train), &cfg.codebook, cfg.seed).unwrap();
     let cb_path = root.path().join("codebook.safetensors");
@@ -98,7 +101,17 @@ fn stage0_and_stage1_train_and_reuse_the_bank() {
     let out = root.path().join("bad");
     let err = run_sft(
         &cfg,
-        &SftArgs { stage: 0, variant: Variant::Latent, data: &data, out: &out, codebook: &cb_path, lwm_dir: None, init: None, teacher: None, resume: false },
+        &SftArgs {
+            stage: 0,
+            variant: Variant::Latent,
+            data: &data,
+            out: &out,
+            codebook: &cb_path,
+            lwm_dir: None,
+            init: None,
+            teacher: None,
+            resume: false,
+        },
     )
     .unwrap_err();
     assert!(format!("{err:#}").contains("variant"), "{err:#}");

@@ -42,7 +42,8 @@ pub fn clip_ids_hash(clips: &[Clip]) -> String {
 
 fn read(path: &Path) -> Result<(BankMeta, Vec<Vec<Vec<u32>>>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let st = SafeTensors::deserialize(&bytes).with_context(|| format!("{}: not a safetensors file", path.display()))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{}: not a safetensors file", path.display()))?;
     let (_, header) = SafeTensors::read_metadata(&bytes)?;
     let meta: BankMeta = serde_json::from_str(
         header.metadata().as_ref().and_then(|m| m.get("lcdrive_bank")).context("no lcdrive_bank metadata")?,
@@ -51,9 +52,17 @@ fn read(path: &Path) -> Result<(BankMeta, Vec<Vec<Vec<u32>>>)> {
     let t = st.tensor("codes").with_context(|| format!("{}: no `codes` tensor", path.display()))?;
     let s = t.shape();
     if t.dtype() != Dtype::U32 || s.len() != 3 || s[1] != meta.b || s[2] != meta.k * BLOCK {
-        bail!("{}: `codes` is {:?} {:?}, expected U32 [N, {}, {}]", path.display(), t.dtype(), s, meta.b, meta.k * BLOCK);
+        bail!(
+            "{}: `codes` is {:?} {:?}, expected U32 [N, {}, {}]",
+            path.display(),
+            t.dtype(),
+            s,
+            meta.b,
+            meta.k * BLOCK
+        );
     }
-    let v: Vec<u32> = t.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let v: Vec<u32> =
+        t.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     let per = meta.b * meta.k * BLOCK;
     let rows = v.chunks(per).map(|c| c.chunks(meta.k * BLOCK).map(|r| r.to_vec()).collect()).collect();
     Ok((meta, rows))
@@ -86,7 +95,10 @@ pub fn build_or_load(
     if path.exists() {
         match read(path) {
             Ok((m, bank)) if &m == meta && bank.len() == clips.len() => return Ok((bank, true)),
-            Ok(_) => eprintln!("proposal bank {}: built for another teacher/data/config; rebuilding", path.display()),
+            Ok(_) => eprintln!(
+                "proposal bank {}: built for another teacher/data/config; rebuilding",
+                path.display()
+            ),
             Err(e) => eprintln!("proposal bank {}: unreadable ({e:#}); rebuilding", path.display()),
         }
     }
@@ -96,8 +108,11 @@ pub fn build_or_load(
     let mut bank = Vec::with_capacity(clips.len());
     for (i, clip) in clips.iter().enumerate() {
         // One sampler per clip: the bank does not depend on batching or thread count.
-        let mut sampler =
-            Sampler::new(meta.temperature, meta.top_p, crate::rng::rng_for(meta.seed, "proposal-bank", i as u64));
+        let mut sampler = Sampler::new(
+            meta.temperature,
+            meta.top_p,
+            crate::rng::rng_for(meta.seed, "proposal-bank", i as u64),
+        );
         let images = image_batch(&[clip], &dev)?;
         let ego = ego_batch(&[clip], teacher.vla.spec.vla.ego_tokens, &dev)?;
         let rolls = generate(
@@ -141,8 +156,9 @@ mod tests {
             seed: 1,
             data_hash: "d".into(),
         };
-        let bank: Vec<Vec<Vec<u32>>> =
-            (0..3).map(|c| (0..2).map(|b| (0..20).map(|j| (c * 100 + b * 20 + j) as u32).collect()).collect()).collect();
+        let bank: Vec<Vec<Vec<u32>>> = (0..3)
+            .map(|c| (0..2).map(|b| (0..20).map(|j| (c * 100 + b * 20 + j) as u32).collect()).collect())
+            .collect();
         write(&p, &meta, &bank).unwrap();
         let (m, back) = read(&p).unwrap();
         assert_eq!(m, meta);

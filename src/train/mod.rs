@@ -1,10 +1,10 @@
 //! Training: shared infrastructure that every stage (`lwm`, 0, 1, 2) trains through — seeded
 //! parameter initialisation, parameters in a stable (name-sorted) order, atomic safetensors
 //! save/load of parameters, the optimiser ([`optim`]) and run checkpoints ([`checkpoint`]).
+pub mod bank;
 pub mod checkpoint;
 pub mod grpo;
 pub mod optim;
-pub mod bank;
 pub mod runner;
 pub mod sft;
 pub mod stages;

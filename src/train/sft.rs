@@ -93,7 +93,10 @@ impl<'a> Sft<'a> {
                 branch_states
                     .iter()
                     .map(|&(b, t)| {
-                        bk[b][t * BLOCK..(t + 1) * BLOCK].iter().map(|&c| self.codebook.deltas[c as usize]).collect()
+                        bk[b][t * BLOCK..(t + 1) * BLOCK]
+                            .iter()
+                            .map(|&c| self.codebook.deltas[c as usize])
+                            .collect()
                     })
                     .collect()
             })
@@ -149,7 +152,8 @@ impl<'a> Sft<'a> {
         }
         let tgt = Tensor::new(targets.clone(), dev)?;
         let nll = lsm.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?.neg()?.reshape((bc, p))?;
-        let is_final: Vec<bool> = layout.predictions.iter().map(|(_, r)| matches!(r, TokenRef::Final { .. })).collect();
+        let is_final: Vec<bool> =
+            layout.predictions.iter().map(|(_, r)| matches!(r, TokenRef::Final { .. })).collect();
         let mask = |want: bool| -> Result<Option<Tensor>> {
             let idx: Vec<u32> = (0..p).filter(|&i| is_final[i] == want).map(|i| i as u32).collect();
             if idx.is_empty() {
@@ -197,7 +201,8 @@ impl<'a> Sft<'a> {
     }
 
     fn record(p: &Parts) -> BTreeMap<String, f64> {
-        let mut m = BTreeMap::from([("ce_final".to_string(), p.ce_final), ("acc_final".to_string(), p.acc_final)]);
+        let mut m =
+            BTreeMap::from([("ce_final".to_string(), p.ce_final), ("acc_final".to_string(), p.acc_final)]);
         if let Some(v) = p.ce_prop {
             m.insert("ce_prop".into(), v);
         }
@@ -219,7 +224,9 @@ impl<'a> Sft<'a> {
         static EMPTY: Vec<Vec<u32>> = Vec::new();
         let bank: Vec<&Vec<Vec<u32>>> = idx
             .iter()
-            .map(|&i| self.bank.as_ref().filter(|_| std::ptr::eq(clips, self.train)).map_or(&EMPTY, |b| &b[i]))
+            .map(|&i| {
+                self.bank.as_ref().filter(|_| std::ptr::eq(clips, self.train)).map_or(&EMPTY, |b| &b[i])
+            })
             .collect();
         (idx.iter().map(|&i| &clips[i]).collect(), idx.iter().map(|&i| &codes[i]).collect(), bank)
     }

@@ -46,7 +46,8 @@ pub const RUN_INFO: &str = "run.json";
 impl RunInfo {
     pub fn read(run: &Path) -> Result<Self> {
         let p = run.join(RUN_INFO);
-        let text = std::fs::read_to_string(&p).with_context(|| format!("reading {} (is this a run directory?)", p.display()))?;
+        let text = std::fs::read_to_string(&p)
+            .with_context(|| format!("reading {} (is this a run directory?)", p.display()))?;
         serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
     }
 
@@ -69,7 +70,9 @@ pub fn device(cfg: &Config) -> Result<Device> {
 /// Cameras × frames and image size of a split (every clip must match the first).
 pub fn image_geometry(clips: &[Clip], what: &str) -> Result<(usize, (usize, usize))> {
     let c = clips.first().with_context(|| format!("{what}: no clips"))?;
-    let cam = c.cameras.as_ref().with_context(|| format!("{what}: clip {}: field camera: missing (the VLA needs camera frames)", c.id))?;
+    let cam = c.cameras.as_ref().with_context(|| {
+        format!("{what}: clip {}: field camera: missing (the VLA needs camera frames)", c.id)
+    })?;
     Ok((cam.cameras * cam.frames, (cam.height, cam.width)))
 }
 
@@ -106,7 +109,12 @@ pub fn load_weights_from_run(varmap: &VarMap, run: &Path, dev: &Device) -> Resul
             format!("{}: checkpoint has no `{key}` (trained with another model config?)", l.dir.display())
         })?;
         if t.dims() != var.dims() {
-            bail!("{}: `{key}` has shape {:?}, this model {:?} (another model config?)", l.dir.display(), t.dims(), var.dims());
+            bail!(
+                "{}: `{key}` has shape {:?}, this model {:?} (another model config?)",
+                l.dir.display(),
+                t.dims(),
+                var.dims()
+            );
         }
         var.set(&t.to_device(dev)?)?;
     }
@@ -160,7 +168,11 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let (stage_name, run_cfg) = match (a.stage, a.variant) {
         (0, Variant::None | Variant::Lwm0) => ("0", &cfg.train.stage0),
         (1, Variant::Latent) => ("1", &cfg.train.stage1),
-        (0, v) | (1, v) => bail!("stage {} does not train variant `{}` (stage 0: none | lwm0; stage 1: latent)", a.stage, v.name()),
+        (0, v) | (1, v) => bail!(
+            "stage {} does not train variant `{}` (stage 0: none | lwm0; stage 1: latent)",
+            a.stage,
+            v.name()
+        ),
         (s, _) => bail!("run_sft: stage {s}"),
     };
     run_cfg.validate(&format!("train.stage{stage_name}"))?;
@@ -210,7 +222,8 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let mut bank_note = String::new();
     let bank = if a.stage == 1 {
         let (bank, path, reused) = proposal_bank(cfg, a, &train, &dev)?;
-        bank_note = format!("  proposal bank {} {}\n", if reused { "reused:" } else { "built:" }, path.display());
+        bank_note =
+            format!("  proposal bank {} {}\n", if reused { "reused:" } else { "built:" }, path.display());
         Some(bank)
     } else {
         None
@@ -235,7 +248,12 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let stage = format!("{stage_name}-{}", a.variant.name());
     let mut runner = Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?;
     let v = runner.run(&mut obj)?;
-    let mut s = format!("stage {stage}: {} steps on {} clips → {}\n{bank_note}", runner.step, train.len(), a.out.display());
+    let mut s = format!(
+        "stage {stage}: {} steps on {} clips → {}\n{bank_note}",
+        runner.step,
+        train.len(),
+        a.out.display()
+    );
     for (k, x) in &v {
         s.push_str(&format!("  val {k}: {x:.4}\n"));
     }
@@ -245,14 +263,25 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
 /// The Stage-1 proposal bank: B samples per training clip from the frozen teacher run, stored
 /// in the teacher's run directory (reused by every Stage-1 run with the same teacher, data, B,
 /// sampling and seed; K only slices it).
-fn proposal_bank(cfg: &Config, a: &SftArgs, train: &[Clip], dev: &Device) -> Result<(Vec<Vec<Vec<u32>>>, PathBuf, bool)> {
+fn proposal_bank(
+    cfg: &Config,
+    a: &SftArgs,
+    train: &[Clip],
+    dev: &Device,
+) -> Result<(Vec<Vec<Vec<u32>>>, PathBuf, bool)> {
     let teacher_dir = a.teacher.or(a.init).expect("checked: stage 1 has --init");
     let (tm, tinfo, tcb) = load_run(teacher_dir, dev)?;
     if tinfo.variant == Variant::Latent {
-        bail!("{}: the proposal teacher must be a non-reasoning Stage-0 run (none | lwm0)", teacher_dir.display());
+        bail!(
+            "{}: the proposal teacher must be a non-reasoning Stage-0 run (none | lwm0)",
+            teacher_dir.display()
+        );
     }
-    let latest = super::checkpoint::list(teacher_dir)?.last().copied().context("teacher has no checkpoint")?;
-    let wpath = super::checkpoint::checkpoints_dir(teacher_dir).join(format!("step_{latest:07}")).join("weights.safetensors");
+    let latest =
+        super::checkpoint::list(teacher_dir)?.last().copied().context("teacher has no checkpoint")?;
+    let wpath = super::checkpoint::checkpoints_dir(teacher_dir)
+        .join(format!("step_{latest:07}"))
+        .join("weights.safetensors");
     let teacher_hash = crate::data::shard::sha256_hex(&std::fs::read(&wpath)?);
     let meta = BankMeta {
         teacher_hash,
