@@ -10,10 +10,13 @@ use rayon::prelude::*;
 
 use crate::config::Config;
 use crate::data::clip::{Clip, Scenario, T0};
+use crate::data::CameraFrames;
 use crate::data::{Manifest, ShardWriter};
+use crate::geometry::Pose2;
 use crate::rng::rng_for;
+use crate::world::render::{camera_for, render_camera};
 use crate::world::scenarios;
-use crate::world::scene::CameraKind;
+use crate::world::scene::{CameraKind, Scene};
 use crate::world::sim::{to_clip, World};
 
 /// The scenario of each clip of a split: `general_fraction` General Driving, the rest split evenly
@@ -52,13 +55,20 @@ pub fn synth_clip(cfg: &Config, scenario: Scenario, index: u64, id: String) -> C
     clip
 }
 
-/// Camera frames (wide, tele) for the recorded scenes. The rasterizer (`world::render`) is not
-/// on this branch yet, so no frames are produced; clips say so with `cameras: None`.
-fn render_cameras(
-    _cfg: &Config,
-    _scenes: &[(crate::world::scene::Scene, crate::geometry::Pose2)],
-) -> Option<crate::data::CameraFrames> {
-    None
+/// Camera frames `[camera, frame, H, W, 3]` (wide then tele, oldest frame first) of the scenes
+/// recorded at t0 − (frames − 1)·0.1 s … t0; `None` when cameras are disabled.
+fn render_cameras(cfg: &Config, scenes: &[(Scene, Pose2)]) -> Option<CameraFrames> {
+    if !cfg.camera.enabled || scenes.is_empty() {
+        return None;
+    }
+    let c = &cfg.camera;
+    let mut pixels = Vec::with_capacity(2 * scenes.len() * c.width * c.height * 3);
+    for kind in CameraKind::ALL {
+        for (scene, ego) in scenes {
+            pixels.extend(render_camera(scene, &camera_for(kind, *ego, c)));
+        }
+    }
+    Some(CameraFrames { cameras: 2, frames: scenes.len(), height: c.height, width: c.width, pixels })
 }
 
 fn fill_rationale(
@@ -168,5 +178,26 @@ mod tests {
         for s in &Scenario::ALL[1..] {
             assert_eq!(p.iter().filter(|&&x| x == *s).count(), 50, "{s}");
         }
+    }
+}
+
+#[cfg(test)]
+mod camera_tests {
+    use super::*;
+
+    #[test]
+    fn clips_carry_both_cameras_for_each_frame() {
+        let mut cfg = Config::default();
+        cfg.camera.width = 32;
+        cfg.camera.height = 20;
+        cfg.camera.frames = 3;
+        let c = synth_clip(&cfg, Scenario::LeadVehicleFollowing, 7, "c".into());
+        let cam = c.cameras.as_ref().expect("cameras enabled");
+        assert_eq!((cam.cameras, cam.frames, cam.height, cam.width), (2, 3, 20, 32));
+        // Frames differ over time (the world moves) and between the two lenses.
+        assert_ne!(cam.frame(0, 0), cam.frame(0, 2));
+        assert_ne!(cam.frame(0, 2), cam.frame(1, 2));
+        cfg.camera.enabled = false;
+        assert!(synth_clip(&cfg, Scenario::LeadVehicleFollowing, 7, "c".into()).cameras.is_none());
     }
 }
