@@ -10,8 +10,8 @@ pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 const MASKED: f64 = -1e9;
 
 /// A linear layer applied to the last axis of any-rank input as ONE 2-D matmul (candle's
-/// `Linear` runs rank-3/4 input as many small batched matmuls against a broadcast weight, which
-/// was ~10× slower here for the [B, N, T, d] agent features).
+/// `Linear` runs rank-3/4 input as batched matmuls against a broadcast weight: 1.3× slower
+/// forward + backward on the [B, N, T, d] agent features, BENCHMARKS.md).
 #[derive(Debug, Clone)]
 pub struct Dense(Linear);
 
