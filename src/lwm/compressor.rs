@@ -43,9 +43,15 @@ impl Compressor {
         })
     }
 
-    /// `agents [B, N, d]`, `agent_valid [B, N]` → LWM tokens `[B, M, d]`.
+    /// `agents [B, S, d]`, `agent_valid [B, S]` (S ≤ N slots, nearest first) → LWM tokens
+    /// `[B, M, d]`.
     pub fn forward(&self, agents: &Tensor, agent_valid: &Tensor) -> Result<Tensor> {
-        let b = agents.dim(0)?;
+        let (b, s, _) = agents.dims3()?;
+        let n = self.agent_pos.dim(0)?;
+        if s > n {
+            candle_core::bail!("Compressor: {s} agent slots, configured for at most {n}");
+        }
+        let agent_pos = self.agent_pos.narrow(0, 0, s)?;
         let (m, d) = self.queries.dims2()?;
         let l = &self.layer;
         // Agent tokens are not updated across layers, so their keys/values are computed once.
@@ -53,7 +59,7 @@ impl Compressor {
         let kv = l
             .norm_kv
             .forward(agents)?
-            .broadcast_add(&self.agent_pos)?
+            .broadcast_add(&agent_pos)?
             .broadcast_mul(&agent_valid.unsqueeze(2)?)?;
         let mut x = self.queries.broadcast_as((b, m, d))?.contiguous()?;
         for _ in 0..self.layers {

@@ -41,7 +41,7 @@ impl AgentEncoder {
         })
     }
 
-    /// Agent tokens `[B, N, d]`; padding agents come out exactly zero.
+    /// Agent tokens `[B, S, d]` (S = the batch's agent slots); padding agents come out exactly zero.
     pub fn forward(&self, w: &WindowBatch) -> Result<Tensor> {
         let (b, n, t, _) = w.feats.dims4()?;
         let d = self.d;

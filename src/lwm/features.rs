@@ -142,38 +142,53 @@ pub fn history_window(clip: &Clip, n: usize) -> Window {
     build_window(&clip.agents, &steps, &[Pose2::IDENTITY; WINDOW], n)
 }
 
-/// A batch of windows as tensors.
+/// A batch of windows as tensors, padded only to the most agents any window of the batch has
+/// (at least 1), not to N: padding is masked and changes nothing, so it is not computed.
 pub struct WindowBatch {
-    /// `[B, N, WINDOW, FEATS]`.
+    /// `[B, S, WINDOW, FEATS]` with S = [`WindowBatch::slots`] ≤ N.
     pub feats: Tensor,
-    /// `[B, N, WINDOW]` (f32 0/1).
+    /// `[B, S, WINDOW]` (f32 0/1).
     pub step_valid: Tensor,
-    /// `[B, N]` (u32).
+    /// `[B, S]` (u32).
     pub class: Tensor,
-    /// `[B, N]` (f32 0/1).
+    /// `[B, S]` (f32 0/1).
     pub agent_valid: Tensor,
 }
 
 impl WindowBatch {
-    /// Stack windows (all with the same N).
+    /// Stack windows (all built with the same N).
     pub fn new(windows: &[&Window], dev: &Device) -> Result<Self> {
         let b = windows.len();
         let n = windows.first().map_or(0, |w| w.n);
         if windows.iter().any(|w| w.n != n) {
             candle_core::bail!("WindowBatch: windows with different agent counts");
         }
-        let cat_f =
-            |f: fn(&Window) -> &[f32]| windows.iter().flat_map(|w| f(w).iter().copied()).collect::<Vec<_>>();
+        let s = Self::slots_for(windows);
+        let take = |f: fn(&Window) -> &[f32], per: usize| {
+            windows.iter().flat_map(|w| f(w)[..s * per].iter().copied()).collect::<Vec<_>>()
+        };
         Ok(Self {
-            feats: Tensor::from_vec(cat_f(|w| &w.feats), (b, n, WINDOW, FEATS), dev)?,
-            step_valid: Tensor::from_vec(cat_f(|w| &w.step_valid), (b, n, WINDOW), dev)?,
+            feats: Tensor::from_vec(take(|w| &w.feats, WINDOW * FEATS), (b, s, WINDOW, FEATS), dev)?,
+            step_valid: Tensor::from_vec(take(|w| &w.step_valid, WINDOW), (b, s, WINDOW), dev)?,
             class: Tensor::from_vec(
-                windows.iter().flat_map(|w| w.class.iter().copied()).collect(),
-                (b, n),
+                windows.iter().flat_map(|w| w.class[..s].iter().copied()).collect(),
+                (b, s),
                 dev,
             )?,
-            agent_valid: Tensor::from_vec(cat_f(|w| &w.agent_valid), (b, n), dev)?,
+            agent_valid: Tensor::from_vec(take(|w| &w.agent_valid, 1), (b, s), dev)?,
         })
+    }
+
+    /// Agent slots a batch of these windows keeps: the most present agents, at least 1 and at
+    /// most N.
+    pub fn slots_for(windows: &[&Window]) -> usize {
+        let n = windows.first().map_or(1, |w| w.n);
+        windows.iter().map(|w| w.present()).max().unwrap_or(0).clamp(1, n.max(1))
+    }
+
+    /// Agent slots kept.
+    pub fn slots(&self) -> usize {
+        self.feats.dims()[1]
     }
 
     pub fn len(&self) -> usize {

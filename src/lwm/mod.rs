@@ -41,7 +41,7 @@ impl LatentWorldModel {
         })
     }
 
-    /// Agent tokens `[B, N, d]` and LWM tokens `[B, M, d]`.
+    /// Agent tokens `[B, S, d]` (S = `w.slots()`) and LWM tokens `[B, M, d]`.
     pub fn forward(&self, w: &WindowBatch) -> candle_core::Result<(Tensor, Tensor)> {
         let agents = self.encoder.forward(w)?;
         let lwm = self.compressor.forward(&agents, &w.agent_valid)?;

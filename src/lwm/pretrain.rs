@@ -133,8 +133,8 @@ impl ForecastHead {
         })
     }
 
-    /// `agents [B, N, d]`, `lwm [B, M, d]`, `ego [B, EGO_IN]` → agent displacements
-    /// `[B, N, H, 2]` and ego positions `[B, H, 2]`, both in units of [`DISP_SCALE`].
+    /// `agents [B, S, d]`, `lwm [B, M, d]`, `ego [B, EGO_IN]` → agent displacements
+    /// `[B, S, H, 2]` and ego positions `[B, H, 2]`, both in units of [`DISP_SCALE`].
     pub fn forward(
         &self,
         agents: &Tensor,
@@ -163,17 +163,21 @@ pub struct ForecastBatch {
 impl ForecastBatch {
     pub fn new(samples: &[&ForecastSample], h: usize, dev: &Device) -> candle_core::Result<Self> {
         let b = samples.len();
-        let n = samples.first().map_or(0, |s| s.window.n);
-        let cat = |f: fn(&ForecastSample) -> &Vec<f32>, scale: f64| -> Vec<f32> {
-            samples.iter().flat_map(|s| f(s).iter().map(move |&v| (v as f64 / scale) as f32)).collect()
-        };
         let windows: Vec<&Window> = samples.iter().map(|s| &s.window).collect();
+        // Agent targets follow the batch's agent slots (see `WindowBatch`).
+        let n = WindowBatch::slots_for(&windows);
+        let cat = |f: fn(&ForecastSample) -> &Vec<f32>, keep: usize, scale: f64| -> Vec<f32> {
+            samples
+                .iter()
+                .flat_map(|s| f(s)[..keep].iter().map(move |&v| (v as f64 / scale) as f32))
+                .collect()
+        };
         Ok(Self {
             windows: WindowBatch::new(&windows, dev)?,
-            ego_in: Tensor::from_vec(cat(|s| &s.ego_in, 1.0), (b, EGO_IN), dev)?,
-            target: Tensor::from_vec(cat(|s| &s.target, DISP_SCALE), (b, n, h, 2), dev)?,
-            target_valid: Tensor::from_vec(cat(|s| &s.target_valid, 1.0), (b, n, h), dev)?,
-            ego_target: Tensor::from_vec(cat(|s| &s.ego_target, DISP_SCALE), (b, h, 2), dev)?,
+            ego_in: Tensor::from_vec(cat(|s| &s.ego_in, EGO_IN, 1.0), (b, EGO_IN), dev)?,
+            target: Tensor::from_vec(cat(|s| &s.target, n * h * 2, DISP_SCALE), (b, n, h, 2), dev)?,
+            target_valid: Tensor::from_vec(cat(|s| &s.target_valid, n * h, 1.0), (b, n, h), dev)?,
+            ego_target: Tensor::from_vec(cat(|s| &s.ego_target, 2 * h, DISP_SCALE), (b, h, 2), dev)?,
         })
     }
 }
@@ -262,10 +266,11 @@ pub fn evaluate(
     let (mut all, mut first) = (Acc::default(), Acc::default());
     for (chunk, anc) in samples.chunks(64).zip(anchors.chunks(64)) {
         let refs: Vec<&ForecastSample> = chunk.iter().collect();
-        let (pa, pe) = model.forward(&ForecastBatch::new(&refs, h, dev)?)?;
+        let batch = ForecastBatch::new(&refs, h, dev)?;
+        let n = batch.windows.slots();
+        let (pa, pe) = model.forward(&batch)?;
         let pa: Vec<f32> = pa.flatten_all()?.to_vec1()?;
         let pe: Vec<f32> = pe.flatten_all()?.to_vec1()?;
-        let n = chunk[0].window.n;
         for (bi, (s, &a)) in chunk.iter().zip(anc).enumerate() {
             for acc in if a == 0 { vec![&mut all, &mut first] } else { vec![&mut all] } {
                 for slot in 0..n {

@@ -56,33 +56,59 @@ fn busy_clip() -> crate::data::Clip {
     c
 }
 
+/// A window with every one of the N slots occupied (so a batch with it keeps all N slots).
+fn full_window(n: usize) -> Window {
+    let mut c = busy_clip();
+    let base = c.agents[0].clone();
+    while c.agents.len() < n {
+        let mut a = base.clone();
+        let k = c.agents.len() as f32;
+        for st in a.states.iter_mut() {
+            st[0] += 7.0 * k;
+            st[1] -= 2.0 * k;
+        }
+        c.agents.push(a);
+    }
+    let w = history_window(&c, n);
+    assert_eq!(w.present(), n);
+    w
+}
+
+/// Row `i` of a `[B, …]` output.
+fn row(t: &Tensor, i: usize) -> Vec<f32> {
+    flat(&t.get(i).unwrap())
+}
+
 #[test]
 fn output_shapes() {
     let c = cfg();
     let (m, _) = model(&c, 0);
-    let clip = busy_clip();
-    let w = history_window(&clip, c.agents);
+    let w = history_window(&busy_clip(), c.agents);
     let (agents, lwm) = m.forward(&batch(&[&w, &w, &w])).unwrap();
-    assert_eq!(agents.dims(), &[3, c.agents, c.d_lwm]);
+    // The batch keeps only as many agent slots as its fullest window has agents.
+    assert_eq!(agents.dims(), &[3, w.present(), c.d_lwm]);
     assert_eq!(lwm.dims(), &[3, c.queries, c.d_lwm]);
     assert!(flat(&lwm).iter().all(|v| v.is_finite()));
+    let full = full_window(c.agents);
+    let (agents, _) = m.forward(&batch(&[&w, &full])).unwrap();
+    assert_eq!(agents.dims(), &[2, c.agents, c.d_lwm]);
 }
 
 #[test]
 fn padding_agents_and_invalid_timesteps_are_masked() {
     let c = cfg();
     let (m, _) = model(&c, 1);
-    let clip = busy_clip();
-    let w = history_window(&clip, c.agents);
+    let w = history_window(&busy_clip(), c.agents);
     assert!(w.present() < c.agents, "the test needs padding slots");
-    let base = m.forward(&batch(&[&w])).unwrap();
-    // Garbage in every padding slot (features, mask-independent class) and in every invalid
-    // timestep of present agents: the output must not move.
+    // Batched with a full window, `w` runs with N − present padding slots.
+    let full = full_window(c.agents);
+    let base = m.forward(&batch(&[&w, &full])).unwrap();
+    // Garbage in every padding slot (features, class) and in every invalid timestep of present
+    // agents: the output must not move.
     let mut g = w.clone();
     for a in 0..g.n {
         for k in 0..WINDOW {
-            let pad = g.agent_valid[a] == 0.0 || g.step_valid[a * WINDOW + k] == 0.0;
-            if pad {
+            if g.agent_valid[a] == 0.0 || g.step_valid[a * WINDOW + k] == 0.0 {
                 for (j, v) in g.feats[(a * WINDOW + k) * FEATS..][..FEATS].iter_mut().enumerate() {
                     *v = 3.0 + (a * 7 + k * 3 + j) as f32 * 0.37;
                 }
@@ -92,15 +118,17 @@ fn padding_agents_and_invalid_timesteps_are_masked() {
             g.class[a] = 5;
         }
     }
-    assert!(g.feats != w.feats);
-    let garbled = m.forward(&batch(&[&g])).unwrap();
-    assert_eq!(flat(&base.1), flat(&garbled.1), "LWM tokens changed with padding contents");
-    assert_eq!(flat(&base.0), flat(&garbled.0), "agent tokens changed with padding contents");
+    assert!(g.feats[..w.present() * WINDOW * FEATS] != w.feats[..w.present() * WINDOW * FEATS]);
+    let garbled = m.forward(&batch(&[&g, &full])).unwrap();
+    assert_eq!(row(&base.1, 0), row(&garbled.1, 0), "LWM tokens changed with padding contents");
+    assert_eq!(row(&base.0, 0), row(&garbled.0, 0), "agent tokens changed with padding contents");
     // Padding agent tokens are exactly zero.
-    let toks = flat(&base.0);
-    for a in w.present()..c.agents {
-        assert!(toks[a * c.d_lwm..(a + 1) * c.d_lwm].iter().all(|&v| v == 0.0));
-    }
+    let toks = row(&base.0, 0);
+    assert!(toks[w.present() * c.d_lwm..].iter().all(|&v| v == 0.0));
+    // Fewer padding slots (the window alone keeps only its own agents) give the same tokens.
+    let alone = m.forward(&batch(&[&w])).unwrap();
+    assert!(max_diff(&row(&alone.1, 0), &row(&base.1, 0)) <= 1e-6);
+    assert!(max_diff(&row(&alone.0, 0), &toks[..w.present() * c.d_lwm]) <= 1e-6);
     // Removing a present agent changes the LWM (it is not ignored), but not the other agents'
     // tokens: the temporal encoder is per agent.
     let mut fewer = w.clone();
@@ -110,9 +138,8 @@ fn padding_agents_and_invalid_timesteps_are_masked() {
     fewer.feats[last * WINDOW * FEATS..(last + 1) * WINDOW * FEATS].fill(0.0);
     fewer.agent_ids.pop();
     let f = m.forward(&batch(&[&fewer])).unwrap();
-    assert!(max_diff(&flat(&f.1), &flat(&base.1)) > 1e-4);
-    let ft = flat(&f.0);
-    assert!(max_diff(&ft[..last * c.d_lwm], &toks[..last * c.d_lwm]) <= 1e-6);
+    assert!(max_diff(&row(&f.1, 0), &row(&base.1, 0)) > 1e-4);
+    assert!(max_diff(&row(&f.0, 0), &toks[..last * c.d_lwm]) <= 1e-6);
     // A scene with no agents at all gives finite tokens that do not depend on padding contents.
     let mut empty = w.clone();
     empty.agent_valid.fill(0.0);
@@ -120,8 +147,9 @@ fn padding_agents_and_invalid_timesteps_are_masked() {
     let mut empty_g = g.clone();
     empty_g.agent_valid.fill(0.0);
     empty_g.step_valid.fill(0.0);
-    let (e1, e2) = (m.encode(&batch(&[&empty])).unwrap(), m.encode(&batch(&[&empty_g])).unwrap());
-    assert_eq!(flat(&e1), flat(&e2));
+    let (e1, e2) =
+        (m.encode(&batch(&[&empty, &full])).unwrap(), m.encode(&batch(&[&empty_g, &full])).unwrap());
+    assert_eq!(row(&e1, 0), row(&e2, 0));
     assert!(flat(&e1).iter().all(|v| v.is_finite()));
 }
 
