@@ -1,8 +1,10 @@
 //! Encoder pretraining (`lcdrive train --stage lwm`). The paper initialises its agent encoder
 //! from an internal trajectory-prediction model trained end-to-end on forecasting (App. A.1);
 //! we pretrain ours the same way: a small head forecasts every encoded agent's (and the ego's)
-//! future positions from the agent tokens and the LWM tokens, and the val forecast ADE is
-//! compared with a constant-velocity extrapolation of the same agents.
+//! future positions from the agent tokens and the LWM tokens, as a correction to the
+//! constant-velocity extrapolation of each agent (the head starts from that prior and must learn
+//! from the encoding what it misses), and the val forecast ADE is compared with constant
+//! velocity alone on the same agents.
 //!
 //! Samples are windows ending at t0 + 0, 1, 2, 3 s ([`ANCHORS`]): the first is exactly the LWM_0
 //! window (rig(t0)); the others re-centre each frame into the GT ego pose of that frame, as
@@ -108,7 +110,7 @@ pub fn forecast_sample(clip: &Clip, anchor: usize, n: usize, h: usize) -> Foreca
 }
 
 /// The forecasting head: per agent, its token plus a context vector from the LWM tokens; for the
-/// ego, its own recent poses plus the same context.
+/// ego, its own recent poses plus the same context. Outputs corrections to constant velocity.
 pub struct ForecastHead {
     ctx: Dense,
     agent1: Dense,
@@ -158,6 +160,9 @@ pub struct ForecastBatch {
     pub target: Tensor,
     pub target_valid: Tensor,
     pub ego_target: Tensor,
+    /// Constant-velocity predictions (the prior the head corrects).
+    pub cv: Tensor,
+    pub ego_cv: Tensor,
 }
 
 impl ForecastBatch {
@@ -178,6 +183,8 @@ impl ForecastBatch {
             target: Tensor::from_vec(cat(|s| &s.target, n * h * 2, DISP_SCALE), (b, n, h, 2), dev)?,
             target_valid: Tensor::from_vec(cat(|s| &s.target_valid, n * h, 1.0), (b, n, h), dev)?,
             ego_target: Tensor::from_vec(cat(|s| &s.ego_target, 2 * h, DISP_SCALE), (b, h, 2), dev)?,
+            cv: Tensor::from_vec(cat(|s| &s.cv, n * h * 2, DISP_SCALE), (b, n, h, 2), dev)?,
+            ego_cv: Tensor::from_vec(cat(|s| &s.ego_cv, 2 * h, DISP_SCALE), (b, h, 2), dev)?,
         })
     }
 }
@@ -196,10 +203,13 @@ impl Forecaster {
         })
     }
 
-    /// Predictions (agents `[B, N, H, 2]`, ego `[B, H, 2]`, in units of DISP_SCALE).
+    /// Predictions (agents `[B, S, H, 2]`, ego `[B, H, 2]`, in units of DISP_SCALE): the head
+    /// corrects the constant-velocity extrapolation, so what it learns is exactly what the
+    /// encoded window says beyond the current velocity (braking, curves, interactions).
     pub fn forward(&self, b: &ForecastBatch) -> candle_core::Result<(Tensor, Tensor)> {
         let (agents, lwm) = self.lwm.forward(&b.windows)?;
-        self.head.forward(&agents, &lwm, &b.ego_in)
+        let (da, de) = self.head.forward(&agents, &lwm, &b.ego_in)?;
+        Ok(((da + &b.cv)?, (de + &b.ego_cv)?))
     }
 
     /// Masked mean squared error over agent coordinates plus the ego's.
