@@ -106,11 +106,6 @@ pub fn bev_plot(clip: &Clip, overlays: &[Trajectory], w: usize, h: usize) -> (Ca
             c.fill_polygon(&rings, ROAD, 1.0);
         }
     }
-    // 10 m grid ticks along the ego's axis help read distances.
-    for k in -5..=20 {
-        let (u, v) = f.to_px(k as f64 * 10.0, 0.0);
-        c.fill_rect(u as i64 - 3, v as i64, 7, 1, faded(INK, 0.7), 1.0);
-    }
     // Agents: faded past and future centre tracks and future boxes, then the t0 box on top.
     for a in &clip.agents {
         let col = class_color(a.class);

@@ -429,9 +429,13 @@ struct Face {
     pts: Vec<[f64; 3]>,
     normal: [f64; 3],
     color: [f32; 3],
-    /// Lamps emit: no shading, no haze.
-    emissive: bool,
+    /// Lamps emit: no shading, no haze. Their visor hides the light more than 60° off-axis,
+    /// where the face shows this unlit colour instead.
+    emissive: Option<[f32; 3]>,
 }
+
+/// A lamp reads as lit only within this cosine of its axis (visors).
+const VISOR_COS: f64 = 0.5;
 
 /// Sunlight direction (towards the sun), world frame; high, so no face goes black.
 const SUN: [f64; 3] = [-0.3, 0.5, 0.812];
@@ -456,7 +460,7 @@ fn push_box(pose: &Pose2, x: (f64, f64), y: (f64, f64), z: (f64, f64), color: [f
         (rot(0.0, 0.0, -1.0), [w(x0, y1, z0), w(x1, y1, z0), w(x1, y0, z0), w(x0, y0, z0)]),
     ];
     for (normal, pts) in faces {
-        out.push(Face { pts: pts.to_vec(), normal, color, emissive: false });
+        out.push(Face { pts: pts.to_vec(), normal, color, emissive: None });
     }
 }
 
@@ -521,13 +525,24 @@ fn object_faces(o: &SceneObject, out: &mut Vec<Face>) {
     }
 }
 
-/// Red tail lights at the rear corners and pale headlights at the front, standing 2 cm proud of
-/// the body: they tell a leading vehicle from an oncoming one.
+/// Red tail lights at the rear corners and pale headlights at the front, as flat panels 2 cm
+/// proud of the body ends: they tell a leading vehicle from an oncoming one.
 fn push_lights(pose: &Pose2, hl: f64, hw: f64, z: (f64, f64), out: &mut Vec<Face>) {
     let lw = (0.25 * hw).min(0.3);
-    for (x, color) in [((-hl - 0.02, -hl + 0.05), TAIL_LIGHT), ((hl - 0.05, hl + 0.02), HEADLIGHT)] {
-        push_box(pose, x, (hw - 0.05 - lw, hw - 0.05), z, color, out);
-        push_box(pose, x, (-hw + 0.05, -hw + 0.05 + lw), z, color, out);
+    let (s, c) = pose.yaw.sin_cos();
+    for (x, sign, color) in [(-hl - 0.02, -1.0, TAIL_LIGHT), (hl + 0.02, 1.0, HEADLIGHT)] {
+        for (y0, y1) in [(hw - 0.05 - lw, hw - 0.05), (-hw + 0.05, -hw + 0.05 + lw)] {
+            let p = |ly: f64, lz: f64| {
+                let (wx, wy) = pose.to_world(x, ly);
+                [wx, wy, lz]
+            };
+            out.push(Face {
+                pts: vec![p(y0, z.0), p(y1, z.0), p(y1, z.1), p(y0, z.1)],
+                normal: [sign * c, sign * s, 0.0],
+                color,
+                emissive: None,
+            });
+        }
     }
 }
 
@@ -568,7 +583,7 @@ fn light_faces(l: &TrafficLight, out: &mut Vec<Face>) {
             pts: vec![corner(-r, zc - r), corner(r, zc - r), corner(r, zc + r), corner(-r, zc + r)],
             normal: [c, s, 0.0],
             color: lamp_color(state, state == l.state),
-            emissive: true,
+            emissive: Some(lamp_color(state, false)),
         });
     }
 }
@@ -604,7 +619,12 @@ fn draw_face(view: &View, face: &Face, img: &mut [f32], zbuf: &mut [f32]) {
         return;
     }
     let mut color = face.color;
-    if !face.emissive {
+    if let Some(off) = face.emissive {
+        let dist = (cam[0][0].powi(2) + cam[0][1].powi(2) + cam[0][2].powi(2)).sqrt();
+        if -(n[0] * cam[0][0] + n[1] * cam[0][1] + n[2] * cam[0][2]) < VISOR_COS * dist {
+            color = off;
+        }
+    } else {
         let lambert = (face.normal[0] * SUN[0] + face.normal[1] * SUN[1] + face.normal[2] * SUN[2]).max(0.0);
         let shade = (0.62 + 0.38 * lambert) as f32;
         color = color.map(|x| x * shade);
@@ -687,11 +707,13 @@ fn draw_triangle(view: &View, t: [(f64, f64, f64); 3], color: [f32; 3], img: &mu
 fn draw_lamp_glow(view: &View, l: &TrafficLight, img: &mut [f32], zbuf: &mut [f32]) {
     let (s, c) = l.facing_yaw.sin_cos();
     let (lx, ly) = (l.x + 0.17 * c, l.y + 0.17 * s);
-    // Only from the side the lamp faces.
-    if (view.pose.x - l.x) * c + (view.pose.y - l.y) * s <= 0.0 {
+    let z = l.z + lamp_offset(l.state);
+    // Only from within the visor's cone around the lamp axis.
+    let (dx, dy, dz) = (view.pose.x - lx, view.pose.y - ly, view.height - z);
+    if dx * c + dy * s < VISOR_COS * (dx * dx + dy * dy + dz * dz).sqrt() {
         return;
     }
-    let p = view.to_cam(lx, ly, l.z + lamp_offset(l.state));
+    let p = view.to_cam(lx, ly, z);
     if p[0] < NEAR {
         return;
     }
@@ -970,14 +992,16 @@ mod tests {
     }
 
     #[test]
-    fn traffic_light_state_is_visible_from_the_front_only() {
+    fn traffic_light_state_is_visible_only_inside_the_visor_cone() {
         let states = [LightState::Red, LightState::Yellow, LightState::Green];
         for kind in CameraKind::ALL {
             for (w, h) in [(64, 40), (512, 320)] {
                 let cfg = CameraConfig { width: w, height: h, ..Default::default() };
                 let cam = camera_for(kind, Pose2::IDENTITY, &cfg);
                 for state in states {
-                    for (facing, visible) in [(std::f64::consts::PI, true), (0.0, false)] {
+                    // Head-on, 52° off-axis (inside the visor), 90° off-axis and from behind.
+                    let pi = std::f64::consts::PI;
+                    for (facing, visible) in [(pi, true), (pi - 0.9, true), (pi / 2.0, false), (0.0, false)] {
                         let light = TrafficLight { x: 40.0, y: -1.0, z: 5.0, facing_yaw: facing, state };
                         let img = render_camera(&Scene { lights: vec![light], ..road_scene() }, &cam);
                         for other in states {
