@@ -20,6 +20,14 @@ impl Dense {
         Ok(Self(candle_nn::linear(i, o, vb)?))
     }
 
+    /// Near-zero weights and zero bias: an output layer that starts as (almost) the identity
+    /// correction, yet passes gradient upstream from the first step.
+    pub fn new_small(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
+        let w = vb.get_with_hints((o, i), "weight", Init::Randn { mean: 0.0, stdev: 1e-3 })?;
+        let b = vb.get_with_hints(o, "bias", Init::Const(0.0))?;
+        Ok(Self(Linear::new(w, Some(b))))
+    }
+
     pub fn new_no_bias(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self(candle_nn::linear_no_bias(i, o, vb)?))
     }

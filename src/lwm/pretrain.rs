@@ -127,10 +127,10 @@ impl ForecastHead {
         Ok(Self {
             ctx: Dense::new(cfg.queries * d, d, vb.pp("ctx"))?,
             agent1: Dense::new(2 * d, h, vb.pp("agent1"))?,
-            agent2: Dense::new(h, 2 * cfg.horizon, vb.pp("agent2"))?,
+            agent2: Dense::new_small(h, 2 * cfg.horizon, vb.pp("agent2"))?,
             ego_in: Dense::new(EGO_IN, d, vb.pp("ego_in"))?,
             ego1: Dense::new(2 * d, h, vb.pp("ego1"))?,
-            ego2: Dense::new(h, 2 * cfg.horizon, vb.pp("ego2"))?,
+            ego2: Dense::new_small(h, 2 * cfg.horizon, vb.pp("ego2"))?,
             horizon: cfg.horizon,
         })
     }
@@ -212,13 +212,15 @@ impl Forecaster {
         Ok(((da + &b.cv)?, (de + &b.ego_cv)?))
     }
 
-    /// Masked mean squared error over agent coordinates plus the ego's.
+    /// Masked mean Euclidean error (the ADE being reported, in DISP_SCALE units) over agent
+    /// points, plus the ego's. Squared error let a few non-CV agents pull the rest off.
     pub fn loss(&self, b: &ForecastBatch) -> candle_core::Result<Tensor> {
         let (pa, pe) = self.forward(b)?;
-        let sq = (pa - &b.target)?.sqr()?.sum(D::Minus1)?;
-        let count = b.target_valid.sum_all()?.affine(2.0, 2.0)?; // +2: never divide by zero
-        let agent = (sq * &b.target_valid)?.sum_all()?.div(&count)?;
-        let ego = (pe - &b.ego_target)?.sqr()?.mean_all()?;
+        let dist = |sq: Tensor| (sq + 1e-6)?.sqrt();
+        let d = dist((pa - &b.target)?.sqr()?.sum(D::Minus1)?)?;
+        let count = b.target_valid.sum_all()?.affine(1.0, 1.0)?; // +1: never divide by zero
+        let agent = (d * &b.target_valid)?.sum_all()?.div(&count)?;
+        let ego = dist((pe - &b.ego_target)?.sqr()?.sum(D::Minus1)?)?.mean_all()?;
         agent + ego
     }
 }
