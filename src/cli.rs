@@ -290,7 +290,29 @@ pub fn run(cli: Cli) -> Result<()> {
             }
             Stage::S0 => a.sft(0, "none"),
             Stage::S1 => a.sft(1, "latent"),
-            Stage::S2 => not_yet("train --stage 2", 8),
+            Stage::S2 => {
+                let cfg = a.cfg.load()?;
+                let init = a.init.as_deref().ok_or_else(|| {
+                    anyhow::anyhow!("stage 2 starts from a trained run: pass --init RUN_DIR (Stage 0 or 1)")
+                })?;
+                if a.lwm_dir.is_some() || a.teacher.is_some() {
+                    bail!("stage 2 takes its LWM and model from --init (no --lwm-dir / --teacher)");
+                }
+                let variant = a.variant.as_ref().map(|_| a.variant("latent")).transpose()?;
+                let summary = crate::train::stages::run_grpo(
+                    &cfg,
+                    &crate::train::stages::GrpoArgs {
+                        init,
+                        variant,
+                        data: &a.data,
+                        out: &a.out,
+                        codebook: a.codebook.as_deref(),
+                        resume: a.resume,
+                    },
+                )?;
+                print!("{summary}");
+                Ok(())
+            }
         },
         Command::Eval { cfg, data, split, planner, codebook, out, export, limit } => {
             let cfg = cfg.load()?;

@@ -62,7 +62,8 @@ impl Default for TrainConfig {
         Self {
             stage0: crate::train::runner::RunConfig::default(),
             stage1: crate::train::runner::RunConfig::default(),
-            stage2: crate::train::runner::RunConfig { lr: 1e-6, ..Default::default() },
+            // Paper: lr 1e-6; 4 clips × G 8 = the 32 completions per update of `[grpo]`.
+            stage2: crate::train::runner::RunConfig { lr: 1e-6, batch: 4, ..Default::default() },
             lambda_lwm: 0.1,
             stop_grad_targets: true,
             train_lwm: true,

@@ -1,5 +1,6 @@
 //! Stage 0 (none, lwm0) and Stage 1 (latent) end to end on `configs/tiny.toml`, through the
-//! library: losses fall, LWM_0 prediction improves, the proposal bank is built once and reused.
+//! library: losses fall, LWM_0 prediction improves, the proposal bank is built once and reused;
+//! then Stage 2 (GRPO) from the Stage-1 run, whose directory then holds the whole model.
 use std::path::Path;
 
 use lcdrive::codebook::{training_deltas, Codebook};
@@ -7,7 +8,7 @@ use lcdrive::config::Config;
 use lcdrive::data::fixtures::toy_clip;
 use lcdrive::data::{Clip, Manifest, ShardWriter};
 use lcdrive::model::sequence::Variant;
-use lcdrive::train::stages::{run_sft, SftArgs};
+use lcdrive::train::stages::{load_run, run_grpo, run_sft, GrpoArgs, RunInfo, SftArgs};
 
 fn clips(prefix: &str, n: usize) -> Vec<Clip> {
     (0..n)
@@ -48,7 +49,7 @@ fn losses(run: &Path, key: &str) -> Vec<f64> {
 }
 
 #[test]
-fn stage0_and_stage1_train_and_reuse_the_bank() {
+fn stages_0_1_2_train_and_reuse_the_bank() {
     let root = tempfile::tempdir().unwrap();
     let data = root.path().join("data");
     dataset(&data);
@@ -97,6 +98,46 @@ fn stage0_and_stage1_train_and_reuse_the_bank() {
     // A second Stage-1 run with the same teacher reuses the bank.
     let (_, summary) = run(1, Variant::Latent, "s1-again", Some(&lwm0));
     assert!(summary.contains("bank reused:"), "{summary}");
+    // Stage 2 from the Stage-1 run: rewards are logged, the frozen LWM and f_phi are checkpointed
+    // too, so the run directory rebuilds the whole model on its own.
+    let s2 = root.path().join("s2");
+    let grpo = |cfg: &Config, out: &Path| {
+        run_grpo(
+            cfg,
+            &GrpoArgs { init: &s1, variant: None, data: &data, out, codebook: Some(&cb_path), resume: false },
+        )
+    };
+    let summary = grpo(&cfg, &s2).unwrap();
+    println!("{summary}");
+    assert!(summary.contains("stage 2-latent") && summary.contains("val ade"), "{summary}");
+    let rewards = losses(&s2, "reward_mean");
+    assert_eq!(rewards.len(), cfg.train.stage2.steps, "one reward line per step");
+    assert!(rewards.iter().all(|r| r.is_finite() && *r < 0.0), "R = -ADE: {rewards:?}");
+    assert_eq!(RunInfo::read(&s2).unwrap().stage, "2");
+    let (m2, _, _) = load_run(&s2, &candle_core::Device::Cpu).unwrap();
+    let (m1, _, _) = load_run(&s1, &candle_core::Device::Cpu).unwrap();
+    let get = |m: &lcdrive::train::stages::Model, prefix: &str| -> Vec<f32> {
+        lcdrive::train::sorted_params(&m.varmap)
+            .into_iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect::<Vec<f32>>()
+    };
+    for prefix in ["lwm.", "vla.lwm_head", "decoder."] {
+        assert!(!get(&m1, prefix).is_empty(), "no parameters under `{prefix}`");
+    }
+    assert_eq!(get(&m2, "lwm."), get(&m1, "lwm."), "the LWM is frozen in stage 2");
+    assert_eq!(get(&m2, "vla.lwm_head"), get(&m1, "vla.lwm_head"), "f_phi gets no stage-2 gradient");
+    assert_ne!(get(&m2, "decoder."), get(&m1, "decoder."), "GRPO must move the decoder");
+    // Stage 2 insists on its update size and on the init run's architecture.
+    let mut bad = cfg.clone();
+    bad.grpo.completions_per_update = 16;
+    let err = grpo(&bad, &root.path().join("bad2")).unwrap_err();
+    assert!(format!("{err:#}").contains("grpo.completions_per_update"), "{err:#}");
+    let mut bad = cfg.clone();
+    bad.vla.lwm_head_hidden += 1;
+    let err = grpo(&bad, &root.path().join("bad3")).unwrap_err();
+    assert!(format!("{err:#}").contains("[vla]"), "{err:#}");
     // Stage 1 refuses to start without a Stage-0 model, and stage 0 refuses the latent variant.
     let out = root.path().join("bad");
     let err = run_sft(

@@ -101,6 +101,9 @@ pub struct Runner {
     pub cfg: RunConfig,
     pub config: Config,
     pub params: Params,
+    /// Variables saved with every checkpoint but not optimised (e.g. the LWM frozen in Stage 2),
+    /// so a run directory always holds the whole model.
+    pub frozen: Params,
     pub opt: AdamW,
     pub batches: BatchSampler,
     pub rng: Rng,
@@ -133,6 +136,7 @@ impl Runner {
             cfg: cfg.clone(),
             config: config.clone(),
             params,
+            frozen: Vec::new(),
             opt,
             batches: BatchSampler::new(n_clips, cfg.batch, crate::rng::derive_seed(seed, stage, 0)),
             rng: crate::rng::rng_for(seed, &format!("train/{stage}"), 0),
@@ -198,9 +202,29 @@ impl Runner {
         Ok(())
     }
 
+    /// Also checkpoint `frozen` (restored on resume when the checkpoint holds them).
+    pub fn with_frozen(mut self, frozen: Params) -> Result<Self> {
+        if self.step > 0 {
+            let dev = frozen.first().map(|(_, v)| v.device().clone()).unwrap_or(Device::Cpu);
+            if let Some(l) = checkpoint::load_latest(&self.run_dir, &dev)? {
+                for (name, var) in &frozen {
+                    if let Some(t) = l.tensors.get(&format!("model/{name}")) {
+                        var.set(t)?;
+                    }
+                }
+            }
+        }
+        self.frozen = frozen;
+        Ok(self)
+    }
+
     pub fn save(&self) -> Result<PathBuf> {
-        let mut tensors: Vec<(String, Tensor)> =
-            self.params.iter().map(|(n, v)| (format!("model/{n}"), v.as_tensor().clone())).collect();
+        let mut tensors: Vec<(String, Tensor)> = self
+            .params
+            .iter()
+            .chain(&self.frozen)
+            .map(|(n, v)| (format!("model/{n}"), v.as_tensor().clone()))
+            .collect();
         tensors.extend(self.opt.state_tensors("optim/"));
         let state = TrainState {
             stage: self.stage.clone(),

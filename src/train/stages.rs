@@ -13,8 +13,10 @@ use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
 use super::bank::{self, BankMeta, Teacher};
+use super::grpo::{Grpo, ValSampling};
 use super::runner::Runner;
 use super::sft::{gt_codes, Sft, Stage1Opts};
+use super::Params;
 use crate::codebook::Codebook;
 use crate::config::Config;
 use crate::data::{Clip, Dataset};
@@ -228,10 +230,9 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     } else {
         None
     };
-    let mut params = crate::train::sorted_params(&model.varmap);
-    if !cfg.train.train_lwm {
-        params.retain(|(n, _)| !n.starts_with(&format!("{}.", crate::lwm::PREFIX)));
-    }
+    let (params, frozen): (Params, Params) = crate::train::sorted_params(&model.varmap)
+        .into_iter()
+        .partition(|(n, _)| cfg.train.train_lwm || !n.starts_with(&format!("{}.", crate::lwm::PREFIX)));
     let mut obj = Sft {
         vla: &model.vla,
         lwm: if a.variant.uses_lwm() { Some(&model.lwm) } else { None },
@@ -246,7 +247,8 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
         val_batch: cfg.train.val_batch,
     };
     let stage = format!("{stage_name}-{}", a.variant.name());
-    let mut runner = Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?;
+    let mut runner =
+        Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
     let v = runner.run(&mut obj)?;
     let mut s = format!(
         "stage {stage}: {} steps on {} clips → {}\n{bank_note}",
@@ -304,4 +306,146 @@ fn proposal_bank(
         train,
     )?;
     Ok((bank, path, reused))
+}
+
+/// Everything `lcdrive train --stage 2` is given.
+pub struct GrpoArgs<'a> {
+    /// The Stage-0 (`none`, `lwm0`) or Stage-1 (`latent`) run to improve; also the KL reference.
+    pub init: &'a Path,
+    /// Defaults to the init run's variant.
+    pub variant: Option<Variant>,
+    pub data: &'a Path,
+    pub out: &'a Path,
+    /// Optional: must be the codebook the init run speaks.
+    pub codebook: Option<&'a Path>,
+    pub resume: bool,
+}
+
+/// The parts of a config that fix the model's shape; Stage 2 must keep its init run's.
+fn architecture_mismatch(now: &Config, init: &Config) -> Option<&'static str> {
+    let lwm_arch = |c: &crate::config::LwmConfig| {
+        (c.d_lwm, c.agents, c.queries, c.mlp_blocks, c.compressor_layers, c.heads, c.ffn_mult, c.horizon)
+    };
+    if now.model != init.model {
+        Some("[model]")
+    } else if now.vla != init.vla {
+        Some("[vla]")
+    } else if lwm_arch(&now.lwm) != lwm_arch(&init.lwm) {
+        Some("[lwm]")
+    } else {
+        None
+    }
+}
+
+/// Stage 2: GRPO from a trained run (paper §3.3). The VLA learns except f_phi (its LWM head gets
+/// no gradient: LWM positions are fixed inputs); the LWM encoder stays frozen. Both are still
+/// checkpointed so the run directory holds the whole model.
+pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
+    let run_cfg = &cfg.train.stage2;
+    run_cfg.validate("train.stage2")?;
+    let g = &cfg.grpo;
+    let per_update = run_cfg.batch * run_cfg.accum.max(1) * g.group;
+    if per_update != g.completions_per_update {
+        bail!(
+            "key `grpo.completions_per_update` = {} but train.stage2.batch × accum × grpo.group = {} × {} × {} = \
+             {per_update}",
+            g.completions_per_update,
+            run_cfg.batch,
+            run_cfg.accum.max(1),
+            g.group
+        );
+    }
+    let dev = device(cfg)?;
+    let (model, info, cb) = load_run(a.init, &dev)?;
+    if let Some(section) = architecture_mismatch(cfg, &info.config()?) {
+        bail!(
+            "{}: this config's {section} differs from the one the init run was trained with (see its {RUN_INFO})",
+            a.init.display()
+        );
+    }
+    if let Some(p) = a.codebook {
+        let given = Codebook::load(p)?;
+        if given.meta.data_hash != cb.meta.data_hash {
+            bail!(
+                "--codebook {}: not the codebook {} was trained with ({})",
+                p.display(),
+                a.init.display(),
+                info.codebook.display()
+            );
+        }
+    }
+    let variant = a.variant.unwrap_or(info.variant);
+    if variant != info.variant {
+        bail!(
+            "{}: a `{}` run cannot be trained as `{}` in stage 2",
+            a.init.display(),
+            info.variant.name(),
+            variant.name()
+        );
+    }
+    let (train, val) = load_data(cfg, a.data)?;
+    let (images_per_clip, image_hw) = image_geometry(&train, "train split")?;
+    if (images_per_clip, image_hw) != (info.images_per_clip, info.image_hw) {
+        bail!(
+            "{}: the model was built for {} images of {:?} per clip, {} has {} of {:?}",
+            a.init.display(),
+            info.images_per_clip,
+            info.image_hw,
+            a.data.display(),
+            images_per_clip,
+            image_hw
+        );
+    }
+    let reference = if g.kl_coef > 0.0 { Some(load_run(a.init, &dev)?.0) } else { None };
+    std::fs::create_dir_all(a.out)?;
+    let run_info = RunInfo {
+        stage: "2".into(),
+        variant,
+        config: toml::to_string(cfg)?,
+        init: Some(std::fs::canonicalize(a.init)?),
+        ..info
+    };
+    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&run_info)?.as_bytes())?;
+
+    let deltas = cb.deltas.clone();
+    let val_sampling = ValSampling {
+        temperature: cfg.sampling.temperature,
+        top_p: cfg.sampling.top_p,
+        samples: cfg.eval.samples,
+        seed: cfg.seed,
+        chunk: cfg.train.val_batch,
+    };
+    let mut obj = Grpo::new(
+        &model.vla,
+        variant,
+        Some(&model.lwm),
+        reference.as_ref().map(|m| &m.vla),
+        &deltas,
+        &train,
+        &val,
+        g.clone(),
+        val_sampling,
+    )?;
+    let (params, frozen): (Params, Params) =
+        crate::train::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
+            !n.starts_with(&format!("{}.", crate::lwm::PREFIX)) && !n.starts_with("vla.lwm_head")
+        });
+    let stage = format!("2-{}", variant.name());
+    let mut runner =
+        Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
+    let v = runner.run(&mut obj)?;
+    let mut s = format!(
+        "stage {stage} (GRPO, {} LWM): {} steps on {} clips → {}\n",
+        match g.lwm {
+            crate::model::generate::LwmSource::Pred => "pred",
+            crate::model::generate::LwmSource::Gt => "GT",
+        },
+        runner.step,
+        train.len(),
+        a.out.display()
+    );
+    for (k, x) in &v {
+        s.push_str(&format!("  val {k}: {x:.4}\n"));
+    }
+    Ok(s)
 }
