@@ -250,16 +250,23 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let mut runner =
         Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
     let v = runner.run(&mut obj)?;
-    let mut s = format!(
-        "stage {stage}: {} steps on {} clips → {}\n{bank_note}",
-        runner.step,
-        train.len(),
-        a.out.display()
-    );
-    for (k, x) in &v {
+    Ok(summary(&stage, &runner, train.len(), a.out, &bank_note, &v))
+}
+
+/// What a training command prints at the end.
+fn summary(
+    stage: &str,
+    runner: &Runner,
+    clips: usize,
+    out: &Path,
+    note: &str,
+    val: &std::collections::BTreeMap<String, f64>,
+) -> String {
+    let mut s = format!("stage {stage}: {} steps on {clips} clips → {}\n{note}", runner.step, out.display());
+    for (k, x) in val {
         s.push_str(&format!("  val {k}: {x:.4}\n"));
     }
-    Ok(s)
+    s
 }
 
 /// The Stage-1 proposal bank: B samples per training clip from the frozen teacher run, stored
@@ -434,18 +441,9 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     let mut runner =
         Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
     let v = runner.run(&mut obj)?;
-    let mut s = format!(
-        "stage {stage} (GRPO, {} LWM): {} steps on {} clips → {}\n",
-        match g.lwm {
-            crate::model::generate::LwmSource::Pred => "pred",
-            crate::model::generate::LwmSource::Gt => "GT",
-        },
-        runner.step,
-        train.len(),
-        a.out.display()
-    );
-    for (k, x) in &v {
-        s.push_str(&format!("  val {k}: {x:.4}\n"));
-    }
-    Ok(s)
+    let note = match g.lwm {
+        crate::model::generate::LwmSource::Pred => "  GRPO rollouts with predicted LWM tokens\n",
+        crate::model::generate::LwmSource::Gt => "  GRPO rollouts with GT LWM tokens\n",
+    };
+    Ok(summary(&stage, &runner, train.len(), a.out, note, &v))
 }
