@@ -64,12 +64,25 @@ pub enum Command {
         data: PathBuf,
         #[arg(long, default_value = "val")]
         split: String,
-        /// gt | codebook-gt | constant-velocity.
+        /// gt | codebook-gt | constant-velocity | model (a trained run: `--run`).
         #[arg(long)]
         planner: String,
-        /// Codebook file (for codebook-gt).
+        /// Codebook file (for codebook-gt; a model run names its own).
         #[arg(long)]
         codebook: Option<PathBuf>,
+        /// Run directory of a trained model (`lcdrive train` output), for `--planner model`.
+        #[arg(long)]
+        run: Option<PathBuf>,
+        /// LWM tokens during generation: `pred` (f_phi, the deployable model) or `gt` (oracle
+        /// rows, *: encoded from GT boxes along the model's own proposals).
+        #[arg(long, default_value = "pred")]
+        lwm: String,
+        /// Evaluate only clips INDEX, INDEX + COUNT, … of the split (`lcdrive report` merges shards).
+        #[arg(long, value_name = "INDEX/COUNT")]
+        shard: Option<String>,
+        /// Model planners: time this many clips at batch 1, one sample, after the evaluation.
+        #[arg(long, default_value_t = 20)]
+        latency: usize,
         /// Output directory (eval.json).
         #[arg(long)]
         out: PathBuf,
@@ -314,13 +327,31 @@ pub fn run(cli: Cli) -> Result<()> {
                 Ok(())
             }
         },
-        Command::Eval { cfg, data, split, planner, codebook, out, export, limit } => {
+        Command::Eval {
+            cfg,
+            data,
+            split,
+            planner,
+            codebook,
+            run,
+            lwm,
+            shard,
+            latency,
+            out,
+            export,
+            limit,
+        } => {
             let cfg = cfg.load()?;
             let args = crate::eval::evaluate::EvalArgs {
                 data: &data,
                 split: &split,
                 planner: &planner,
                 codebook: codebook.as_deref(),
+                run: run.as_deref(),
+                lwm: crate::model::generate::LwmSource::parse(&lwm)
+                    .ok_or_else(|| anyhow::anyhow!("--lwm `{lwm}`: expected pred or gt"))?,
+                shard: shard.as_deref().map(crate::eval::evaluate::ShardSpec::parse).transpose()?,
+                latency,
                 out: &out,
                 export: export.as_deref(),
                 limit,

@@ -16,13 +16,20 @@ use serde::{Deserialize, Serialize};
 
 use super::export::Export;
 use super::metrics::{ClipTruth, SampleMetrics, WINDOW_2_5, WINDOW_5_0};
+use super::model::{Cost, ModelPlanner, ModelRow};
 use super::planner::{Plan, Planner};
+use super::reasoning::{self, Reasoning, ReasoningSummary};
 use crate::config::{Config, EgoConfig, EvalConfig};
 use crate::data::clip::{Clip, Scenario, FUT};
+use crate::model::generate::LwmSource;
 
-/// One clip's row in eval.json.
+/// One clip's row in eval.json. Rows are self-contained (a sharded evaluation's files merge by
+/// concatenating rows, see [`merge`]).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ClipMetrics {
+    /// Position of the clip in its split (after `--limit`): its RNG stream and its merge order.
+    #[serde(default)]
+    pub index: usize,
     pub id: String,
     pub scenario: String,
     pub samples: usize,
@@ -36,6 +43,9 @@ pub struct ClipMetrics {
     pub coll_2_5: f64,
     pub coll_5_0: f64,
     pub sample_ade: Vec<f64>,
+    /// App.-B reasoning analysis (latent-CoT planners), mean over the samples.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reasoning: Option<Reasoning>,
     #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
     pub extras: serde_json::Map<String, serde_json::Value>,
 }
@@ -46,6 +56,7 @@ impl ClipMetrics {
         let mean = |f: &dyn Fn(&SampleMetrics) -> f64| s.iter().map(f).sum::<f64>() / n;
         let frac = |f: &dyn Fn(&SampleMetrics) -> bool| s.iter().filter(|m| f(m)).count() as f64 / n;
         ClipMetrics {
+            index: 0,
             id: clip.id.clone(),
             scenario: clip.scenario.name().to_string(),
             samples: s.len(),
@@ -58,6 +69,7 @@ impl ClipMetrics {
             coll_2_5: frac(&|m| m.coll_within(WINDOW_2_5)),
             coll_5_0: frac(&|m| m.coll_within(WINDOW_5_0)),
             sample_ade: s.iter().map(|m| m.ade).collect(),
+            reasoning: None,
             extras: Default::default(),
         }
     }
@@ -125,7 +137,41 @@ pub struct Evaluation {
     pub overall: Summary,
     /// In the paper's Table 2 row order; scenarios without clips are left out.
     pub per_scenario: Vec<ScenarioSummary>,
+    /// App.-B reasoning analysis over the clips that have it (latent-CoT planners).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reasoning: Option<ReasoningSummary>,
     pub clips: Vec<ClipMetrics>,
+}
+
+impl Evaluation {
+    /// Summaries (overall, per scenario, reasoning) recomputed from `clips`.
+    pub fn from_rows(
+        planner: String,
+        samples: usize,
+        seed: u64,
+        ego: EgoConfig,
+        rows: Vec<ClipMetrics>,
+    ) -> Result<Self> {
+        let per_scenario = Scenario::ALL
+            .iter()
+            .filter_map(|sc| {
+                let sel: Vec<&ClipMetrics> = rows.iter().filter(|r| r.scenario == sc.name()).collect();
+                (!sel.is_empty())
+                    .then(|| ScenarioSummary { scenario: sc.name().to_string(), summary: Summary::of(sel) })
+            })
+            .collect();
+        let reasoning = reasoning::summarise(rows.iter().filter_map(|r| r.reasoning.as_ref()))?;
+        Ok(Evaluation {
+            planner,
+            samples,
+            seed,
+            ego,
+            overall: Summary::of(&rows),
+            per_scenario,
+            reasoning,
+            clips: rows,
+        })
+    }
 }
 
 fn check_plan(plan: &Plan, samples: usize, planner: &str, clip: &Clip) -> Result<()> {
@@ -155,14 +201,41 @@ pub fn evaluate(
     ego: &EgoConfig,
     cfg: &EvalConfig,
     seed: u64,
+    export: Option<&mut Export>,
+) -> Result<Evaluation> {
+    let index: Vec<usize> = (0..clips.len()).collect();
+    evaluate_at(clips, &index, planner, ego, cfg, seed, export)
+}
+
+/// [`evaluate`] for clips that sit at positions `index` of their split (a shard): clip j's RNG
+/// is `rng_for(seed, "eval", index[j])`, so a shard's rows equal the unsharded run's.
+pub fn evaluate_at(
+    clips: &[Clip],
+    index: &[usize],
+    planner: &dyn Planner,
+    ego: &EgoConfig,
+    cfg: &EvalConfig,
+    seed: u64,
     mut export: Option<&mut Export>,
 ) -> Result<Evaluation> {
+    if index.len() != clips.len() {
+        bail!("evaluate_at: {} indices for {} clips", index.len(), clips.len());
+    }
+    if cfg.batch_size == 0 || cfg.samples == 0 {
+        bail!("eval.batch_size and eval.samples must be at least 1");
+    }
     let name = planner.name();
+    let pb = indicatif::ProgressBar::new(clips.len() as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} {bar:30} {pos}/{len} clips [{elapsed} < {eta}] {per_sec}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    pb.set_message(format!("eval {name}"));
     let mut rows = Vec::with_capacity(clips.len());
-    for (b, chunk) in clips.chunks(cfg.batch_size).enumerate() {
-        let base = b * cfg.batch_size;
-        let mut rngs: Vec<_> =
-            (0..chunk.len()).map(|j| crate::rng::rng_for(seed, "eval", (base + j) as u64)).collect();
+    for (chunk, idx) in clips.chunks(cfg.batch_size).zip(index.chunks(cfg.batch_size)) {
+        let mut rngs: Vec<_> = idx.iter().map(|&i| crate::rng::rng_for(seed, "eval", i as u64)).collect();
         let refs: Vec<&Clip> = chunk.iter().collect();
         let plans = planner.plan_batch(&refs, cfg.samples, &mut rngs)?;
         if plans.len() != chunk.len() {
@@ -171,40 +244,49 @@ pub fn evaluate(
         for (p, c) in plans.iter().zip(chunk) {
             check_plan(p, cfg.samples, &name, c)?;
         }
-        let scored: Vec<(bool, Vec<SampleMetrics>)> = chunk
+        type Scored = (bool, Vec<SampleMetrics>, Option<Reasoning>);
+        let scored: Vec<Result<Scored>> = chunk
             .par_iter()
             .zip(plans.par_iter())
             .map(|(c, p)| {
                 let t = ClipTruth::new(c, ego);
-                (t.has_map(), p.trajectories.iter().map(|tr| t.sample(tr)).collect())
+                let s = p.trajectories.iter().map(|tr| t.sample(tr)).collect();
+                let r = clip_reasoning(p, &t.gt).with_context(|| format!("planner {name}, clip {}", c.id))?;
+                Ok((t.has_map(), s, r))
             })
             .collect();
-        for ((c, p), (has_map, s)) in chunk.iter().zip(plans).zip(scored) {
+        for (((c, p), &i), sc) in chunk.iter().zip(plans).zip(idx).zip(scored) {
+            let (has_map, s, r) = sc?;
             let mut row = ClipMetrics::from_samples(c, has_map, &s);
             if let Some(e) = export.as_deref_mut() {
                 e.push(c, &p, &s, ego);
             }
+            row.index = i;
+            row.reasoning = r;
             row.extras = p.extras;
             rows.push(row);
         }
+        pb.inc(chunk.len() as u64);
     }
-    let per_scenario = Scenario::ALL
+    pb.finish_and_clear();
+    Evaluation::from_rows(name, cfg.samples, seed, *ego, rows)
+}
+
+/// The App.-B analysis of a plan with proposals (mean over its samples).
+fn clip_reasoning(p: &Plan, gt: &[crate::geometry::Pose2]) -> Result<Option<Reasoning>> {
+    if p.proposals.is_empty() {
+        return Ok(None);
+    }
+    if p.proposals.len() != p.trajectories.len() {
+        bail!("{} proposal sets for {} samples", p.proposals.len(), p.trajectories.len());
+    }
+    let per: Vec<Reasoning> = p
+        .proposals
         .iter()
-        .filter_map(|sc| {
-            let sel: Vec<&ClipMetrics> = rows.iter().filter(|r| r.scenario == sc.name()).collect();
-            (!sel.is_empty())
-                .then(|| ScenarioSummary { scenario: sc.name().to_string(), summary: Summary::of(sel) })
-        })
-        .collect();
-    Ok(Evaluation {
-        planner: name,
-        samples: cfg.samples,
-        seed,
-        ego: *ego,
-        overall: Summary::of(&rows),
-        per_scenario,
-        clips: rows,
-    })
+        .zip(&p.trajectories)
+        .map(|(props, fin)| reasoning::of_sample(props, fin, gt))
+        .collect::<Result<_>>()?;
+    reasoning::mean(&per)
 }
 
 /// What `lcdrive eval` writes: the evaluation plus where it came from.
@@ -214,25 +296,130 @@ pub struct EvalFile {
     pub split: String,
     pub codebook: Option<PathBuf>,
     pub config: Config,
+    /// Model planners: which run, stage, variant, LWM source.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelRow>,
+    /// Set when this file holds one shard of the split (`--shard i/n`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardSpec>,
+    /// Model planners: inference cost and throughput.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cost: Option<Cost>,
     #[serde(flatten)]
     pub eval: Evaluation,
+}
+
+/// `--shard index/count`: this process evaluates the clips at positions `index`, `index +
+/// count`, … of the split's `split_clips` (after `--limit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardSpec {
+    pub index: usize,
+    pub count: usize,
+    #[serde(default)]
+    pub split_clips: usize,
+}
+
+impl ShardSpec {
+    /// Parse `i/n` (0 ≤ i < n).
+    pub fn parse(s: &str) -> Result<Self> {
+        let bad = || anyhow::anyhow!("--shard `{s}`: expected INDEX/COUNT with 0 ≤ INDEX < COUNT, e.g. 0/4");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count): (usize, usize) =
+            (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(ShardSpec { index, count, split_clips: 0 })
+    }
+}
+
+/// Merge the files of a sharded evaluation (any order) into one unsharded file: rows sorted by
+/// split position, summaries recomputed. Every shard must come from the same planner, data,
+/// split, seed and sample count, and together they must hold every clip exactly once. The
+/// merged `cost` is the first shard's that measured latency (else the first shard's).
+pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
+    if files.is_empty() {
+        bail!("merge: no eval files");
+    }
+    files.sort_by_key(|f| f.shard.map(|s| s.index));
+    let key = |f: &EvalFile| {
+        (
+            f.eval.planner.clone(),
+            f.data.clone(),
+            f.split.clone(),
+            f.eval.seed,
+            f.eval.samples,
+            f.shard.map(|s| (s.count, s.split_clips)),
+        )
+    };
+    let k0 = key(&files[0]);
+    for f in &files[1..] {
+        if key(f) != k0 {
+            bail!("merge: shard {:?} of `{}` does not match shard {:?} of `{}` (planner, data, split, seed, samples or shard count differ)", f.shard, f.eval.planner, files[0].shard, files[0].eval.planner);
+        }
+    }
+    let total = files[0].shard.map(|s| s.split_clips);
+    let cost = files
+        .iter()
+        .find(|f| f.cost.as_ref().is_some_and(|c| c.latency.is_some()))
+        .or(files.first())
+        .and_then(|f| f.cost.clone());
+    let mut rows: Vec<ClipMetrics> =
+        files.iter_mut().flat_map(|f| std::mem::take(&mut f.eval.clips)).collect();
+    rows.sort_by_key(|r| r.index);
+    if let Some(w) = rows.windows(2).find(|w| w[0].index == w[1].index) {
+        bail!("merge: clip {} (index {}) appears in two shards", w[1].id, w[1].index);
+    }
+    if let Some(n) = total {
+        if rows.len() != n {
+            bail!("merge: the shards hold {} of the split's {n} clips (a shard is missing)", rows.len());
+        }
+    }
+    let f0 = files.swap_remove(0);
+    let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, rows)?;
+    Ok(EvalFile { shard: None, cost, eval, ..f0 })
 }
 
 /// Options of `lcdrive eval`.
 pub struct EvalArgs<'a> {
     pub data: &'a Path,
     pub split: &'a str,
+    /// `gt`, `codebook-gt`, `constant-velocity` or `model` (with `run`).
     pub planner: &'a str,
     pub codebook: Option<&'a Path>,
+    /// Model planners: the run directory and where LWM tokens come from.
+    pub run: Option<&'a Path>,
+    pub lwm: LwmSource,
+    pub shard: Option<ShardSpec>,
+    /// Model planners: clips timed at batch 1 after the evaluation (0: none).
+    pub latency: usize,
     pub out: &'a Path,
     pub export: Option<&'a Path>,
     pub limit: Option<usize>,
 }
 
-/// `lcdrive eval`: evaluate a baseline planner, write OUT/eval.json, return the Markdown tables.
+/// `lcdrive eval`: evaluate a planner, write OUT/eval.json, return the Markdown tables.
 pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
-    let codebook = a.codebook.map(crate::codebook::Codebook::load).transpose()?;
-    let planner = super::planner::baseline(a.planner, codebook)?;
+    let model = match (a.planner, a.run) {
+        ("model", Some(run)) => {
+            Some(ModelPlanner::load(run, a.lwm, &cfg.sampling, &crate::train::stages::device(cfg)?)?)
+        }
+        ("model", None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
+        (p, Some(_)) => bail!("--run is for --planner model (got --planner {p})"),
+        _ => None,
+    };
+    let baseline = match model {
+        Some(_) => None,
+        None => {
+            let codebook = a.codebook.map(crate::codebook::Codebook::load).transpose()?;
+            Some(super::planner::baseline(a.planner, codebook)?)
+        }
+    };
+    let planner: &dyn Planner = match (&model, &baseline) {
+        (Some(m), _) => m,
+        (None, Some(b)) => b.as_ref(),
+        (None, None) => unreachable!("one planner is built"),
+    };
     let ds = crate::data::Dataset::open(a.data)?;
     let mut clips = ds.load_split(a.split)?;
     if let Some(n) = a.limit {
@@ -241,23 +428,73 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     if clips.is_empty() {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
     }
+    let split_clips = clips.len();
+    let (clips, index): (Vec<Clip>, Vec<usize>) = match a.shard {
+        Some(s) => {
+            clips.into_iter().enumerate().filter(|(i, _)| i % s.count == s.index).map(|(i, c)| (c, i)).unzip()
+        }
+        None => clips.into_iter().enumerate().map(|(i, c)| (c, i)).unzip(),
+    };
+    if clips.is_empty() {
+        bail!(
+            "--shard {}/{}: no clips (the split has {split_clips})",
+            a.shard.unwrap().index,
+            a.shard.unwrap().count
+        );
+    }
+    if let Some(m) = &model {
+        m.check_clips(&clips, &format!("{} split `{}`", a.data.display(), a.split))?;
+    }
     let mut export = a.export.map(|_| Export::default());
-    let ev = evaluate(&clips, planner.as_ref(), &cfg.ego, &cfg.eval, cfg.seed, export.as_mut())?;
+    let t = std::time::Instant::now();
+    let ev = evaluate_at(&clips, &index, planner, &cfg.ego, &cfg.eval, cfg.seed, export.as_mut())?;
+    let secs = t.elapsed().as_secs_f64();
     if let (Some(e), Some(p)) = (export, a.export) {
         e.write(p, Some(&ev.overall))?;
     }
-    let tables = super::report::tables(&[&ev]);
+    let mut out = String::new();
+    if let Some(s) = a.shard {
+        out.push_str(&format!(
+            "shard {}/{}: {} of the split's {split_clips} clips\n\n",
+            s.index,
+            s.count,
+            clips.len()
+        ));
+    }
+    out.push_str(&super::report::tables(&[&ev]));
+    if let Some(r) = &ev.reasoning {
+        out.push_str("
+Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean over clips of the mean over samples.\n\n");
+        out.push_str(&super::reasoning::table(&[(ev.planner.as_str(), r)]));
+    }
+    let cost = match &model {
+        Some(m) => {
+            let mut c = Cost::new(m, &ev.clips, secs, &cfg.eval)?;
+            c.latency = super::model::measure_latency(m, &clips, a.latency, cfg.seed)?;
+            out.push('\n');
+            out.push_str(&c.describe());
+            Some(c)
+        }
+        None => None,
+    };
     let file = EvalFile {
         data: a.data.to_path_buf(),
         split: a.split.to_string(),
-        codebook: a.codebook.map(Path::to_path_buf),
+        codebook: match &model {
+            Some(m) => Some(m.info.codebook.clone()),
+            None => a.codebook.map(Path::to_path_buf),
+        },
         config: cfg.clone(),
+        model: model.as_ref().map(|m| m.row.clone()),
+        shard: a.shard.map(|s| ShardSpec { split_clips, ..s }),
+        cost,
         eval: ev,
     };
+    std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let p = a.out.join("eval.json");
     crate::fsutil::atomic_write(&p, serde_json::to_string_pretty(&file)?.as_bytes())
         .with_context(|| format!("writing {}", p.display()))?;
-    Ok(format!("{tables}\nwrote {}\n", p.display()))
+    Ok(format!("{out}\nwrote {}\n", p.display()))
 }
 
 #[cfg(test)]

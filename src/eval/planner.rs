@@ -11,6 +11,9 @@ use crate::rng::Rng;
 pub struct Plan {
     /// `samples` trajectories of 64 poses (t0+0.1 … t0+6.4 s) in rig(t0).
     pub trajectories: Vec<Vec<Pose2>>,
+    /// Latent-CoT planners: `[sample][branch]` proposal rollouts (the K blocks integrated from
+    /// t0, 10·K poses); the evaluator runs the App.-B reasoning analysis on them. Empty otherwise.
+    pub proposals: Vec<Vec<Vec<Pose2>>>,
     /// Anything else worth keeping in the per-clip rows of eval.json (codes, proposals, …).
     pub extras: serde_json::Map<String, serde_json::Value>,
 }
@@ -57,7 +60,7 @@ impl Planner for CodebookGt {
         let traj = self.0.decode(&Pose2::IDENTITY, &codes)?;
         let mut extras = serde_json::Map::new();
         extras.insert("codes".into(), serde_json::json!(codes));
-        Ok(Plan { trajectories: repeat(traj, samples), extras })
+        Ok(Plan { trajectories: repeat(traj, samples), extras, ..Default::default() })
     }
 }
 
