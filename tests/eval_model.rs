@@ -163,6 +163,25 @@ fn model_planners_evaluate_deterministically_and_shard() {
     assert_eq!(g0.eval.planner, "lwm0* (GT LWM)");
     assert!(g0.eval.reasoning.is_none());
     assert_eq!(g0.cost.as_ref().unwrap().reasoning_tokens, 1 + m);
+    // A Stage-2 (GRPO) run directory is evaluated unchanged: the RL row.
+    let mut rl_cfg = s.cfg.clone();
+    rl_cfg.train.stage2.steps = 2;
+    let s2 = s.root.join("s2");
+    lcdrive::train::stages::run_grpo(
+        &rl_cfg,
+        &lcdrive::train::stages::GrpoArgs {
+            init: &latent,
+            variant: None,
+            data: &s.data,
+            out: &s2,
+            codebook: None,
+            resume: false,
+        },
+    )
+    .unwrap();
+    let rl = eval(&s, &cfg, &s2, LwmSource::Gt, None, "rl-gt");
+    assert_eq!(rl.eval.planner, "latent* + RL (GT LWM)");
+    assert!(rl.model.as_ref().unwrap().rl && rl.eval.reasoning.is_some());
     let n = eval(&s, &cfg, &none, LwmSource::Pred, None, "none");
     assert_eq!(n.eval.planner, "none");
     assert_eq!(n.cost.as_ref().unwrap().reasoning_tokens, 0);
