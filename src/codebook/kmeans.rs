@@ -193,9 +193,17 @@ fn assign(points: &[Point], centres: &[Point], labels: &mut [u32], dist: &mut [f
     total
 }
 
-/// Fit k-means. `points` must be non-empty and finite.
+/// Fit k-means: k-means++ seeding, then [`lloyd`]. `points` must be non-empty and finite.
 pub fn fit(points: &[Point], p: &KMeansParams, rng: &mut Rng) -> KMeansResult {
     assert!(!points.is_empty() && p.k > p.fixed.len(), "k-means needs points and k > fixed centres");
+    let init = kmeans_pp(points, p, rng);
+    lloyd(points, p, init)
+}
+
+/// Lloyd iterations from the given `p.k` initial centres (the first `p.fixed.len()` stay put),
+/// step for step as scikit-learn's `KMeans(algorithm="lloyd")` runs them.
+pub fn lloyd(points: &[Point], p: &KMeansParams, init: Vec<Point>) -> KMeansResult {
+    assert!(!points.is_empty() && init.len() == p.k, "Lloyd needs points and k initial centres");
     let n = points.len();
     let nf = p.fixed.len();
     // scikit-learn's tolerance: relative to the mean per-axis variance of the data.
@@ -205,7 +213,7 @@ pub fn fit(points: &[Point], p: &KMeansParams, rng: &mut Rng) -> KMeansResult {
             / 3.0;
     let tol = p.tol * var;
 
-    let mut centres = kmeans_pp(points, p, rng);
+    let mut centres = init;
     let mut labels = vec![u32::MAX; n];
     let mut dist = vec![0.0; n];
     let mut iterations = 0;
@@ -331,5 +339,48 @@ mod tests {
         assert_eq!(r.inertia, 0.0);
         assert_eq!(r.counts.iter().sum::<usize>(), 100);
         assert!(r.counts.iter().filter(|&&c| c == 0).count() >= 5);
+    }
+
+    /// Golden values from scikit-learn (`scripts/kmeans_ref.py --fixture`): from the same initial
+    /// centres our Lloyd must reach sklearn's centres, inertia and iteration count — to
+    /// convergence, under a 3-iteration budget, and through an empty-cluster relocation.
+    #[test]
+    fn matches_scikit_learn_lloyd() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/kmeans_sklearn.json");
+        let f: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+        let pts = |v: &serde_json::Value| -> Vec<Point> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|r| {
+                    let r = r.as_array().unwrap();
+                    [r[0].as_f64().unwrap(), r[1].as_f64().unwrap(), r[2].as_f64().unwrap()]
+                })
+                .collect()
+        };
+        let points = pts(&f["points"]);
+        let k = f["k"].as_u64().unwrap() as usize;
+        let cases = f["cases"].as_array().unwrap();
+        assert_eq!(cases.len(), 3);
+        for c in cases {
+            let name = c["name"].as_str().unwrap();
+            let p = KMeansParams {
+                k,
+                max_iters: c["max_iters"].as_u64().unwrap() as usize,
+                tol: 0.0,
+                fixed: vec![],
+            };
+            let r = lloyd(&points, &p, pts(&c["init"]));
+            assert_eq!(r.iterations, c["iterations"].as_u64().unwrap() as usize, "{name}: iterations");
+            let want = c["inertia"].as_f64().unwrap();
+            assert!(
+                (r.inertia - want).abs() < 1e-9 * want,
+                "{name}: inertia {} vs sklearn {want}",
+                r.inertia
+            );
+            for (j, (a, b)) in r.centres.iter().zip(pts(&c["centres"])).enumerate() {
+                assert!(d2(a, &b).sqrt() < 1e-9, "{name}: centre {j} {a:?} vs sklearn {b:?}");
+            }
+        }
     }
 }
