@@ -141,13 +141,14 @@ def main():
         sys.exit(f"{args.export}: unknown format {data.get('format')!r}")
     samples = sum(len(c["samples"]) for c in data["clips"])
     if args.bench:
-        best = float("inf")
+        best, best_cpu = float("inf"), float("inf")
         for _ in range(args.bench):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             compute(data)
-            best = min(best, time.perf_counter() - t)
+            best, best_cpu = min(best, time.perf_counter() - t), min(best_cpu, time.process_time() - c)
         print(json.dumps({"clips": len(data["clips"]), "samples": samples, "seconds": best,
-                          "samples_per_s": samples / best, "shapely": shapely.__version__}))
+                          "cpu_seconds": best_cpu, "samples_per_s": samples / best,
+                          "shapely": shapely.__version__}))
         return
 
     results = compute(data)
