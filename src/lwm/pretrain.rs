@@ -485,7 +485,23 @@ impl PretrainReport {
             self.val_lwm0.ade, self.val_lwm0.cv_ade
         );
         let _ = writeln!(s, "val ego forecast: ADE {:.3} m vs CV {:.3} m", v.ego_ade, v.ego_cv_ade);
-        let _ = writeln!(s, "probe (LWM tokens → {} nearest boxes): position error {:.2} m (mean-box baseline {:.2} m), heading error {:.1}° (baseline {:.1}°), existence accuracy {:.3} (baseline {:.3})", p.agents, p.pos_err_m, p.baseline_pos_err_m, p.heading_err_deg, p.baseline_heading_err_deg, p.existence_acc, p.baseline_existence_acc);
+        let _ = writeln!(
+            s,
+            "probe (LWM tokens → {} nearest boxes, {} val boxes): corner error {:.2} m (mean-box baseline {:.2} m), \
+             position {:.2} m ({:.2}), heading {:.1}° ({:.1}°), size {:.2} m ({:.2}), existence accuracy {:.3} ({:.3})",
+            p.agents,
+            p.val_present,
+            p.corner_err_m,
+            p.baseline_corner_err_m,
+            p.pos_err_m,
+            p.baseline_pos_err_m,
+            p.heading_err_deg,
+            p.baseline_heading_err_deg,
+            p.size_err_m,
+            p.baseline_size_err_m,
+            p.existence_acc,
+            p.baseline_existence_acc
+        );
         s
     }
 }

@@ -16,6 +16,7 @@ use super::pretrain::ForecastSample;
 use super::LatentWorldModel;
 use crate::config::LwmConfig;
 use crate::data::loader::BatchSampler;
+use crate::geometry::OrientedBox;
 use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
 use crate::train::{save_params, seeded_varbuilder, sorted_params};
 
@@ -78,6 +79,10 @@ pub struct ProbeReport {
     /// Mean absolute length/width error.
     pub size_err_m: f64,
     pub baseline_size_err_m: f64,
+    /// Mean distance between decoded and true box corners (4 corners, matched in order, as the
+    /// evaluator's Corner Dist): position, heading and size errors in one number of metres.
+    pub corner_err_m: f64,
+    pub baseline_corner_err_m: f64,
     pub existence_acc: f64,
     pub baseline_existence_acc: f64,
 }
@@ -114,8 +119,30 @@ fn loss(probe: &Probe, tok: &Tensor, boxes: &Tensor, present: &Tensor) -> candle
     box_loss + bce
 }
 
-fn errors(pb: &[f32], logit: &[f32], boxes: &[f32], present: &[f32]) -> (usize, f64, f64, f64, f64) {
-    let (mut n, mut pos, mut head, mut size, mut correct) = (0usize, 0.0, 0.0, 0.0, 0usize);
+/// A decoded `[x, y, sin ψ, cos ψ, l, w]` row in metres.
+fn to_box(b: &[f32]) -> OrientedBox {
+    OrientedBox {
+        cx: b[0] as f64 * POS_SCALE,
+        cy: b[1] as f64 * POS_SCALE,
+        yaw: (b[2] as f64).atan2(b[3] as f64),
+        length: b[4] as f64 * SIZE_SCALE,
+        width: b[5] as f64 * SIZE_SCALE,
+    }
+}
+
+/// Over present slots: count, mean position / heading / size / corner error, and existence
+/// accuracy over all slots.
+struct Errors {
+    n: usize,
+    pos: f64,
+    head: f64,
+    size: f64,
+    corner: f64,
+    acc: f64,
+}
+
+fn errors(pb: &[f32], logit: &[f32], boxes: &[f32], present: &[f32]) -> Errors {
+    let (mut n, mut pos, mut head, mut size, mut corner, mut correct) = (0usize, 0.0, 0.0, 0.0, 0.0, 0usize);
     for (i, &e) in present.iter().enumerate() {
         if (logit[i] > 0.0) == (e > 0.0) {
             correct += 1;
@@ -129,9 +156,18 @@ fn errors(pb: &[f32], logit: &[f32], boxes: &[f32], present: &[f32]) -> (usize, 
         let dy = (p[2] as f64).atan2(p[3] as f64) - (t[2] as f64).atan2(t[3] as f64);
         head += crate::geometry::wrap_angle(dy).abs().to_degrees();
         size += ((p[4] - t[4]).abs() + (p[5] - t[5]).abs()) as f64 / 2.0 * SIZE_SCALE;
+        let (cp, ct) = (to_box(p).corners(), to_box(t).corners());
+        corner += cp.iter().zip(&ct).map(|(a, b)| (a.0 - b.0).hypot(a.1 - b.1)).sum::<f64>() / 4.0;
     }
     let d = |a: f64| if n == 0 { 0.0 } else { a / n as f64 };
-    (n, d(pos), d(head), d(size), correct as f64 / present.len().max(1) as f64)
+    Errors {
+        n,
+        pos: d(pos),
+        head: d(head),
+        size: d(size),
+        corner: d(corner),
+        acc: correct as f64 / present.len().max(1) as f64,
+    }
 }
 
 /// Train the probe on frozen LWM tokens of `train`, report on `val`, save it to `out`.
@@ -181,7 +217,7 @@ pub fn fit(
     let (pb, logit) = probe.forward(&va.tokens)?;
     let pb: Vec<f32> = pb.flatten_all()?.to_vec1()?;
     let logit: Vec<f32> = logit.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-    let (n, pos, head, size, acc) = errors(&pb, &logit, &va.boxes, &va.present);
+    let e = errors(&pb, &logit, &va.boxes, &va.present);
     // Baseline: each slot's mean train box (heading via the mean sin/cos) and majority presence.
     let mut mean = vec![0f64; p * BOX];
     let mut cnt = vec![0f64; p];
@@ -200,20 +236,55 @@ pub fn fit(
         .collect();
     let base_l: Vec<f32> =
         (0..vn * p).map(|i| if cnt[i % p] * 2.0 > s as f64 { 1.0 } else { -1.0 }).collect();
-    let (_, bpos, bhead, bsize, bacc) = errors(&base_b, &base_l, &va.boxes, &va.present);
+    let b = errors(&base_b, &base_l, &va.boxes, &va.present);
     let meta = std::collections::HashMap::from([("agents".to_string(), p.to_string())]);
     save_params(&out.join(WEIGHTS_FILE), &params, &meta)?;
     Ok(ProbeReport {
         agents: p,
         steps: cfg.probe_steps,
-        val_present: n,
-        pos_err_m: pos,
-        baseline_pos_err_m: bpos,
-        heading_err_deg: head,
-        baseline_heading_err_deg: bhead,
-        size_err_m: size,
-        baseline_size_err_m: bsize,
-        existence_acc: acc,
-        baseline_existence_acc: bacc,
+        val_present: e.n,
+        pos_err_m: e.pos,
+        baseline_pos_err_m: b.pos,
+        heading_err_deg: e.head,
+        baseline_heading_err_deg: b.head,
+        size_err_m: e.size,
+        baseline_size_err_m: b.size,
+        corner_err_m: e.corner,
+        baseline_corner_err_m: b.corner,
+        existence_acc: e.acc,
+        baseline_existence_acc: b.acc,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Normalised row of a box at (x, y) m with heading ψ and size l × w m.
+    fn row(x: f64, y: f64, yaw: f64, l: f64, w: f64) -> Vec<f32> {
+        [x / POS_SCALE, y / POS_SCALE, yaw.sin(), yaw.cos(), l / SIZE_SCALE, w / SIZE_SCALE]
+            .map(|v| v as f32)
+            .to_vec()
+    }
+
+    #[test]
+    fn errors_by_hand() {
+        let t = [row(10.0, 5.0, 0.0, 4.0, 2.0), row(0.0, 0.0, 0.0, 4.0, 2.0), row(0.0, 0.0, 0.0, 1.0, 1.0)]
+            .concat();
+        // Slot 0: shifted 3 m, 4 m → every corner 5 m off. Slot 1: turned by π → each corner
+        // lands on the opposite one, 2·√(2² + 1²) m away. Slot 2: absent, predicted absent.
+        let p = [
+            row(13.0, 9.0, 0.0, 4.0, 2.0),
+            row(0.0, 0.0, std::f64::consts::PI, 4.0, 2.0),
+            row(0.0, 0.0, 0.0, 9.0, 9.0),
+        ]
+        .concat();
+        let e = errors(&p, &[1.0, -1.0, -1.0], &t, &[1.0, 1.0, 0.0]);
+        assert_eq!(e.n, 2);
+        assert!((e.pos - 2.5).abs() < 1e-5, "{}", e.pos);
+        assert!((e.head - 90.0).abs() < 1e-3, "{}", e.head);
+        assert!(e.size.abs() < 1e-5);
+        assert!((e.corner - (5.0 + 2.0 * 5f64.sqrt()) / 2.0).abs() < 1e-4, "{}", e.corner);
+        assert!((e.acc - 2.0 / 3.0).abs() < 1e-12);
+    }
 }
