@@ -35,12 +35,14 @@ fn main() -> anyhow::Result<()> {
     let plans: Vec<_> =
         clips.iter().map(|c| planner.plan(c, cfg.samples, &mut rng)).collect::<Result<_, _>>()?;
     let samples = clips.len() * cfg.samples;
-    // Best of 5 wall seconds and best of 5 process CPU seconds.
+    // Best of 5 wall seconds, and mean process CPU seconds over the 5 runs (one run is a few
+    // 10 ms CPU ticks).
     let run = |threads: usize| -> anyhow::Result<(f64, f64)> {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
-        let (mut best, mut best_cpu) = (f64::INFINITY, f64::INFINITY);
+        let mut best = f64::INFINITY;
+        let cpu_start = process_cpu_s();
         for _ in 0..5 {
-            let (t, cpu0) = (Instant::now(), process_cpu_s());
+            let t = Instant::now();
             let hits: usize = pool.install(|| {
                 clips
                     .par_iter()
@@ -57,9 +59,8 @@ fn main() -> anyhow::Result<()> {
             });
             std::hint::black_box(hits);
             best = best.min(t.elapsed().as_secs_f64());
-            best_cpu = best_cpu.min(cpu0.zip(process_cpu_s()).map_or(f64::NAN, |(a, b)| b - a));
         }
-        Ok((best, best_cpu))
+        Ok((best, cpu_start.zip(process_cpu_s()).map_or(f64::NAN, |(a, b)| (b - a) / 5.0)))
     };
     let ((t1, c1), (t2, _)) = (run(1)?, run(2)?);
     println!(

@@ -487,12 +487,13 @@ impl PretrainReport {
         let _ = writeln!(s, "val ego forecast: ADE {:.3} m vs CV {:.3} m", v.ego_ade, v.ego_cv_ade);
         let _ = writeln!(
             s,
-            "probe (LWM tokens → {} nearest boxes, {} val boxes): corner error {:.2} m (mean-box baseline {:.2} m), \
+            "probe (LWM tokens → {} nearest boxes, {} val boxes): corner error {:.2} m (mean-box baseline {:.2} m; {:.2} m on its train windows), \
              position {:.2} m ({:.2}), heading {:.1}° ({:.1}°), size {:.2} m ({:.2}), existence accuracy {:.3} ({:.3})",
             p.agents,
             p.val_present,
             p.corner_err_m,
             p.baseline_corner_err_m,
+            p.train_corner_err_m,
             p.pos_err_m,
             p.baseline_pos_err_m,
             p.heading_err_deg,

@@ -83,6 +83,9 @@ pub struct ProbeReport {
     /// evaluator's Corner Dist): position, heading and size errors in one number of metres.
     pub corner_err_m: f64,
     pub baseline_corner_err_m: f64,
+    /// The same corner error on the probe's own training windows: close to the val figure means
+    /// the tokens lack the information (not that the probe overfits).
+    pub train_corner_err_m: f64,
     pub existence_acc: f64,
     pub baseline_existence_acc: f64,
 }
@@ -218,6 +221,10 @@ pub fn fit(
     let pb: Vec<f32> = pb.flatten_all()?.to_vec1()?;
     let logit: Vec<f32> = logit.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
     let e = errors(&pb, &logit, &va.boxes, &va.present);
+    let (tpb, tlogit) = probe.forward(&tr.tokens)?;
+    let (tpb, tlogit): (Vec<f32>, Vec<f32>) =
+        (tpb.flatten_all()?.to_vec1()?, tlogit.flatten_all()?.to_vec1()?);
+    let train_e = errors(&tpb, &tlogit, &tr.boxes, &tr.present);
     // Baseline: each slot's mean train box (heading via the mean sin/cos) and majority presence.
     let mut mean = vec![0f64; p * BOX];
     let mut cnt = vec![0f64; p];
@@ -251,6 +258,7 @@ pub fn fit(
         baseline_size_err_m: b.size,
         corner_err_m: e.corner,
         baseline_corner_err_m: b.corner,
+        train_corner_err_m: train_e.corner,
         existence_acc: e.acc,
         baseline_existence_acc: b.acc,
     })
