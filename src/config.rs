@@ -245,24 +245,6 @@ pub struct ModelConfig {
     pub vit: crate::model::vit::Dinov2Config,
 }
 
-impl ModelConfig {
-    /// `[model.decoder]` / `[model.vit]` mirror HF config.json structs, which have required
-    /// keys; keys a TOML table (or `--set`) leaves out take the default part's values.
-    fn fill_defaults(table: &mut toml::Table) {
-        let Some(toml::Value::Table(model)) = table.get_mut("model") else { return };
-        let d = Self::default();
-        for (key, def) in
-            [("decoder", toml::Value::try_from(&d.decoder)), ("vit", toml::Value::try_from(&d.vit))]
-        {
-            if let (Some(toml::Value::Table(t)), Ok(toml::Value::Table(def))) = (model.get_mut(key), def) {
-                for (k, v) in def {
-                    t.entry(k).or_insert(v);
-                }
-            }
-        }
-    }
-}
-
 /// How the GRPO loss is normalised (see `train::grpo`).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "lowercase")]
@@ -410,9 +392,13 @@ impl Config {
         Self::from_table(t, origin)
     }
 
-    fn from_table(mut table: toml::Table, origin: &str) -> Result<Self> {
-        ModelConfig::fill_defaults(&mut table);
-        let value = toml::Value::Table(table);
+    fn from_table(table: toml::Table, origin: &str) -> Result<Self> {
+        // Keys a table leaves out take the *enclosing* default's values, not their own type's
+        // `Default`: e.g. `[train.stage2]` with only `steps` keeps Stage 2's lr 1e-6 (serde's
+        // field defaults would give RunConfig's 1e-3), and `[model.decoder]` keeps the default
+        // decoder's keys (HF config structs have required fields).
+        let mut value = toml::Value::try_from(Config::default()).expect("the default config serialises");
+        merge(&mut value, toml::Value::Table(table));
         let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
             anyhow::anyhow!("config {origin}: key `{path}`: {}", e.into_inner())
@@ -527,6 +513,23 @@ fn check(ok: bool, key: &str, msg: &str) -> Result<()> {
 
 /// Apply one `a.b.c=value` override. The value is read as TOML (numbers, booleans, arrays,
 /// quoted strings) and falls back to a bare string.
+/// Overlay `over` on `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
+    }
+}
+
 pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
     let (key, raw) = set.split_once('=').with_context(|| format!("--set `{set}`: expected KEY=VALUE"))?;
     let key = key.trim();
@@ -571,6 +574,22 @@ mod tests {
         apply_set(&mut t, "data.shard_size=0").unwrap();
         let msg = format!("{:#}", Config::from_table(t, "x").unwrap_err());
         assert!(msg.contains("data.shard_size"), "{msg}");
+    }
+
+    #[test]
+    fn partial_tables_keep_the_enclosing_defaults() {
+        let mut t = toml::Table::new();
+        apply_set(&mut t, "train.stage2.batch=2").unwrap();
+        apply_set(&mut t, "model.decoder.num_hidden_layers=1").unwrap();
+        let c = Config::from_table(t, "x").unwrap();
+        let d = Config::default();
+        assert_eq!(c.train.stage2.batch, 2);
+        assert_eq!(c.train.stage2.lr, d.train.stage2.lr, "Stage 2's own lr, not RunConfig's");
+        assert_ne!(d.train.stage2.lr, crate::train::runner::RunConfig::default().lr);
+        assert_eq!(c.model.decoder.num_hidden_layers, 1);
+        assert_eq!(c.model.decoder.hidden_size, d.model.decoder.hidden_size);
+        let c = Config::from_toml_str("[train.stage2]\nsteps = 5\n", "y").unwrap();
+        assert_eq!((c.train.stage2.steps, c.train.stage2.lr), (5, d.train.stage2.lr));
     }
 
     #[test]
