@@ -492,7 +492,8 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
     };
     std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let p = a.out.join("eval.json");
-    crate::fsutil::atomic_write(&p, serde_json::to_string_pretty(&file)?.as_bytes())
+    // Compact: model rows carry every sample's poses (pretty-printing made a 300-clip file 35 MB).
+    crate::fsutil::atomic_write(&p, serde_json::to_string(&file)?.as_bytes())
         .with_context(|| format!("writing {}", p.display()))?;
     Ok(format!("{out}\nwrote {}\n", p.display()))
 }
