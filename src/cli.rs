@@ -95,6 +95,9 @@ pub enum Command {
     },
     /// Merge eval.json files into RESULTS.md tables and plots.
     Report,
+    /// The Text-CoT baseline's text tokenizer.
+    #[command(subcommand, name = "text-tokenizer")]
+    TextTokenizer(TextTokenizerCommand),
     /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT); build the `[model]` backbone.
     #[command(subcommand)]
     Weights(WeightsCommand),
@@ -192,6 +195,22 @@ pub enum DataCommand {
     Inspect {
         /// Dataset directory (holds manifest.json).
         dir: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum TextTokenizerCommand {
+    /// Fit a byte-level BPE (`text.vocab_size`, `text.min_frequency`) on the train split's
+    /// rationales; prints the token statistics of both splits.
+    Fit {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output tokenizer.json (set it as `text.tokenizer`).
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -360,6 +379,11 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Report => not_yet("report", 10),
+        Command::TextTokenizer(TextTokenizerCommand::Fit { cfg, data, out }) => {
+            let cfg = cfg.load()?;
+            print!("{}", crate::text::tokenizer::run_fit(&cfg, &data, &out)?);
+            Ok(())
+        }
         Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {
             let dev = crate::model::device_from_str(&device)?;
             print!("{}", crate::model::hf::inspect(&dir, &dev)?);

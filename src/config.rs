@@ -37,6 +37,8 @@ pub struct Config {
     pub codebook: CodebookConfig,
     #[serde(default)]
     pub eval: EvalConfig,
+    #[serde(default)]
+    pub text: TextConfig,
 }
 
 /// Stage 0 / 1 / 2 optimisation and the Stage-1 objective (paper §3.3, §4.1 "Implementation").
@@ -347,6 +349,30 @@ impl Default for EvalConfig {
     }
 }
 
+/// The Text-CoT baseline (`text` variant): its tokenizer, the rationale length, the loss weight.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TextConfig {
+    /// The `tokenizer.json` the text variant speaks: `lcdrive text-tokenizer fit` output, or any
+    /// HF tokenizer (e.g. Qwen3's). Needed to train a text run (which then keeps its own copy).
+    pub tokenizer: Option<std::path::PathBuf>,
+    /// `text-tokenizer fit`: BPE vocabulary (the 256 byte symbols included) and the minimum count
+    /// of a pair to be merged.
+    pub vocab_size: usize,
+    pub min_frequency: u64,
+    /// Longest text in tokens: longer training rationales are cut (and not taught to stop);
+    /// generation forces [/TXT] there.
+    pub max_len: usize,
+    /// w in the Stage-0 text loss CE(final) + w·CE(text).
+    pub loss_weight: f64,
+}
+
+impl Default for TextConfig {
+    fn default() -> Self {
+        Self { tokenizer: None, vocab_size: 512, min_frequency: 2, max_len: 128, loss_weight: 1.0 }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -363,6 +389,7 @@ impl Default for Config {
             vla: Default::default(),
             train: TrainConfig::default(),
             sampling: SamplingConfig::default(),
+            text: TextConfig::default(),
         }
     }
 }
@@ -494,6 +521,10 @@ impl Config {
         check(k.tol.is_finite() && k.tol >= 0.0, "codebook.tol", "must be >= 0")?;
         check(self.eval.samples > 0, "eval.samples", "must be > 0")?;
         check(self.eval.batch_size > 0, "eval.batch_size", "must be > 0")?;
+        let x = &self.text;
+        check(x.vocab_size >= 256, "text.vocab_size", "must be >= 256 (the byte alphabet)")?;
+        check(x.max_len > 0, "text.max_len", "must be > 0")?;
+        check(x.loss_weight >= 0.0 && x.loss_weight.is_finite(), "text.loss_weight", "must be >= 0")?;
         Ok(())
     }
 

@@ -15,6 +15,7 @@
 //! - [`model`]: ViT, Qwen3-style decoder, KV cache, sampling, the VLA.
 //! - [`train`]: Stage 0 / 1 / 2 training loops, optimiser, checkpoints.
 //! - [`eval`]: metrics, evaluator, reasoning analysis, reports.
+//! - [`text`]: the Text-CoT baseline (tokenizer, variable-length teacher forcing).
 //! - [`viz`]: PNG pictures (camera views, BEV plots).
 
 pub mod cli;
@@ -27,6 +28,7 @@ pub mod geometry;
 pub mod lwm;
 pub mod model;
 pub mod rng;
+pub mod text;
 pub mod train;
 pub mod viz;
 pub mod world;

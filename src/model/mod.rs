@@ -49,4 +49,4 @@ pub fn device_from_str(s: &str) -> anyhow::Result<Device> {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -10,7 +10,10 @@
 //! ```
 //! The logits at position p predict the discrete token at p + 1; the LWM head f_phi reads the
 //! hidden state at [LWM0] (→ LWM_0) and after the last token of each A_t (→ LWM_{t+1}). [TRAJ],
-//! [BR_i], [LWM0], [TXT] and [/TXT] are fixed by the format and inserted, never sampled.
+//! [BR_i], [LWM0] and [TXT] are fixed by the format and inserted, never sampled. [/TXT] is
+//! predicted (it is where a generated text stops): it is the slot `Text { i: n }`, and text
+//! tokens are numbered in "text classes" `0..=vocab.text` (class `vocab.text` is [/TXT]), the
+//! columns of `Vla::text_logits`.
 
 use std::fmt::Write as _;
 
@@ -84,6 +87,14 @@ impl Vocab {
     pub fn size(&self) -> usize {
         self.text_offset() + self.text
     }
+    /// Decoder id of text class `c` (`0..text` a text token, `text` = [/TXT]).
+    pub fn text_id(&self, c: u32) -> u32 {
+        if c as usize >= self.text {
+            self.txt_end()
+        } else {
+            self.text_offset() as u32 + c
+        }
+    }
 }
 
 /// Which LWM state a slot holds: LWM_0, or LWM^{(b)}_{t+1} after proposal block t of branch b.
@@ -100,7 +111,7 @@ pub enum TokenRef {
     Proposal { b: usize, t: usize, j: usize },
     /// Final trajectory step `i` (0..64).
     Final { i: usize },
-    /// Text token `i`.
+    /// Text token `i` (0..n), or [/TXT] when `i == n` (the layout's `text_len`).
     Text { i: usize },
 }
 
@@ -177,8 +188,7 @@ impl LayoutSpec {
             }
             Variant::Text => {
                 slots.push(Slot::Special(vocab.txt()));
-                slots.extend((0..self.text_len).map(|i| Slot::Token(TokenRef::Text { i })));
-                slots.push(Slot::Special(vocab.txt_end()));
+                slots.extend((0..=self.text_len).map(|i| Slot::Token(TokenRef::Text { i })));
             }
         }
         let traj_pos = slots.len();
@@ -261,7 +271,9 @@ impl Layout {
                     }
                 }
                 Slot::Token(TokenRef::Text { i: k }) => {
-                    if k == 0 {
+                    if k == self.spec.text_len {
+                        write!(out, "[/TXT] ").unwrap();
+                    } else if k == 0 {
                         write!(out, "w1…w{} ", self.spec.text_len).unwrap();
                     }
                 }
@@ -353,8 +365,20 @@ mod tests {
         assert_eq!(l.describe(&V), "[img×3] [ego×2] [LWM0] LWM0(×2) [TRAJ] a1…a64");
         let tv = Vocab { text: 10, ..V };
         let l = spec(Variant::Text, 5, 2).build(&tv);
-        assert_eq!(l.describe(&tv), "[img×3] [ego×2] [TXT] w1…w4 [/TXT] [TRAJ] a1…a64");
-        assert_eq!(l.predictions.len(), 4 + TRAJ_LEN);
+        let d = l.describe(&tv);
+        println!("{d}");
+        assert_eq!(d, "[img×3] [ego×2] [TXT] w1…w4 [/TXT] [TRAJ] a1…a64");
+        // The 4 words and [/TXT] are predicted (from [TXT], w1 … w4), then the 64 actions.
+        assert_eq!(l.predictions.len(), 4 + 1 + TRAJ_LEN);
+        assert_eq!(l.predictions[0], (5, TokenRef::Text { i: 0 }));
+        assert_eq!(l.predictions[4], (9, TokenRef::Text { i: 4 }));
+        assert_eq!(l.slots[5], Slot::Special(tv.txt()));
+        assert_eq!(l.slots[11], Slot::Special(tv.traj()));
+        assert_eq!(l.traj_pos - l.prefix_len, spec(Variant::Text, 5, 2).reasoning_tokens());
         assert_eq!(tv.size(), 16 + 4 + 4 + 10);
+        assert_eq!((tv.text_id(0), tv.text_id(9), tv.text_id(10)), (24, 33, tv.txt_end()));
+        // An empty text is [TXT] [/TXT].
+        let l = LayoutSpec { text_len: 0, ..spec(Variant::Text, 5, 2) }.build(&tv);
+        assert_eq!(l.describe(&tv), "[img×3] [ego×2] [TXT] [/TXT] [TRAJ] a1…a64");
     }
 }

@@ -319,7 +319,8 @@ impl Vla {
             .filter_map(|s| match s {
                 Slot::Special(t) => Some(*t),
                 Slot::Token(r) => Some(match r {
-                    super::sequence::TokenRef::Text { .. } => token(r) + vocab.text_offset() as u32,
+                    // Text tokens come as text classes (the `text_logits` columns).
+                    super::sequence::TokenRef::Text { .. } => vocab.text_id(token(r)),
                     _ => token(r),
                 }),
                 _ => None,

@@ -267,3 +267,98 @@ impl<'a> Objective for Sft<'a> {
         self.layout.len()
     }
 }
+
+/// Stage-0 SFT of the Text-CoT baseline: teacher-forced on [inputs, [TXT] rationale [/TXT],
+/// [TRAJ] a_1:64] with L = CE(final) + w·CE(text). CE(text) is the mean over the text tokens
+/// and the [/TXT] of rationales that ended within `text.max_len` (a cut one is not taught to
+/// stop); CE(final) the mean over the 64 action tokens, as in [`Sft`].
+pub struct TextSft<'a> {
+    pub vla: &'a Vla,
+    pub train: &'a [Clip],
+    pub val: &'a [Clip],
+    pub train_codes: Vec<Vec<u32>>,
+    pub val_codes: Vec<Vec<u32>>,
+    pub train_text: Vec<crate::text::TextRow>,
+    pub val_text: Vec<crate::text::TextRow>,
+    /// w (`text.loss_weight`).
+    pub text_weight: f64,
+    pub val_batch: usize,
+}
+
+struct TextParts {
+    loss: Tensor,
+    metrics: BTreeMap<String, f64>,
+}
+
+impl TextSft<'_> {
+    fn parts(
+        &self,
+        clips: &[&Clip],
+        codes: &[&Vec<u32>],
+        text: &[&crate::text::TextRow],
+    ) -> Result<TextParts> {
+        use crate::text::teacher::{target_logp, teacher_forward, TextSeq};
+        let dev = self.vla.device();
+        let images = image_batch(clips, dev)?;
+        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, dev)?;
+        let rows: Vec<TextSeq> =
+            text.iter().zip(codes).map(|(t, c)| TextSeq { text: &t.ids, ended: t.ended, codes: c }).collect();
+        let f = teacher_forward(self.vla, &self.vla.embed_prefix(&images, &ego)?, &rows)?;
+        let code_refs: Vec<&[u32]> = codes.iter().map(|c| c.as_slice()).collect();
+        let lp = target_logp(self.vla, &f, &code_refs, 1.0)?;
+        let ce_final = lp.codes.mean_all()?.neg()?;
+        let mut loss = ce_final.clone();
+        let mut metrics = BTreeMap::new();
+        if let Some(t) = &lp.text {
+            let ce_text = t.mean_all()?.neg()?;
+            metrics.insert("ce_text".to_string(), ce_text.to_scalar::<f32>()? as f64);
+            loss = (loss + (ce_text * self.text_weight)?)?;
+        }
+        let pred: Vec<Vec<u32>> = lp.codes_lsm.argmax(D::Minus1)?.to_vec2()?;
+        let hit: usize =
+            pred.iter().zip(codes).map(|(p, c)| p.iter().zip(c.iter()).filter(|(a, b)| a == b).count()).sum();
+        metrics.insert("ce_final".into(), ce_final.to_scalar::<f32>()? as f64);
+        metrics
+            .insert("acc_final".into(), hit as f64 / (codes.len() * crate::model::sequence::TRAJ_LEN) as f64);
+        metrics.insert(
+            "text_tokens".into(),
+            text.iter().map(|t| t.ids.len()).sum::<usize>() as f64 / text.len().max(1) as f64,
+        );
+        Ok(TextParts { loss, metrics })
+    }
+}
+
+impl Objective for TextSft<'_> {
+    fn loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
+        let clips: Vec<&Clip> = batch.iter().map(|&i| &self.train[i]).collect();
+        let codes: Vec<&Vec<u32>> = batch.iter().map(|&i| &self.train_codes[i]).collect();
+        let text: Vec<&crate::text::TextRow> = batch.iter().map(|&i| &self.train_text[i]).collect();
+        let p = self.parts(&clips, &codes, &text)?;
+        Ok((p.loss, p.metrics))
+    }
+
+    fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
+        let n = self.val.len();
+        let mut sums: BTreeMap<String, f64> = BTreeMap::new();
+        let mut batches = 0usize;
+        for start in (0..n).step_by(self.val_batch.max(1)) {
+            let idx: Vec<usize> = (start..(start + self.val_batch).min(n)).collect();
+            let clips: Vec<&Clip> = idx.iter().map(|&i| &self.val[i]).collect();
+            let codes: Vec<&Vec<u32>> = idx.iter().map(|&i| &self.val_codes[i]).collect();
+            let text: Vec<&crate::text::TextRow> = idx.iter().map(|&i| &self.val_text[i]).collect();
+            let p = self.parts(&clips, &codes, &text)?;
+            *sums.entry("loss".into()).or_default() += p.loss.to_scalar::<f32>()? as f64;
+            for (k, v) in p.metrics {
+                *sums.entry(k).or_default() += v;
+            }
+            batches += 1;
+        }
+        Ok(sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect())
+    }
+
+    fn tokens_per_clip(&self) -> usize {
+        let mean_text =
+            self.train_text.iter().map(|t| t.ids.len()).sum::<usize>() / self.train_text.len().max(1);
+        crate::text::teacher::layout(self.vla, mean_text).len()
+    }
+}

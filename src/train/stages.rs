@@ -132,7 +132,11 @@ pub fn load_run(run: &Path, dev: &Device) -> Result<(Model, RunInfo, Codebook)> 
     if cb.meta.data_hash != info.codebook_hash {
         bail!("{}: codebook {} changed since the run was trained", run.display(), info.codebook.display());
     }
-    let m = build(&cfg, &spec(&cfg, cb.k(), info.images_per_clip, info.image_hw), dev)?;
+    let mut spec = spec(&cfg, cb.k(), info.images_per_clip, info.image_hw);
+    if info.variant == Variant::Text {
+        spec.text_vocab = crate::text::tokenizer::load_run_tokenizer(run)?.vocab_size();
+    }
+    let m = build(&cfg, &spec, dev)?;
     load_weights_from_run(&m.varmap, run, dev)?;
     Ok((m, info, cb))
 }
@@ -168,10 +172,10 @@ pub fn load_data(cfg: &Config, data: &Path) -> Result<(Vec<Clip>, Vec<Clip>)> {
 /// Train Stage 0 (`none`, `lwm0`) or Stage 1 (`latent`). Returns a short summary.
 pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let (stage_name, run_cfg) = match (a.stage, a.variant) {
-        (0, Variant::None | Variant::Lwm0) => ("0", &cfg.train.stage0),
+        (0, Variant::None | Variant::Lwm0 | Variant::Text) => ("0", &cfg.train.stage0),
         (1, Variant::Latent) => ("1", &cfg.train.stage1),
         (0, v) | (1, v) => bail!(
-            "stage {} does not train variant `{}` (stage 0: none | lwm0; stage 1: latent)",
+            "stage {} does not train variant `{}` (stage 0: none | lwm0 | text; stage 1: latent)",
             a.stage,
             v.name()
         ),
@@ -185,7 +189,18 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let (train, val) = load_data(cfg, a.data)?;
     let (images_per_clip, image_hw) = image_geometry(&train, "train split")?;
     let cb = Codebook::load(a.codebook)?;
-    let spec = spec(cfg, cb.k(), images_per_clip, image_hw);
+    let mut spec = spec(cfg, cb.k(), images_per_clip, image_hw);
+    let text_tok = if a.variant == Variant::Text {
+        let path = cfg.text.tokenizer.as_deref().context(
+            "key `text.tokenizer`: the text variant needs a tokenizer.json (`lcdrive text-tokenizer fit --data DIR \
+             --out FILE`, or any local HF tokenizer)",
+        )?;
+        let tok = crate::text::TextTokenizer::load(path)?;
+        spec.text_vocab = tok.vocab_size();
+        Some((path, tok))
+    } else {
+        None
+    };
     let model = build(cfg, &spec, &dev)?;
     if let Some(dir) = a.lwm_dir {
         let saved = LatentWorldModel::load_config(dir)?;
@@ -208,6 +223,11 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
         eprintln!("initialised from {} (step {step})", init.display());
     }
     std::fs::create_dir_all(a.out)?;
+    if let Some((path, _)) = &text_tok {
+        // The run keeps the exact file it was trained with.
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), &bytes)?;
+    }
     let info = RunInfo {
         stage: stage_name.into(),
         variant: a.variant,
@@ -230,9 +250,44 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     } else {
         None
     };
-    let (params, frozen): (Params, Params) = crate::train::sorted_params(&model.varmap)
-        .into_iter()
-        .partition(|(n, _)| cfg.train.train_lwm || !n.starts_with(&format!("{}.", crate::lwm::PREFIX)));
+    let lwm_prefix = format!("{}.", crate::lwm::PREFIX);
+    let (params, frozen): (Params, Params) =
+        crate::train::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
+            if text_tok.is_some() {
+                // The LWM and the VLA's LWM input/head have no part in the text layout.
+                !n.starts_with(&lwm_prefix) && !n.starts_with("vla.lwm_")
+            } else {
+                cfg.train.train_lwm || !n.starts_with(&lwm_prefix)
+            }
+        });
+    if let Some((_, tok)) = &text_tok {
+        let rows = |clips: &[Clip], what: &str| -> Result<Vec<crate::text::TextRow>> {
+            let (rows, empty, cut) = crate::text::tokenizer::text_rows(tok, clips, cfg.text.max_len)?;
+            if empty + cut > 0 {
+                eprintln!(
+                    "{what}: {empty} clips without rationale, {cut} cut at text.max_len = {}",
+                    cfg.text.max_len
+                );
+            }
+            Ok(rows)
+        };
+        let mut obj = super::sft::TextSft {
+            vla: &model.vla,
+            train: &train,
+            val: &val,
+            train_codes: gt_codes(&cb, &train),
+            val_codes: gt_codes(&cb, &val),
+            train_text: rows(&train, "train split")?,
+            val_text: rows(&val, "val split")?,
+            text_weight: cfg.text.loss_weight,
+            val_batch: cfg.train.val_batch,
+        };
+        let stage = format!("{stage_name}-text");
+        let mut runner =
+            Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
+        let v = runner.run(&mut obj)?;
+        return Ok(summary(&stage, &runner, train.len(), a.out, "", &v));
+    }
     let mut obj = Sft {
         vla: &model.vla,
         lwm: if a.variant.uses_lwm() { Some(&model.lwm) } else { None },

@@ -1,0 +1,108 @@
+//! The Text-CoT baseline end to end on `configs/tiny.toml`: fit the tokenizer on the training
+//! rationales, Stage-0 SFT on text + actions, reload the run.
+use std::path::Path;
+
+use lcdrive::codebook::{training_deltas, Codebook};
+use lcdrive::config::Config;
+use lcdrive::data::fixtures::toy_clip;
+use lcdrive::data::{Clip, Manifest, ShardWriter};
+use lcdrive::model::sequence::Variant;
+use lcdrive::train::stages::{load_run, run_sft, SftArgs};
+
+fn clips(prefix: &str, n: usize) -> Vec<Clip> {
+    (0..n)
+        .map(|i| {
+            let speed = 2.0 + (i % 7) as f32 * 1.5;
+            let yaw_rate = ((i % 5) as f32 - 2.0) * 0.05;
+            let mut c = toy_clip(&format!("{prefix}{i}"), speed, yaw_rate, Some((1, 20, 32)));
+            if let Some(cam) = c.cameras.as_mut() {
+                for (k, p) in cam.pixels.iter_mut().enumerate() {
+                    *p = ((k as f32 * 0.37 + speed * 20.0 + yaw_rate * 300.0) as u32 % 256) as u8;
+                }
+            }
+            let side = if yaw_rate > 0.0 { "left" } else { "right" };
+            c.rationale = Some(if yaw_rate == 0.0 {
+                format!("lane ahead is clear, keep lane at about {speed:.0} m/s")
+            } else {
+                format!("road curves {side} ahead, follow it at about {speed:.0} m/s")
+            });
+            c
+        })
+        .collect()
+}
+
+fn dataset(dir: &Path) {
+    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec!["wide".into(), "tele".into()]);
+    for (split, n) in [("train", 24), ("val", 8)] {
+        let mut w = ShardWriter::new(dir, split);
+        w.write(&clips(split, n)).unwrap();
+        let (s, info) = w.finish();
+        m.splits.insert(s, info);
+    }
+    m.write(dir).unwrap();
+}
+
+fn losses(run: &Path, key: &str) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64())
+        })
+        .collect()
+}
+
+#[test]
+fn text_cot_fit_train_reload() {
+    let root = tempfile::tempdir().unwrap();
+    let data = root.path().join("data");
+    dataset(&data);
+    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml");
+    let tok_path = root.path().join("tokenizer.json");
+    let cfg = Config::load(Some(&tiny), &[]).unwrap();
+    let report = lcdrive::text::tokenizer::run_fit(&cfg, &data, &tok_path).unwrap();
+    println!("{report}");
+    assert!(report.contains("train: mean") && report.contains("val: mean"), "{report}");
+    let tok = lcdrive::text::TextTokenizer::load(&tok_path).unwrap();
+    let train = lcdrive::data::Dataset::open(&data).unwrap().load_split("train").unwrap();
+    for c in &train {
+        let t = c.rationale.as_deref().unwrap();
+        assert_eq!(tok.decode(&tok.encode(t).unwrap()).unwrap(), t);
+    }
+
+    let cb = Codebook::fit(&training_deltas(&train), &cfg.codebook, cfg.seed).unwrap();
+    let cb_path = root.path().join("codebook.safetensors");
+    cb.save(&cb_path).unwrap();
+    fn args<'a>(data: &'a Path, out: &'a Path, codebook: &'a Path) -> SftArgs<'a> {
+        SftArgs {
+            stage: 0,
+            variant: Variant::Text,
+            data,
+            out,
+            codebook,
+            lwm_dir: None,
+            init: None,
+            teacher: None,
+            resume: false,
+        }
+    }
+    // Without a tokenizer the text variant refuses, naming the key.
+    let out = root.path().join("no-tok");
+    let msg = format!("{:#}", run_sft(&cfg, &args(&data, &out, &cb_path)).unwrap_err());
+    assert!(msg.contains("text.tokenizer"), "{msg}");
+
+    let cfg = Config::load(Some(&tiny), &[format!("text.tokenizer=\"{}\"", tok_path.display())]).unwrap();
+    let out = root.path().join("s0-text");
+    let summary = run_sft(&cfg, &args(&data, &out, &cb_path)).unwrap();
+    println!("{summary}");
+    let ce = losses(&out, "ce_text");
+    assert!(ce.last().unwrap() < ce.first().unwrap(), "text CE must fall: {ce:?}");
+    let l = losses(&out, "loss");
+    assert!(l.last().unwrap() < l.first().unwrap(), "loss {l:?}");
+    assert!(summary.contains("val ce_text"), "{summary}");
+    // The run keeps its tokenizer and reloads with the text vocabulary.
+    assert!(out.join("tokenizer.json").is_file());
+    let (m, info, _) = load_run(&out, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(info.variant, Variant::Text);
+    assert_eq!(m.vla.spec.text_vocab, tok.vocab_size());
+}
