@@ -7,7 +7,7 @@ use lcdrive::config::Config;
 use lcdrive::data::fixtures::toy_clip;
 use lcdrive::data::{Clip, Manifest, ShardWriter};
 use lcdrive::model::sequence::Variant;
-use lcdrive::train::stages::{load_run, run_sft, SftArgs};
+use lcdrive::train::stages::{load_run, run_grpo, run_sft, GrpoArgs, SftArgs};
 
 fn clips(prefix: &str, n: usize) -> Vec<Clip> {
     (0..n)
@@ -105,4 +105,25 @@ fn text_cot_fit_train_reload() {
     let (m, info, _) = load_run(&out, &candle_core::Device::Cpu).unwrap();
     assert_eq!(info.variant, Variant::Text);
     assert_eq!(m.vla.spec.text_vocab, tok.vocab_size());
+
+    // Stage 2: GRPO with the sampled text in the loss; the run keeps the tokenizer.
+    let s2 = root.path().join("s2-text");
+    let summary = run_grpo(
+        &cfg,
+        &GrpoArgs {
+            init: &out,
+            variant: None,
+            data: &data,
+            out: &s2,
+            codebook: Some(&cb_path),
+            resume: false,
+        },
+    )
+    .unwrap();
+    println!("{summary}");
+    assert!(summary.contains("sampled text"), "{summary}");
+    assert!(!losses(&s2, "logp_text").is_empty() && !losses(&s2, "text_tokens").is_empty());
+    assert!(losses(&s2, "logp_mismatch").iter().all(|m| *m < 1e-3));
+    let (_, info, _) = load_run(&s2, &candle_core::Device::Cpu).unwrap();
+    assert_eq!((info.stage.as_str(), info.variant), ("2", Variant::Text));
 }

@@ -3,11 +3,16 @@
 //!
 //! - [`tokenizer`]: the text tokenizer (BPE fitted on the training rationales, or any local
 //!   `tokenizer.json`), rationale → tokens, token statistics.
+//! - [`generate`]: `generate_text` — sampled text then trajectory, KV cache, per-row phases.
+//! - [`grpo`]: Stage-2 GRPO with the sampled text and actions in the loss.
 //! - [`teacher`]: teacher forcing over rows whose texts differ in length (right-padded: the
 //!   decoder is causal, so padding after a row's end changes nothing before it).
+pub mod generate;
+pub mod grpo;
 pub mod teacher;
 pub mod tokenizer;
 
+pub use generate::{generate_text, TextGenInputs, TextRollout};
 pub use tokenizer::{TextRow, TextTokenizer, TokenStats};
 
 #[cfg(test)]

@@ -3,13 +3,28 @@
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 
+use super::generate::{generate_text, TextGenInputs, TextRollout};
 use super::teacher::{target_logp, teacher_forward, TextSeq};
 use crate::data::fixtures::toy_clip;
 use crate::data::Clip;
 use crate::model::inputs::{ego_batch, image_batch};
+use crate::model::sampling::Sampler;
 use crate::model::vla::{Vla, VlaConfig, VlaSpec};
 
 pub(crate) const TEXT_VOCAB: usize = 7;
+
+/// A 7-word word-level tokenizer (HF `tokenizer.json` format) for the tiny model.
+pub(crate) fn word_tokenizer() -> super::TextTokenizer {
+    let words = ["stop", "slow", "keep", "lane", "left", "right", "turn"];
+    let vocab: serde_json::Map<String, serde_json::Value> =
+        words.iter().enumerate().map(|(i, w)| (w.to_string(), serde_json::json!(i))).collect();
+    let json = serde_json::json!({
+        "version": "1.0", "truncation": null, "padding": null, "added_tokens": [],
+        "normalizer": null, "pre_tokenizer": {"type": "WhitespaceSplit"}, "post_processor": null,
+        "decoder": null, "model": {"type": "WordLevel", "vocab": vocab, "unk_token": "stop"}
+    });
+    super::TextTokenizer::from_json(&json.to_string()).unwrap()
+}
 
 pub(crate) struct Tiny {
     pub varmap: VarMap,
@@ -105,4 +120,76 @@ fn padding_changes_nothing() {
     let tb: Vec<f32> = lp.text.unwrap().to_vec1().unwrap();
     let ta: Vec<f32> = la.text.unwrap().to_vec1().unwrap();
     assert!((tb[0] - ta[0]).abs() < 1e-5 && (tb[1] - ta[1]).abs() < 1e-5);
+}
+
+fn rollouts(t: &Tiny, samples: usize, max_len: usize, sampler: &mut Sampler) -> Vec<TextRollout> {
+    let dev = Device::Cpu;
+    let clips: Vec<&Clip> = t.clips.iter().collect();
+    let images = image_batch(&clips, &dev).unwrap();
+    let ego = ego_batch(&clips, 4, &dev).unwrap();
+    let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples, max_len };
+    generate_text(&t.vla, &x, &word_tokenizer(), sampler).unwrap()
+}
+
+/// Cached, per-row-phased generation and one teacher-forced pass over the generated sequences
+/// agree on every text, [/TXT] and action log-prob (rows of different text lengths, some ended
+/// by the model, some forced at max_len).
+#[test]
+fn cached_text_generation_matches_teacher_forcing() {
+    let t = tiny();
+    let tok = word_tokenizer();
+    let rs = rollouts(&t, 4, 5, &mut Sampler::new(1.0, 1.0, crate::rng::rng_for(2, "t", 0)));
+    assert_eq!(rs.len(), 8);
+    let lens: Vec<usize> = rs.iter().map(|r| r.text.len()).collect();
+    println!("text lengths {lens:?}, ended {:?}", rs.iter().map(|r| r.ended).collect::<Vec<_>>());
+    assert!(rs.iter().any(|r| r.ended) && rs.iter().any(|r| !r.ended), "need both kinds of rows");
+    assert!(lens.iter().any(|&l| l != lens[0]), "need different lengths: {lens:?}");
+    for r in &rs {
+        assert!(r.text.len() <= 5 && r.codes.len() == 64 && r.ended == r.end_logp.is_some());
+        assert_eq!(!r.ended, r.text.len() == 5);
+        assert_eq!(r.decoded, tok.decode(&r.text).unwrap());
+        assert_eq!(r.decoder_calls, r.text.len() + 66);
+    }
+    let clips: Vec<&Clip> = rs.iter().map(|r| &t.clips[r.clip]).collect();
+    let seqs: Vec<TextSeq> =
+        rs.iter().map(|r| TextSeq { text: &r.text, ended: r.ended, codes: &r.codes }).collect();
+    let f = teacher_forward(&t.vla, &prefix(&t, &clips), &seqs).unwrap();
+    let codes: Vec<&[u32]> = rs.iter().map(|r| r.codes.as_slice()).collect();
+    let lp = target_logp(&t.vla, &f, &codes, 1.0).unwrap();
+    let text: Vec<f32> = lp.text.unwrap().to_vec1().unwrap();
+    let want: Vec<f32> = rs.iter().flat_map(|r| r.text_logp.iter().copied().chain(r.end_logp)).collect();
+    assert_eq!(text.len(), want.len());
+    for (i, (a, b)) in text.iter().zip(&want).enumerate() {
+        assert!((a - b).abs() < 1e-4, "text target {i}: teacher {a} vs cached {b}");
+    }
+    let acts: Vec<Vec<f32>> = lp.codes.to_vec2().unwrap();
+    for (r, row) in rs.iter().zip(&acts) {
+        for (i, (a, b)) in row.iter().zip(&r.logp).enumerate() {
+            assert!(
+                (a - b).abs() < 1e-4,
+                "clip {} sample {} a_{i}: teacher {a} vs cached {b}",
+                r.clip,
+                r.sample
+            );
+        }
+    }
+}
+
+/// With one RNG stream per row, a row's completion does not depend on the rows beside it.
+#[test]
+fn per_row_streams_make_rows_independent() {
+    let t = tiny();
+    let streams = |n: usize| (0..n).map(|i| crate::rng::rng_for(9, "row", i as u64)).collect::<Vec<_>>();
+    let four = rollouts(&t, 2, 6, &mut Sampler::per_row(0.8, 0.95, streams(4)));
+    // The same streams, rows 0 and 1 only (clip "a"), in a call of one clip.
+    let dev = Device::Cpu;
+    let clips: Vec<&Clip> = t.clips[..1].iter().collect();
+    let images = image_batch(&clips, &dev).unwrap();
+    let ego = ego_batch(&clips, 4, &dev).unwrap();
+    let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples: 2, max_len: 6 };
+    let two =
+        generate_text(&t.vla, &x, &word_tokenizer(), &mut Sampler::per_row(0.8, 0.95, streams(2))).unwrap();
+    for (a, b) in two.iter().zip(&four) {
+        assert_eq!((&a.text, &a.codes, a.ended), (&b.text, &b.codes, b.ended));
+    }
 }

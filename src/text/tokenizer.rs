@@ -69,12 +69,16 @@ impl TextTokenizer {
                 path.display()
             );
         }
-        let inner = Tokenizer::from_file(path)
-            .map_err(err)
-            .with_context(|| format!("text tokenizer {}: not a tokenizer.json", path.display()))?;
-        let t = Self::wrap(inner);
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_json(&text)
+            .with_context(|| format!("text tokenizer {}: not a usable tokenizer.json", path.display()))
+    }
+
+    /// From the text of a `tokenizer.json`.
+    pub fn from_json(json: &str) -> Result<Self> {
+        let t = Self::wrap(json.parse::<Tokenizer>().map_err(err)?);
         if t.size == 0 {
-            bail!("text tokenizer {}: empty vocabulary", path.display());
+            bail!("empty vocabulary");
         }
         Ok(t)
     }

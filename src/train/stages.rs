@@ -477,28 +477,54 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
         seed: cfg.seed,
         chunk: cfg.train.val_batch,
     };
-    let mut obj = Grpo::new(
-        &model.vla,
-        variant,
-        Some(&model.lwm),
-        reference.as_ref().map(|m| &m.vla),
-        &deltas,
-        &train,
-        &val,
-        g.clone(),
-        val_sampling,
-    )?;
+    let text_tok = if variant == Variant::Text {
+        let tok = crate::text::tokenizer::load_run_tokenizer(a.init)?;
+        let bytes = std::fs::read(a.init.join(crate::text::tokenizer::RUN_TOKENIZER))?;
+        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), &bytes)?;
+        Some(tok)
+    } else {
+        None
+    };
+    let mut obj: Box<dyn super::runner::Objective + '_> = match &text_tok {
+        // Text CoT: the sampled text (up to text.max_len tokens) is part of the completion.
+        Some(tok) => Box::new(crate::text::grpo::TextGrpo {
+            vla: &model.vla,
+            tok,
+            reference: reference.as_ref().map(|m| &m.vla),
+            code_deltas: &deltas,
+            train: &train,
+            val: &val,
+            cfg: g.clone(),
+            val_sampling,
+            max_len: cfg.text.max_len,
+            mean_text: 0,
+        }),
+        None => Box::new(Grpo::new(
+            &model.vla,
+            variant,
+            Some(&model.lwm),
+            reference.as_ref().map(|m| &m.vla),
+            &deltas,
+            &train,
+            &val,
+            g.clone(),
+            val_sampling,
+        )?),
+    };
+    // f_phi gets no gradient (LWM positions are fixed inputs); the text layout has no LWM at all.
+    let frozen_vla = if variant == Variant::Text { "vla.lwm_" } else { "vla.lwm_head" };
     let (params, frozen): (Params, Params) =
         crate::train::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
-            !n.starts_with(&format!("{}.", crate::lwm::PREFIX)) && !n.starts_with("vla.lwm_head")
+            !n.starts_with(&format!("{}.", crate::lwm::PREFIX)) && !n.starts_with(frozen_vla)
         });
     let stage = format!("2-{}", variant.name());
     let mut runner =
         Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
-    let v = runner.run(&mut obj)?;
-    let note = match g.lwm {
-        crate::model::generate::LwmSource::Pred => "  GRPO rollouts with predicted LWM tokens\n",
-        crate::model::generate::LwmSource::Gt => "  GRPO rollouts with GT LWM tokens\n",
+    let v = runner.run(obj.as_mut())?;
+    let note = match (variant, g.lwm) {
+        (Variant::Text, _) => "  GRPO rollouts with sampled text\n",
+        (_, crate::model::generate::LwmSource::Pred) => "  GRPO rollouts with predicted LWM tokens\n",
+        (_, crate::model::generate::LwmSource::Gt) => "  GRPO rollouts with GT LWM tokens\n",
     };
     Ok(summary(&stage, &runner, train.len(), a.out, note, &v))
 }
