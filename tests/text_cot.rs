@@ -1,5 +1,6 @@
 //! The Text-CoT baseline end to end on `configs/tiny.toml`: fit the tokenizer on the training
-//! rationales, Stage-0 SFT on text + actions, reload the run.
+//! rationales, Stage-0 SFT on text + actions, Stage-2 GRPO, and `eval --planner model` with the
+//! token statistics, the consistency score and the batch-1 latency in eval.json.
 use std::path::Path;
 
 use lcdrive::codebook::{training_deltas, Codebook};
@@ -126,4 +127,43 @@ fn text_cot_fit_train_reload() {
     assert!(losses(&s2, "logp_mismatch").iter().all(|m| *m < 1e-3));
     let (_, info, _) = load_run(&s2, &candle_core::Device::Cpu).unwrap();
     assert_eq!((info.stage.as_str(), info.variant), ("2", Variant::Text));
+
+    // eval --planner model on the text runs: the text row's extras, text summary and cost.
+    for (run_dir, name, latency) in [(&out, "eval-s0", 2), (&s2, "eval-s2", 0)] {
+        let eval_out = root.path().join(name);
+        let printed = lcdrive::eval::evaluate::run(
+            &cfg,
+            &lcdrive::eval::evaluate::EvalArgs {
+                data: &data,
+                split: "val",
+                planner: "model",
+                codebook: None,
+                run: Some(run_dir),
+                lwm: lcdrive::model::generate::LwmSource::Pred,
+                shard: None,
+                latency,
+                out: &eval_out,
+                export: None,
+                limit: Some(4),
+            },
+        )
+        .unwrap();
+        println!("{printed}");
+        assert!(printed.contains("text–trajectory consistency"), "{printed}");
+        let f: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(eval_out.join("eval.json")).unwrap()).unwrap();
+        let t = &f["text"];
+        assert_eq!(t["tokens"]["count"], 4 * cfg.eval.samples, "{t}");
+        assert!(t["tokens"]["max"].as_u64().unwrap() <= cfg.text.max_len as u64);
+        assert_eq!(t["gt_tokens"]["mean"], 13.0, "the val rationales are 13 tokens each: {t}");
+        // The toy clips' own rationales agree with their expert trajectories.
+        assert_eq!(t["gt_consistency"]["consistency"], 1.0, "{t}");
+        let row = &f["clips"][0]["extras"];
+        assert_eq!(row["text"].as_array().unwrap().len(), cfg.eval.samples);
+        assert_eq!(row["consistency"].as_array().unwrap().len(), cfg.eval.samples);
+        let cost = &f["cost"];
+        assert!(cost["reasoning_formula"].as_str().unwrap().contains("[TXT]"), "{cost}");
+        assert_eq!(cost["latency"].is_null(), latency == 0);
+        assert_eq!(f["model"]["variant"], "text");
+    }
 }

@@ -305,6 +305,9 @@ pub struct EvalFile {
     /// Model planners: inference cost and throughput.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cost: Option<Cost>,
+    /// Text-CoT rows: text token statistics (App. C) and text–trajectory consistency.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub text: Option<crate::text::eval::TextEval>,
     #[serde(flatten)]
     pub eval: Evaluation,
 }
@@ -376,8 +379,9 @@ pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
         }
     }
     let f0 = files.swap_remove(0);
+    let text = crate::text::eval::TextEval::of(&rows)?;
     let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, rows)?;
-    Ok(EvalFile { shard: None, cost, eval, ..f0 })
+    Ok(EvalFile { shard: None, cost, text, eval, ..f0 })
 }
 
 /// Options of `lcdrive eval`.
@@ -477,6 +481,10 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
         }
         None => None,
     };
+    let text = crate::text::eval::TextEval::of(&ev.clips)?;
+    if let Some(t) = &text {
+        out.push_str(&t.describe());
+    }
     let file = EvalFile {
         data: a.data.to_path_buf(),
         split: a.split.to_string(),
@@ -488,6 +496,7 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
         model: model.as_ref().map(|m| m.row.clone()),
         shard: a.shard.map(|s| ShardSpec { split_clips, ..s }),
         cost,
+        text,
         eval: ev,
     };
     std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;

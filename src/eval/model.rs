@@ -78,6 +78,8 @@ pub struct ModelPlanner {
     pub source: LwmSource,
     pub sampling: SamplingConfig,
     pub row: ModelRow,
+    /// Text-CoT runs: the run's tokenizer and text length limit.
+    pub text: Option<crate::text::eval::TextPlanning>,
 }
 
 impl ModelPlanner {
@@ -90,20 +92,25 @@ impl ModelPlanner {
         dev: &candle_core::Device,
     ) -> Result<Self> {
         let info = RunInfo::read(run)?;
-        if info.variant == Variant::Text {
-            bail!(
-                "{}: text-CoT planner: see issue #9 (its generation path has not landed in `lcdrive eval`)",
-                run.display()
-            );
-        }
         if !info.variant.uses_lwm() && source == LwmSource::Gt {
-            bail!("{}: --lwm gt: variant `none` has no LWM tokens (use --lwm pred)", run.display());
+            bail!(
+                "{}: --lwm gt: variant `{}` has no LWM tokens (use --lwm pred)",
+                run.display(),
+                info.variant.name()
+            );
         }
         let (model, info, codebook) = load_run(run, dev)?;
         let run_cfg = info.config()?;
         let step = crate::train::checkpoint::list(run)?.last().copied().unwrap_or(0);
         let spec = model.vla.spec.clone();
         let layout = spec.layout_spec(info.variant, 0).build(&spec.vocab());
+        let text = match info.variant {
+            Variant::Text => Some(crate::text::eval::TextPlanning {
+                tok: crate::text::tokenizer::load_run_tokenizer(run)?,
+                max_len: run_cfg.text.max_len,
+            }),
+            _ => None,
+        };
         let row = ModelRow {
             run: std::fs::canonicalize(run).unwrap_or_else(|_| run.to_path_buf()),
             step,
@@ -118,7 +125,7 @@ impl ModelPlanner {
             temperature: sampling.temperature,
             top_p: sampling.top_p,
         };
-        Ok(ModelPlanner { model, info, codebook, layout, source, sampling: sampling.clone(), row })
+        Ok(ModelPlanner { model, info, codebook, layout, source, sampling: sampling.clone(), row, text })
     }
 
     /// The clips must have the camera geometry the model was built for.
@@ -142,18 +149,23 @@ impl ModelPlanner {
         Ok(())
     }
 
-    fn rollouts(&self, clips: &[&Clip], samples: usize, rngs: &mut [Rng]) -> Result<Vec<Rollout>> {
-        let vla = &self.model.vla;
-        let dev = vla.device();
-        let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
-        // One stream per completion, drawn from its clip's RNG (rows are clip-major).
-        let mut streams = Vec::with_capacity(clips.len() * samples);
+    /// One stream per completion, drawn from its clip's RNG (rows are clip-major).
+    fn streams(rngs: &mut [Rng], samples: usize) -> Vec<Rng> {
+        let mut streams = Vec::with_capacity(rngs.len() * samples);
         for r in rngs.iter_mut() {
             for _ in 0..samples {
                 streams.push(Rng::seed_from_u64(r.random::<u64>()));
             }
         }
+        streams
+    }
+
+    fn rollouts(&self, clips: &[&Clip], samples: usize, rngs: &mut [Rng]) -> Result<Vec<Rollout>> {
+        let vla = &self.model.vla;
+        let dev = vla.device();
+        let images = image_batch(clips, dev)?;
+        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
+        let streams = Self::streams(rngs, samples);
         let mut sampler = Sampler::per_row(self.sampling.temperature, self.sampling.top_p, streams);
         generate(
             vla,
@@ -205,6 +217,11 @@ impl Planner for ModelPlanner {
     }
 
     fn plan_batch(&self, clips: &[&Clip], samples: usize, rngs: &mut [Rng]) -> Result<Vec<Plan>> {
+        if let Some(t) = &self.text {
+            let streams = Self::streams(rngs, samples);
+            let (vla, cb) = (&self.model.vla, &self.codebook);
+            return crate::text::eval::plan_batch(vla, cb, t, &self.sampling, clips, samples, streams);
+        }
         let rolls = self.rollouts(clips, samples, rngs)?;
         ensure!(rolls.len() == clips.len() * samples, "generate returned {} rollouts", rolls.len());
         let expected = self.layout.spec.reasoning_tokens();
@@ -310,6 +327,9 @@ impl Cost {
         cfg: &crate::config::EvalConfig,
     ) -> Result<Self> {
         let s = &p.layout.spec;
+        if s.variant == Variant::Text {
+            return Self::text(rows, eval_seconds, cfg);
+        }
         let n = s.reasoning_tokens();
         let formula = match s.variant {
             Variant::Latent => {
@@ -336,6 +356,29 @@ impl Cost {
             reasoning_formula: formula,
             sampled_tokens: sampled,
             decoder_calls,
+            eval_seconds,
+            clips_per_s: rows.len() as f64 / eval_seconds.max(1e-9),
+            batch_size: cfg.batch_size,
+            samples: cfg.samples,
+            threads: rayon::current_num_threads(),
+            latency: None,
+        })
+    }
+
+    /// Text CoT: the text length varies per completion, so the reasoning and sampled tokens are
+    /// means (rounded) over the completions, and the decoder calls the largest per clip (each
+    /// clip's own longest completion).
+    fn text(rows: &[super::ClipMetrics], eval_seconds: f64, cfg: &crate::config::EvalConfig) -> Result<Self> {
+        let t = crate::text::eval::TextEval::of(rows)?.context("text rows carry no text_tokens")?;
+        let calls = rows.iter().filter_map(|r| r.extras.get("decoder_calls").and_then(|v| v.as_u64())).max();
+        Ok(Cost {
+            reasoning_tokens: (t.tokens.mean + 2.0).round() as usize,
+            reasoning_formula: format!(
+                "[TXT] + text (mean {:.1}, p75 {:.1}, max {}) + [/TXT]",
+                t.tokens.mean, t.tokens.p75, t.tokens.max
+            ),
+            sampled_tokens: (t.tokens.mean + t.ended).round() as usize + TRAJ_LEN,
+            decoder_calls: calls.context("rows carry no decoder_calls")? as usize,
             eval_seconds,
             clips_per_s: rows.len() as f64 / eval_seconds.max(1e-9),
             batch_size: cfg.batch_size,
