@@ -187,12 +187,14 @@ fn model_planners_evaluate_deterministically_and_shard() {
     assert_eq!(n.cost.as_ref().unwrap().reasoning_tokens, 0);
     assert_eq!(n.cost.as_ref().unwrap().decoder_calls, 2 + 63);
 
-    // Clear errors: GT LWM for a model without LWM tokens, a text-CoT run, a missing run.
+    // Clear errors: GT LWM for a model without LWM tokens, a text-CoT run without its tokenizer,
+    // a missing run.
     assert!(eval_err(&s, &none, LwmSource::Gt).contains("no LWM tokens"));
     let text = s.root.join("text-run");
     std::fs::create_dir_all(&text).unwrap();
     let info = std::fs::read_to_string(latent.join("run.json")).unwrap().replace("\"latent\"", "\"text\"");
     std::fs::write(text.join("run.json"), info).unwrap();
-    assert!(eval_err(&s, &text, LwmSource::Pred).contains("issue #9"));
+    let msg = eval_err(&s, &text, LwmSource::Pred);
+    assert!(msg.contains("tokenizer.json") && msg.contains("text-run"), "{msg}");
     assert!(eval_err(&s, &s.root.join("nope"), LwmSource::Pred).contains("run directory"));
 }
