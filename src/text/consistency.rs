@@ -8,7 +8,7 @@
 //! | stop | `stop` not followed by `line` ("stop behind it", "brake to a stop", "stop at …") |
 //! | slow | `slow down`, `ease off`, `yield`, `brake`, `decelerate` |
 //! | accelerate | `accelerate`, `speed up` |
-//! | keep speed | `keep lane`, `keep distance`, `keep a safe headway`, `keep speed`, `maintain` |
+//! | keep speed | `keep distance`, `keep a safe headway`, `keep speed`, `maintain` |
 //! | turn left / right | `turn left` / `turn right` |
 //! | change lane left / right | `change` or `merge` with `left` / `right` within the next 4 words |
 //! | nudge left / right | `nudge` with `left` / `right` within the next 3 words |
@@ -18,8 +18,10 @@
 //!
 //! The trajectory (64 poses at 10 Hz in rig(t0)) is summarised by its 1 s moving-average speeds
 //! m_k (from the step displacements; v0 = the ego speed at t0), its final heading ψ_64, and its
-//! lateral offsets d_i from the constant-curvature arc with the same length and final heading
-//! (so following a curved lane is not a lane change). The thresholds:
+//! lateral offsets d_i from a reference path that follows the trajectory's heading only while it
+//! moves monotonically towards ψ_64 (ψ_ref = min(running max ψ, ψ_64) for ψ_64 ≥ 0, mirrored
+//! otherwise): a curve of any shape is its own reference (d = 0), while the heading excursion
+//! that goes out and comes back — a lane change or a nudge — shows up as offset. The thresholds:
 //!
 //! | claim | holds when |
 //! |---|---|
@@ -115,8 +117,7 @@ pub fn decision(text: &str) -> Decision {
         Some(Speed::Slow)
     } else if has(&w, &["accelerate"]) || has(&w, &["speed", "up"]) {
         Some(Speed::Accelerate)
-    } else if has(&w, &["keep", "lane"])
-        || has(&w, &["keep", "distance"])
+    } else if has(&w, &["keep", "distance"])
         || has(&w, &["keep", "a", "safe", "headway"])
         || has(&w, &["keep", "speed"])
         || has(&w, &["maintain"])
@@ -154,7 +155,7 @@ pub struct Motion {
     pub v_min: f64,
     pub v_max: f64,
     pub yaw_end: f64,
-    /// Lateral offsets from the constant-curvature arc: at the end, min and max.
+    /// Lateral offsets from the monotone-heading reference path: at the end, min and max.
     pub d_end: f64,
     pub d_min: f64,
     pub d_max: f64,
@@ -181,16 +182,27 @@ impl Motion {
             vec![speeds.iter().sum::<f64>() / speeds.len().max(1) as f64]
         };
         let yaw_end = poses.last().map_or(0.0, |p| p.yaw);
-        let kappa = if acc > 1e-6 { yaw_end / acc } else { 0.0 };
+        // Reference heading: the monotone part of the heading's way to ψ_end (starting at 0).
+        let mut env = 0f64;
+        let (mut rx, mut ry) = (0.0, 0.0);
+        let mut last_s = 0.0;
         let offsets: Vec<f64> = poses
             .iter()
             .zip(&s)
             .map(|(p, &si)| {
-                let th = kappa * si;
-                let (ax, ay) =
-                    if kappa.abs() < 1e-9 { (si, 0.0) } else { (th.sin() / kappa, (1.0 - th.cos()) / kappa) };
-                // Signed distance along the arc's left normal.
-                (p.x - ax) * -th.sin() + (p.y - ay) * th.cos()
+                let r = if yaw_end >= 0.0 {
+                    env = env.max(p.yaw);
+                    env.min(yaw_end)
+                } else {
+                    env = env.min(p.yaw);
+                    env.max(yaw_end)
+                };
+                let ds = si - last_s;
+                last_s = si;
+                rx += ds * r.cos();
+                ry += ds * r.sin();
+                // Signed distance along the reference's left normal.
+                (p.x - rx) * -r.sin() + (p.y - ry) * r.cos()
             })
             .collect();
         Motion {
@@ -365,7 +377,7 @@ mod tests {
             Decision { speed: Some(Speed::Slow), lateral: Some(Lateral::TurnRight) }
         );
         assert_eq!(
-            d("regular traffic, keep lane near 12 m/s"),
+            d("follow the lead vehicle, keep a safe headway and keep lane"),
             Decision { speed: Some(Speed::Keep), lateral: Some(Lateral::Straight) }
         );
         assert_eq!(

@@ -209,6 +209,18 @@ pub fn run_fit(cfg: &crate::config::Config, data: &Path, out: &Path) -> Result<S
             t.max_len
         ));
         debug_assert_eq!(cut, 0);
+        // How far the consistency rules agree with the expert on this data (their own floor).
+        let verdicts: Vec<super::consistency::Verdict> = clips
+            .iter()
+            .filter_map(|c| {
+                let t = c.rationale.as_deref().filter(|t| !t.trim().is_empty())?;
+                Some(super::consistency::check(t, &c.future_poses(), super::consistency::t0_speed(c)))
+            })
+            .collect();
+        s.push_str(&format!(
+            "  {split}: rationale vs expert trajectory: {}\n",
+            super::consistency::ConsistencySummary::of(&verdicts).line()
+        ));
     }
     Ok(s)
 }
