@@ -93,11 +93,39 @@ pub enum Command {
         #[arg(long)]
         limit: Option<usize>,
     },
-    /// Merge eval.json files into RESULTS.md tables and plots.
-    Report,
     /// The Text-CoT baseline's text tokenizer.
     #[command(subcommand, name = "text-tokenizer")]
     TextTokenizer(TextTokenizerCommand),
+    /// Merge eval.json files (shards included) into RESULTS.md: Tables 1–2, reasoning analysis,
+    /// inference cost, efficiency curve (PNG), claims check, config and seed of every row.
+    Report {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// eval.json files, or directories searched for them.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// The Markdown file to write.
+        #[arg(long, default_value = "RESULTS.md")]
+        out: PathBuf,
+        /// Directory for the figures (linked relative to `--out`).
+        #[arg(long, default_value = "results")]
+        figures: PathBuf,
+        /// `timings.json` of `lcdrive reproduce` (wall time per step).
+        #[arg(long)]
+        timings: Option<PathBuf>,
+    },
+    /// The main job: synthesize → codebook → LWM → Stage 0/1/2 of every row → eval → report.
+    /// Resumable: rerunning skips every step whose final artefact exists.
+    Reproduce {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Directory for everything the job writes (data, runs, evals, logs, RESULTS.md).
+        #[arg(long)]
+        out: PathBuf,
+        /// Print the plan (one `lcdrive` command line per step) instead of running it.
+        #[arg(long)]
+        dry_run: bool,
+    },
     /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT); build the `[model]` backbone.
     #[command(subcommand)]
     Weights(WeightsCommand),
@@ -281,10 +309,23 @@ pub enum VizCommand {
         #[arg(long)]
         all_frames: bool,
     },
-}
-
-fn not_yet(what: &str, issue: u32) -> Result<()> {
-    bail!("`lcdrive {what}` is not implemented yet (tracked in issue #{issue})")
+    /// Fig. 4 for an evaluated row: camera frames + BEV with GT, agents, proposal branches and
+    /// final trajectories, for a few clips per scenario.
+    Run {
+        /// An eval.json of a model row, or a directory of its shard files.
+        eval: PathBuf,
+        /// Dataset directory the row was evaluated on.
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Output directory (PNGs and index.md).
+        #[arg(long)]
+        out: PathBuf,
+        /// Clips per scenario category.
+        #[arg(long, default_value_t = 2)]
+        per_scenario: usize,
+    },
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -304,6 +345,10 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Viz(VizCommand::Clip { dir, id, split, out, all_frames }) => {
             crate::viz::viz_clip(&dir, &split, &id, &out, all_frames)
+        }
+        Command::Viz(VizCommand::Run { eval, data, split, out, per_scenario }) => {
+            print!("{}", crate::viz::viz_run(&eval, &data, &split, &out, per_scenario)?);
+            Ok(())
         }
         Command::Codebook(CodebookCommand::Fit { cfg, data, out, export_points }) => {
             let cfg = cfg.load()?;
@@ -378,10 +423,42 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", crate::eval::evaluate::run(&cfg, &args)?);
             Ok(())
         }
-        Command::Report => not_yet("report", 10),
         Command::TextTokenizer(TextTokenizerCommand::Fit { cfg, data, out }) => {
             let cfg = cfg.load()?;
             print!("{}", crate::text::tokenizer::run_fit(&cfg, &data, &out)?);
+            Ok(())
+        }
+        Command::Report { cfg, inputs, out, figures, timings } => {
+            let name =
+                cfg.config.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "<defaults>".into());
+            let config = cfg.load()?;
+            print!(
+                "{}",
+                crate::report::run(&crate::report::ReportArgs {
+                    inputs: &inputs,
+                    out: &out,
+                    figures: &figures,
+                    config: &config,
+                    config_name: &name,
+                    timings: timings.as_deref(),
+                })?
+            );
+            Ok(())
+        }
+        Command::Reproduce { cfg, out, dry_run } => {
+            let config = cfg.load()?;
+            let path = cfg.config.clone().ok_or_else(|| anyhow::anyhow!("reproduce needs --config FILE"))?;
+            let mut sets = cfg.sets.clone();
+            if let Some(s) = cfg.seed {
+                sets.push(format!("seed={s}"));
+            }
+            let job = crate::reproduce::JobArgs { config_path: &path, sets: &sets, out: &out };
+            if dry_run {
+                print!("{}", crate::reproduce::describe(&config, &job)?);
+                return Ok(());
+            }
+            let exe = std::env::current_exe()?;
+            crate::reproduce::run(&exe, &config, &job, &mut |l| println!("{l}"))?;
             Ok(())
         }
         Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {

@@ -39,6 +39,8 @@ pub struct Config {
     pub eval: EvalConfig,
     #[serde(default)]
     pub text: TextConfig,
+    #[serde(default)]
+    pub reproduce: ReproduceConfig,
 }
 
 /// Stage 0 / 1 / 2 optimisation and the Stage-1 objective (paper §3.3, §4.1 "Implementation").
@@ -373,6 +375,35 @@ impl Default for TextConfig {
     }
 }
 
+/// The main job (`lcdrive reproduce`): which seeds, sweep points and pictures it produces.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReproduceConfig {
+    /// Training seeds of the headline rows (None, Latent CoT, LCDrive): the master seed and the
+    /// next `seeds - 1`. The benchmark, codebook and LWM encoder are shared (master seed).
+    pub seeds: usize,
+    /// (K, B) points of the App.-C sweep (Stage 1, GT LWM, no RL) besides the main (vla.k, vla.b).
+    pub kb_sweep: Vec<[usize; 2]>,
+    /// Processes each model evaluation is split over (`eval --shard i/n`), run side by side.
+    pub eval_shards: usize,
+    /// Clips timed at batch 1 per model row (`eval --latency`).
+    pub latency_clips: usize,
+    /// Clips per scenario category drawn by `lcdrive viz run` (Fig. 4).
+    pub viz_per_scenario: usize,
+}
+
+impl Default for ReproduceConfig {
+    fn default() -> Self {
+        Self {
+            seeds: 2,
+            kb_sweep: vec![[1, 2], [2, 2], [3, 2], [5, 1]],
+            eval_shards: 1,
+            latency_clips: 20,
+            viz_per_scenario: 2,
+        }
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -386,6 +417,7 @@ impl Default for Config {
             grpo: GrpoConfig::default(),
             codebook: CodebookConfig::default(),
             eval: EvalConfig::default(),
+            reproduce: ReproduceConfig::default(),
             vla: Default::default(),
             train: TrainConfig::default(),
             sampling: SamplingConfig::default(),
@@ -525,6 +557,16 @@ impl Config {
         check(x.vocab_size >= 256, "text.vocab_size", "must be >= 256 (the byte alphabet)")?;
         check(x.max_len > 0, "text.max_len", "must be > 0")?;
         check(x.loss_weight >= 0.0 && x.loss_weight.is_finite(), "text.loss_weight", "must be >= 0")?;
+        let r = &self.reproduce;
+        check(r.seeds >= 1, "reproduce.seeds", "must be >= 1")?;
+        check(r.eval_shards >= 1, "reproduce.eval_shards", "must be >= 1")?;
+        for &[k, b] in &r.kb_sweep {
+            check(
+                (1..=6).contains(&k) && b >= 1 && b <= v.max_branches,
+                "reproduce.kb_sweep",
+                "each [K, B] needs K in 1..=6 and B in 1..=vla.max_branches",
+            )?;
+        }
         Ok(())
     }
 

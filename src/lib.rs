@@ -17,6 +17,9 @@
 //! - [`eval`]: metrics, evaluator, reasoning analysis, reports.
 //! - [`text`]: the Text-CoT baseline (tokenizer, variable-length teacher forcing).
 //! - [`viz`]: PNG pictures (camera views, BEV plots).
+//! - [`viz`]: PNG pictures (camera views, BEV plots, Fig. 4 of an evaluated row).
+//! - [`report`]: RESULTS.md from eval.json files (Tables 1–2, App. B–C, claims check, figures).
+//! - [`reproduce`]: the main job (`lcdrive reproduce`), a resumable plan of `lcdrive` steps.
 
 pub mod cli;
 pub mod codebook;
@@ -27,6 +30,8 @@ pub mod fsutil;
 pub mod geometry;
 pub mod lwm;
 pub mod model;
+pub mod report;
+pub mod reproduce;
 pub mod rng;
 pub mod text;
 pub mod train;

@@ -160,7 +160,8 @@ pub fn bev_plot(clip: &Clip, overlays: &[Trajectory], w: usize, h: usize) -> (Ca
 fn legend(c: &mut Canvas, f: &BevFrame, overlays: &[Trajectory]) {
     let mut entries: Vec<(&str, [u8; 3])> =
         vec![("ego", EGO), ("history", EGO_HISTORY), ("gt future (1 s dots)", GT_FUTURE)];
-    entries.extend(overlays.iter().map(|o| (o.label.as_str(), o.color)));
+    // Unlabelled overlays (e.g. the other samples of one labelled group) get no entry of their own.
+    entries.extend(overlays.iter().filter(|o| !o.label.is_empty()).map(|o| (o.label.as_str(), o.color)));
     let wmax = entries.iter().map(|e| text_width(e.0, 1)).max().unwrap_or(0);
     c.fill_rect(4, 4, wmax + 24, entries.len() as i64 * 11 + 6, [255, 255, 255], 0.8);
     for (k, (label, col)) in entries.iter().enumerate() {

@@ -3,8 +3,10 @@ pub mod bev;
 pub mod canvas;
 pub mod picture;
 pub mod png_io;
+pub mod run;
 
 pub use bev::{bev_plot, BevFrame, Trajectory};
 pub use canvas::Canvas;
 pub use picture::{clip_picture, viz_clip};
 pub use png_io::{decode_png, encode_png, write_png};
+pub use run::viz_run;

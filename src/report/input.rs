@@ -1,0 +1,293 @@
+//! Reading eval.json files and merging `--shard i/n` pieces back into one evaluation.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+use crate::data::clip::Scenario;
+use crate::eval::evaluate::{ClipMetrics, Evaluation, ScenarioSummary, Summary};
+use crate::model::generate::LwmSource;
+use crate::model::sequence::Variant;
+
+/// The `model` block of a model planner's eval.json.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct ModelInfo {
+    pub run: PathBuf,
+    #[serde(default)]
+    pub step: u64,
+    pub stage: String,
+    pub variant: Variant,
+    pub rl: bool,
+    #[serde(default)]
+    pub lwm: Option<LwmSource>,
+    #[serde(default)]
+    pub k: usize,
+    #[serde(default)]
+    pub b: usize,
+    #[serde(default)]
+    pub m: usize,
+    #[serde(default)]
+    pub run_seed: u64,
+    #[serde(default)]
+    pub temperature: Option<f64>,
+    #[serde(default)]
+    pub top_p: Option<f64>,
+}
+
+/// Batch-1 latency of a model row.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct LatencyInfo {
+    pub clips: usize,
+    pub median_s: f64,
+    pub p90_s: f64,
+}
+
+/// The `cost` block (App. C): every field optional so older files still read.
+#[derive(Debug, Clone, PartialEq, Default, Deserialize)]
+pub struct CostInfo {
+    pub reasoning_tokens: Option<usize>,
+    pub reasoning_formula: Option<String>,
+    pub sampled_tokens: Option<usize>,
+    pub decoder_calls: Option<usize>,
+    pub eval_seconds: Option<f64>,
+    pub threads: Option<usize>,
+    pub latency: Option<LatencyInfo>,
+    /// Text CoT: generated text tokens per completion (mean, 75th percentile, max).
+    pub text_tokens_mean: Option<f64>,
+    pub text_tokens_p75: Option<f64>,
+    pub text_tokens_max: Option<f64>,
+}
+
+/// App.-B metrics of one clip (mean over its samples).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct ReasoningInfo {
+    pub steps: usize,
+    pub branches: usize,
+    pub diversity: Option<f64>,
+    pub alignment: f64,
+    pub quality: f64,
+    pub final_action: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+struct ShardInfo {
+    index: usize,
+    count: usize,
+}
+
+/// One eval.json.
+#[derive(Debug, Clone)]
+pub struct EvalInput {
+    pub path: PathBuf,
+    pub data: PathBuf,
+    pub split: String,
+    pub planner: String,
+    pub samples: usize,
+    pub seed: u64,
+    pub ego: crate::config::EgoConfig,
+    pub model: Option<ModelInfo>,
+    shard: Option<ShardInfo>,
+    pub cost: Option<CostInfo>,
+    /// The evaluation's config as written (JSON of [`crate::config::Config`]).
+    pub config: serde_json::Value,
+    pub clips: Vec<ClipMetrics>,
+    /// Per clip: its index in the split (rows order) and its reasoning analysis, if any.
+    pub index: Vec<usize>,
+    pub reasoning: Vec<Option<ReasoningInfo>>,
+}
+
+fn field<T: serde::de::DeserializeOwned>(v: &serde_json::Value, key: &str, path: &Path) -> Result<Option<T>> {
+    match v.get(key) {
+        None | Some(serde_json::Value::Null) => Ok(None),
+        Some(x) => serde_json::from_value(x.clone())
+            .map(Some)
+            .with_context(|| format!("{}: field `{key}`", path.display())),
+    }
+}
+
+fn required<T: serde::de::DeserializeOwned>(v: &serde_json::Value, key: &str, path: &Path) -> Result<T> {
+    field(v, key, path)?.with_context(|| format!("{}: field `{key}`: missing", path.display()))
+}
+
+impl EvalInput {
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let raw_clips: Vec<serde_json::Value> = required(&v, "clips", path)?;
+        let mut clips = Vec::with_capacity(raw_clips.len());
+        let mut index = Vec::with_capacity(raw_clips.len());
+        let mut reasoning = Vec::with_capacity(raw_clips.len());
+        for (i, c) in raw_clips.into_iter().enumerate() {
+            let at = |what: &str| format!("{}: clips[{i}]: {what}", path.display());
+            index.push(field::<usize>(&c, "index", path).with_context(|| at("index"))?.unwrap_or(i));
+            reasoning.push(field::<ReasoningInfo>(&c, "reasoning", path).with_context(|| at("reasoning"))?);
+            let mut c = c;
+            // The report needs the metrics, not the trajectories (viz reads those itself).
+            if let Some(o) = c.as_object_mut() {
+                o.remove("extras");
+            }
+            clips.push(serde_json::from_value::<ClipMetrics>(c).with_context(|| at("metrics"))?);
+        }
+        Ok(EvalInput {
+            path: path.to_path_buf(),
+            data: field(&v, "data", path)?.unwrap_or_default(),
+            split: field(&v, "split", path)?.unwrap_or_default(),
+            planner: required(&v, "planner", path)?,
+            samples: required(&v, "samples", path)?,
+            seed: required(&v, "seed", path)?,
+            ego: required(&v, "ego", path)?,
+            model: field(&v, "model", path)?,
+            shard: field(&v, "shard", path)?,
+            cost: field(&v, "cost", path)?,
+            config: v.get("config").cloned().unwrap_or(serde_json::Value::Null),
+            clips,
+            index,
+            reasoning,
+        })
+    }
+}
+
+/// One evaluation of one model (or reference planner), shards merged.
+#[derive(Debug, Clone)]
+pub struct Member {
+    /// The eval.json files it came from.
+    pub files: Vec<PathBuf>,
+    pub data: PathBuf,
+    pub split: String,
+    pub planner: String,
+    pub model: Option<ModelInfo>,
+    pub cost: Option<CostInfo>,
+    pub config: serde_json::Value,
+    pub eval: Evaluation,
+    /// Mean App.-B metrics over the clips that have them.
+    pub reasoning: Option<(usize, ReasoningInfo)>,
+}
+
+impl Member {
+    /// The training seed (model rows) or the evaluation seed (reference planners).
+    pub fn run_seed(&self) -> u64 {
+        self.model.as_ref().map(|m| m.run_seed).unwrap_or(self.eval.seed)
+    }
+}
+
+/// Overall and per-scenario summaries of `rows` (the evaluator's aggregation).
+pub fn summarise(rows: &[ClipMetrics]) -> (Summary, Vec<ScenarioSummary>) {
+    let per = Scenario::ALL
+        .iter()
+        .filter_map(|sc| {
+            let sel: Vec<&ClipMetrics> = rows.iter().filter(|r| r.scenario == sc.name()).collect();
+            (!sel.is_empty())
+                .then(|| ScenarioSummary { scenario: sc.name().to_string(), summary: Summary::of(sel) })
+        })
+        .collect();
+    (Summary::of(rows), per)
+}
+
+fn mean_reasoning(rs: &[ReasoningInfo]) -> Option<(usize, ReasoningInfo)> {
+    let r0 = *rs.first()?;
+    let n = rs.len() as f64;
+    let m = |f: &dyn Fn(&ReasoningInfo) -> f64| rs.iter().map(f).sum::<f64>() / n;
+    let div: Option<Vec<f64>> = rs.iter().map(|r| r.diversity).collect();
+    Some((
+        rs.len(),
+        ReasoningInfo {
+            steps: r0.steps,
+            branches: r0.branches,
+            diversity: div.map(|d| d.iter().sum::<f64>() / n),
+            alignment: m(&|r| r.alignment),
+            quality: m(&|r| r.quality),
+            final_action: m(&|r| r.final_action),
+        },
+    ))
+}
+
+/// Group files that are pieces of one evaluation (same planner, model run, LWM source, split,
+/// data, seed and samples) and merge each group. A group is one unsharded file or a complete
+/// set of shards `0/n … n-1/n`; anything else is an error naming the files.
+pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
+    type Key = (String, String, String, String, String, u64, usize);
+    let mut groups: BTreeMap<Key, Vec<EvalInput>> = BTreeMap::new();
+    for e in inputs {
+        let (run, lwm) = match &e.model {
+            Some(m) => (m.run.display().to_string(), format!("{:?}", m.lwm)),
+            None => (String::new(), String::new()),
+        };
+        let key =
+            (e.planner.clone(), run, lwm, e.split.clone(), e.data.display().to_string(), e.seed, e.samples);
+        groups.entry(key).or_default().push(e);
+    }
+    let mut out = Vec::new();
+    for (_, mut g) in groups {
+        let names =
+            |g: &[EvalInput]| g.iter().map(|e| e.path.display().to_string()).collect::<Vec<_>>().join(", ");
+        let counts: Vec<Option<usize>> = g.iter().map(|e| e.shard.map(|s| s.count)).collect();
+        if g.len() > 1 || counts[0].is_some_and(|n| n > 1) {
+            let n = counts[0].unwrap_or(0);
+            if counts.iter().any(|c| *c != Some(n)) {
+                bail!("evaluations of the same row mix shard counts or unsharded files: {}", names(&g));
+            }
+            g.sort_by_key(|e| e.shard.map(|s| s.index));
+            let idx: Vec<usize> = g.iter().map(|e| e.shard.map(|s| s.index).unwrap_or(0)).collect();
+            if idx != (0..n).collect::<Vec<_>>() {
+                bail!(
+                    "shards of one evaluation: have {idx:?} of 0..{n} (missing or duplicated): {}",
+                    names(&g)
+                );
+            }
+        }
+        let first = &g[0];
+        let mut rows: Vec<(usize, ClipMetrics, Option<ReasoningInfo>)> = Vec::new();
+        for e in &g {
+            for ((c, i), r) in e.clips.iter().zip(&e.index).zip(&e.reasoning) {
+                rows.push((*i, c.clone(), *r));
+            }
+        }
+        rows.sort_by_key(|r| r.0);
+        if rows.windows(2).any(|w| w[0].0 == w[1].0) {
+            bail!("evaluation pieces overlap (a clip index appears twice): {}", names(&g));
+        }
+        let reasoning: Vec<ReasoningInfo> = rows.iter().filter_map(|r| r.2).collect();
+        let clips: Vec<ClipMetrics> = rows.into_iter().map(|r| r.1).collect();
+        let (overall, per_scenario) = summarise(&clips);
+        let cost = merge_costs(g.iter().filter_map(|e| e.cost.clone()).collect());
+        out.push(Member {
+            files: g.iter().map(|e| e.path.clone()).collect(),
+            data: first.data.clone(),
+            split: first.split.clone(),
+            planner: first.planner.clone(),
+            model: first.model.clone(),
+            cost,
+            config: first.config.clone(),
+            reasoning: mean_reasoning(&reasoning),
+            eval: Evaluation {
+                planner: first.planner.clone(),
+                samples: first.samples,
+                seed: first.seed,
+                ego: first.ego,
+                overall,
+                per_scenario,
+                clips,
+            },
+        });
+    }
+    Ok(out)
+}
+
+/// Shards share the per-completion counts; the latency comes from the shard that timed it and
+/// evaluation seconds add up (CPU-process seconds, shards may have run side by side).
+fn merge_costs(cs: Vec<CostInfo>) -> Option<CostInfo> {
+    let mut it = cs.into_iter();
+    let mut c = it.next()?;
+    for o in it {
+        c.eval_seconds = match (c.eval_seconds, o.eval_seconds) {
+            (Some(a), Some(b)) => Some(a + b),
+            (a, b) => a.or(b),
+        };
+        if c.latency.is_none() {
+            c.latency = o.latency;
+        }
+    }
+    Some(c)
+}

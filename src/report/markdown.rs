@@ -1,0 +1,478 @@
+//! RESULTS.md: every section of the report, from the merged rows.
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+
+use super::claims;
+use super::input::{Member, ReasoningInfo};
+use super::{reasoning_tokens, ReportArgs, Results, Row, RowKind, Stat, Table1Row};
+use crate::data::clip::Scenario;
+use crate::eval::Summary;
+use crate::reproduce::Timings;
+
+fn cell(s: Option<Stat>, bold: bool) -> String {
+    match s {
+        Some(s) if bold => format!("**{}**", s.fmt(3)),
+        Some(s) => s.fmt(3),
+        None => "n/a".into(),
+    }
+}
+
+type Metric = (&'static str, fn(&Summary) -> Option<f64>);
+
+const METRICS: [Metric; 8] = [
+    ("ADE ↓", |s| Some(s.ade)),
+    ("OffRoad₂.₅ ↓", |s| s.offroad_2_5),
+    ("OffRoad₅.₀ ↓", |s| s.offroad_5_0),
+    ("Coll₂.₅ ↓", |s| Some(s.coll_2_5)),
+    ("Coll₅.₀ ↓", |s| Some(s.coll_5_0)),
+    ("Corner Dist. ↓", |s| Some(s.corner_dist)),
+    ("minADE ↓", |s| Some(s.min_ade)),
+    ("FDE ↓", |s| Some(s.fde)),
+];
+
+fn seeds(r: &Row) -> String {
+    let s: Vec<String> = r.members.iter().map(|m| m.run_seed().to_string()).collect();
+    s.join(", ")
+}
+
+fn check(b: bool) -> &'static str {
+    if b {
+        "✓"
+    } else {
+        ""
+    }
+}
+
+/// Table 1 in the paper's layout; the best mean of each column among the model rows in bold.
+pub fn table1(res: &Results) -> String {
+    let mut s = String::from("| Reason | GT LWM | RL |");
+    for (name, _) in METRICS {
+        let _ = write!(s, " {name} |");
+    }
+    s.push_str(" seeds | paper ADE |\n|---|:-:|:-:|");
+    s.push_str(&"---|".repeat(METRICS.len() + 2));
+    s.push('\n');
+    let best: Vec<f64> = METRICS
+        .iter()
+        .map(|(_, f)| {
+            Table1Row::ALL
+                .iter()
+                .filter_map(|r| res.table1(*r))
+                .filter_map(|row| row.stat(|m| f(&m.eval.overall)).map(|s| s.mean()))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    for r in Table1Row::ALL {
+        let (label, gt, rl) = r.label();
+        let _ = write!(s, "| {label} | {} | {} |", check(gt), check(rl));
+        match res.table1(r) {
+            Some(row) => {
+                for ((_, f), b) in METRICS.iter().zip(&best) {
+                    let st = row.stat(|m| f(&m.eval.overall));
+                    let is_best = st.as_ref().is_some_and(|x| x.mean() <= *b);
+                    let _ = write!(s, " {} |", cell(st, is_best));
+                }
+                let _ = writeln!(s, " {} | {:.3} |", seeds(row), r.paper_ade());
+            }
+            None => {
+                s.push_str(&" – |".repeat(METRICS.len()));
+                let _ = writeln!(s, " not run | {:.3} |", r.paper_ade());
+            }
+        }
+    }
+    s
+}
+
+/// The reference planners (no model): expert, tokenizer floor, constant velocity.
+pub fn references(res: &Results) -> String {
+    let refs: Vec<&Row> = res.rows.iter().filter(|r| matches!(r.kind, RowKind::Reference(_))).collect();
+    if refs.is_empty() {
+        return "No reference planner was evaluated.\n".into();
+    }
+    let mut s = String::from("| Planner |");
+    for (name, _) in METRICS {
+        let _ = write!(s, " {name} |");
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(METRICS.len()));
+    s.push('\n');
+    for r in refs {
+        let _ = write!(s, "| {} |", r.kind.label());
+        for (_, f) in METRICS {
+            let _ = write!(s, " {} |", cell(r.stat(|m| f(&m.eval.overall)), false));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+/// The paper's Table 2 columns.
+const TABLE2: [Table1Row; 6] = [
+    Table1Row::Lwm0Star,
+    Table1Row::LatentStar,
+    Table1Row::LatentStarRl,
+    Table1Row::None,
+    Table1Row::TextCot,
+    Table1Row::LcDrive,
+];
+
+/// Table 2: ADE per scenario category (mean ± s.d. over seeds), the paper's columns.
+pub fn table2(res: &Results) -> String {
+    let mut s = String::from("| Scenario Category (clips) |");
+    for r in TABLE2 {
+        let _ = write!(s, " {} |", r.short());
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(TABLE2.len()));
+    s.push('\n');
+    let per = |row: &Row, sc: &str| {
+        row.stat(|m| m.eval.per_scenario.iter().find(|p| p.scenario == sc).map(|p| p.summary.ade))
+    };
+    let clips = |sc: &str| {
+        res.rows
+            .iter()
+            .flat_map(|r| &r.members)
+            .filter_map(|m| m.eval.per_scenario.iter().find(|p| p.scenario == sc).map(|p| p.summary.clips))
+            .max()
+    };
+    for sc in Scenario::ALL.iter().map(|s| s.name()) {
+        let Some(n) = clips(sc) else { continue };
+        let cells: Vec<Option<Stat>> =
+            TABLE2.iter().map(|r| res.table1(*r).and_then(|row| per(row, sc))).collect();
+        let best = cells.iter().flatten().map(Stat::mean).fold(f64::INFINITY, f64::min);
+        let _ = write!(s, "| {sc} ({n}) |");
+        for c in cells {
+            let b = c.as_ref().is_some_and(|x| x.mean() <= best);
+            let _ = write!(s, " {} |", if c.is_some() { cell(c, b) } else { "–".into() });
+        }
+        s.push('\n');
+    }
+    s.push_str("| **Overall** |");
+    for r in TABLE2 {
+        let _ = write!(s, " {} |", res.table1(r).map(|row| row.ade().fmt(3)).unwrap_or_else(|| "–".into()));
+    }
+    s.push('\n');
+    s
+}
+
+fn reasoning_stat(row: &Row, f: fn(&ReasoningInfo) -> Option<f64>) -> Option<Stat> {
+    row.stat(|m| m.reasoning.as_ref().and_then(|(_, r)| f(r)))
+}
+
+/// App. B: the four reasoning metrics for every latent Table-1 row that has them.
+pub fn reasoning(res: &Results) -> String {
+    let cols: Vec<(Table1Row, &Row)> =
+        [Table1Row::LatentStar, Table1Row::LatentStarRl, Table1Row::Latent, Table1Row::LcDrive]
+            .into_iter()
+            .filter_map(|r| res.table1(r).map(|row| (r, row)))
+            .filter(|(_, row)| row.members.iter().all(|m| m.reasoning.is_some()))
+            .collect();
+    if cols.is_empty() {
+        return "Not available: no latent row's eval.json carries the reasoning analysis.\n".into();
+    }
+    let mut s = String::from("| Metric (ADE, m) |");
+    for (r, row) in &cols {
+        let (n, info) = row.members[0].reasoning.expect("filtered");
+        let _ = write!(s, " {} ({n} clips, H = {}) |", r.short(), info.steps);
+    }
+    s.push_str(" paper No RL / With RL (GT LWM) |\n|---|");
+    s.push_str(&"---|".repeat(cols.len() + 1));
+    s.push('\n');
+    let metrics: [(&str, fn(&ReasoningInfo) -> Option<f64>, &str); 4] = [
+        ("Reasoning Diversity", |r| r.diversity, "0.412 / 0.353"),
+        ("Reasoning–Action Alignment", |r| Some(r.alignment), "0.614 / 0.581"),
+        ("Reasoning Quality", |r| Some(r.quality), "0.976 / 0.961"),
+        ("Final-Action Quality", |r| Some(r.final_action), "0.784 / 0.749"),
+    ];
+    for (name, f, paper) in metrics {
+        let _ = write!(s, "| {name} |");
+        for (_, row) in &cols {
+            let _ = write!(s, " {} |", cell(reasoning_stat(row, f), false));
+        }
+        let _ = writeln!(s, " {paper} |");
+    }
+    s
+}
+
+/// App. C: reasoning tokens, decoder calls and batch-1 latency per model row.
+pub fn cost(res: &Results) -> String {
+    let mut rows: Vec<(String, &Row)> = Table1Row::ALL
+        .iter()
+        .filter_map(|r| res.table1(*r).map(|row| (r.short().to_string(), row)))
+        .collect();
+    for row in res.sweep() {
+        if !rows.iter().any(|(_, r)| r.kind == row.kind) {
+            rows.push((row.kind.label(), row));
+        }
+    }
+    if rows.is_empty() {
+        return "No model row was evaluated.\n".into();
+    }
+    let mut s = String::from(
+        "| Row | reasoning tokens / completion | sampled tokens / completion | decoder calls / clip | \
+         latency median (s) | latency p90 (s) | timed clips |\n|---|---|---|---|---|---|---|\n",
+    );
+    for (name, row) in rows {
+        let c = row.members[0].cost.as_ref();
+        let formula =
+            c.and_then(|c| c.reasoning_formula.clone()).map(|f| format!(" = {f}")).unwrap_or_default();
+        let opt = |v: Option<usize>| v.map(|x| x.to_string()).unwrap_or_else(|| "n/a".into());
+        let lat = |f: fn(&super::input::LatencyInfo) -> f64| {
+            row.stat(|m| m.cost.as_ref().and_then(|c| c.latency.as_ref()).map(f))
+        };
+        let timed: usize = row
+            .members
+            .iter()
+            .filter_map(|m| m.cost.as_ref().and_then(|c| c.latency.as_ref()).map(|l| l.clips))
+            .sum();
+        let _ = writeln!(
+            s,
+            "| {name} | {}{formula} | {} | {} | {} | {} | {timed} |",
+            reasoning_tokens(row),
+            opt(c.and_then(|c| c.sampled_tokens)),
+            opt(c.and_then(|c| c.decoder_calls)),
+            lat(|l| l.median_s).map(|x| x.fmt(4)).unwrap_or_else(|| "n/a".into()),
+            lat(|l| l.p90_s).map(|x| x.fmt(4)).unwrap_or_else(|| "n/a".into()),
+        );
+    }
+    if let Some(row) = res.table1(Table1Row::TextCot) {
+        if let Some(c) = row.members[0].cost.as_ref().filter(|c| c.text_tokens_mean.is_some()) {
+            let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "n/a".into());
+            let _ = writeln!(
+                s,
+                "\nText CoT rationale tokens per completion: mean {}, 75th percentile {}, max {} \
+                 (paper, AR1 on PhysicalAI-AV: 71.8 / 80 / 252).",
+                f(c.text_tokens_mean),
+                f(c.text_tokens_p75),
+                f(c.text_tokens_max)
+            );
+        }
+    }
+    s
+}
+
+/// App. C: the (K, B) sweep as a table.
+pub fn sweep(res: &Results) -> String {
+    let pts = res.sweep();
+    if pts.is_empty() {
+        return "No latent row with GT LWM and without RL was evaluated.\n".into();
+    }
+    let mut s =
+        String::from("| K | B | reasoning tokens | ADE (GT LWM, no RL) | seeds |\n|---|---|---|---|---|\n");
+    if let Some(b) = res.table1(Table1Row::Lwm0Star) {
+        let _ = writeln!(
+            s,
+            "| 0 | – (LWM0-only*) | {} | {} | {} |",
+            reasoning_tokens(b),
+            b.ade().fmt(3),
+            seeds(b)
+        );
+    }
+    for r in pts {
+        if let RowKind::Model { k, b, .. } = r.kind {
+            let _ =
+                writeln!(s, "| {k} | {b} | {} | {} | {} |", reasoning_tokens(r), r.ade().fmt(3), seeds(r));
+        }
+    }
+    s
+}
+
+/// A flattened `a.b.c → value` view of a JSON config, for key-by-key differences.
+fn flatten(v: &serde_json::Value, prefix: &str, out: &mut BTreeMap<String, String>) {
+    match v {
+        serde_json::Value::Object(o) => {
+            for (k, x) in o {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                flatten(x, &key, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// The training config of a model row (its run.json) or else the evaluation's.
+fn row_config(m: &Member) -> serde_json::Value {
+    let from_run = m.model.as_ref().and_then(|mi| crate::train::stages::RunInfo::read(&mi.run).ok());
+    from_run
+        .and_then(|info| info.config().ok())
+        .and_then(|c| serde_json::to_value(c).ok())
+        .unwrap_or_else(|| m.config.clone())
+}
+
+fn config_diff(base: &BTreeMap<String, String>, v: &serde_json::Value) -> String {
+    let mut cur = BTreeMap::new();
+    flatten(v, "", &mut cur);
+    let d: Vec<String> = cur
+        .iter()
+        .filter(|(k, x)| base.get(*k) != Some(*x))
+        .map(|(k, x)| format!("`{k}={}`", x.trim_matches('"')))
+        .collect();
+    if d.is_empty() {
+        "—".into()
+    } else {
+        d.join(" ")
+    }
+}
+
+/// Every evaluation behind the tables: where it came from, its seeds, and how its config
+/// differs from the report's.
+pub fn provenance(res: &Results, base_cfg: &crate::config::Config, root: &Path) -> Result<String> {
+    let mut base = BTreeMap::new();
+    flatten(&serde_json::to_value(base_cfg)?, "", &mut base);
+    let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).display().to_string();
+    let mut s = String::from(
+        "| Row | eval.json | run (stage, step) | training seed | eval seed | clips × samples | T / top-p | \
+         config differences |\n|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut rows: Vec<(String, &Row)> = Table1Row::ALL
+        .iter()
+        .filter_map(|r| res.table1(*r).map(|row| (r.short().to_string(), row)))
+        .collect();
+    for r in &res.rows {
+        if !rows.iter().any(|(_, x)| x.kind == r.kind) {
+            rows.push((r.kind.label(), r));
+        }
+    }
+    for (name, row) in rows {
+        for m in &row.members {
+            let files: Vec<String> = m.files.iter().map(|f| rel(f)).collect();
+            let files = if files.len() > 1 {
+                format!("{} (+{} shards)", files[0], files.len() - 1)
+            } else {
+                files[0].clone()
+            };
+            let (run, sampling) = match &m.model {
+                Some(mi) => (
+                    format!("{} ({}, {})", rel(&mi.run), mi.stage, mi.step),
+                    match (mi.temperature, mi.top_p) {
+                        (Some(t), Some(p)) => format!("{t} / {p}"),
+                        _ => "n/a".into(),
+                    },
+                ),
+                None => ("—".into(), "—".into()),
+            };
+            let seed = if m.model.is_some() { m.run_seed().to_string() } else { "—".into() };
+            let _ = writeln!(
+                s,
+                "| {name} | {files} | {run} | {seed} | {} | {} × {} | {sampling} | {} |",
+                m.eval.seed,
+                m.eval.overall.clips,
+                m.eval.samples,
+                config_diff(&base, &row_config(m)),
+            );
+        }
+    }
+    Ok(s)
+}
+
+fn timings_section(t: &Timings) -> String {
+    let mut s = String::from("| Step | wall (s) | status |\n|---|---|---|\n");
+    let mut by_group: BTreeMap<String, f64> = BTreeMap::new();
+    for st in &t.steps {
+        let _ = writeln!(s, "| {} | {:.1} | {} |", st.name, st.seconds, st.status);
+        *by_group.entry(st.group.clone()).or_default() += st.seconds;
+    }
+    let total: f64 = t.steps.iter().map(|x| x.seconds).sum();
+    let _ = writeln!(s, "| **total** | **{total:.1}** ({:.1} min) | |", total / 60.0);
+    s.push_str("\nBy stage: ");
+    let parts: Vec<String> = by_group.iter().map(|(g, x)| format!("{g} {x:.0} s")).collect();
+    s.push_str(&parts.join(", "));
+    s.push('\n');
+    s
+}
+
+/// The whole RESULTS.md.
+pub fn results_md(
+    res: &Results,
+    a: &ReportArgs,
+    figures: &[(&str, PathBuf)],
+    timings: Option<&Timings>,
+) -> Result<String> {
+    let root = a.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).display().to_string();
+    let mut s = String::from("# Results\n\n");
+    let any = res.rows.iter().flat_map(|r| &r.members).next();
+    if let Some(m) = any {
+        let _ = writeln!(
+            s,
+            "Written by `lcdrive report` from {} evaluations (config `{}`, main (K, B) = ({}, {})). \
+             Split `{}` of `{}`: {} clips × {} samples per clip. Every number is a mean over clips of \
+             the per-clip mean over samples (paper §4.1); rates are in %. Rows with several training \
+             seeds show mean ± s.d. over the seeds.\n",
+            res.rows.iter().map(|r| r.members.len()).sum::<usize>(),
+            a.config_name,
+            res.main_kb.0,
+            res.main_kb.1,
+            m.split,
+            m.data.display(),
+            m.eval.overall.clips,
+            m.eval.samples
+        );
+        let e = m.eval.ego;
+        let _ = writeln!(
+            s,
+            "Ego box {:.3} × {:.3} m, centre {:.3} m ahead of the rear axle. `*`: GT LWM tokens \
+             (encoded from ground-truth boxes along the model's own proposals). The paper's numbers \
+             (PhysicalAI-AV, a 0.5 B model trained on 87 h) are shown for orientation only: this is the \
+             embedded synthetic benchmark at laptop scale.\n",
+            e.length, e.width, e.rear_axle_to_center
+        );
+    }
+    if let Some(t) = timings {
+        let total: f64 = t.steps.iter().map(|x| x.seconds).sum();
+        let _ = writeln!(
+            s,
+            "Produced by `lcdrive reproduce` in {:.1} min of wall time (sum of the steps below, see \
+             \"Wall time\").\n",
+            total / 60.0
+        );
+    }
+    s.push_str("## Table 1 — main results\n\n");
+    s.push_str(&table1(res));
+    s.push_str("\nReference planners (no model):\n\n");
+    s.push_str(&references(res));
+    s.push_str("\n## Table 2 — ADE by scenario\n\n");
+    s.push_str(&table2(res));
+    s.push_str("\n## Reasoning analysis (App. B)\n\n");
+    s.push_str(
+        "Per sample over the first H = min(50, 10·K) steps: Diversity = ADE between the two branches' \
+         proposal rollouts, Alignment = min over branches of ADE(final, proposal), Quality = mean over \
+         branches of ADE(proposal, GT), Final-Action = ADE(final, GT).\n\n",
+    );
+    s.push_str(&reasoning(res));
+    s.push_str("\n## Inference cost (App. C)\n\n");
+    s.push_str(&cost(res));
+    s.push_str("\n## Efficiency curve (App. C)\n\n");
+    s.push_str(&sweep(res));
+    for (name, p) in figures {
+        let _ = writeln!(s, "\n![{name}]({})", rel(p));
+    }
+    s.push_str("\n## Claims check\n\n");
+    s.push_str(&claims::markdown(&claims::check(res)));
+    let others = res.others();
+    if !others.is_empty() {
+        s.push_str("\n## Other rows\n\n| Row | ADE | Coll₅.₀ | seeds |\n|---|---|---|---|\n");
+        for r in others {
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} |",
+                r.kind.label(),
+                r.ade().fmt(3),
+                cell(r.stat(|m| Some(m.eval.overall.coll_5_0)), false),
+                seeds(r)
+            );
+        }
+    }
+    s.push_str("\n## Rows: config and seed\n\n");
+    s.push_str(&provenance(res, a.config, root)?);
+    if let Some(t) = timings {
+        s.push_str("\n## Wall time\n\n");
+        s.push_str(&timings_section(t));
+    }
+    Ok(s)
+}

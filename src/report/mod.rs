@@ -1,0 +1,380 @@
+//! `lcdrive report`: merge eval.json files into `RESULTS.md` (the paper's Table 1 and Table 2,
+//! the App.-B reasoning analysis, the App.-C inference cost and (K, B) efficiency curve) with the
+//! config and seed of every row, a claims check written from the numbers, and PNG figures.
+//!
+//! Inputs are read as a file format, not as this build's structs: fields a file lacks (an older
+//! evaluator, a baseline planner) are simply absent from the report. Files of one evaluation split
+//! by `eval --shard i/n` are merged back into one (rows ordered by clip index, every summary
+//! recomputed from the per-clip rows); evaluations of the same row from different training seeds
+//! become that row's seeds and are reported as mean ± s.d.
+pub mod claims;
+pub mod input;
+pub mod markdown;
+pub mod plot;
+#[cfg(test)]
+mod tests;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+pub use input::{EvalInput, Member};
+
+use crate::model::generate::LwmSource;
+use crate::model::sequence::Variant;
+
+/// Which row of the report an evaluation belongs to.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub enum RowKind {
+    /// A planner without a model (gt, codebook-gt, constant-velocity): keyed by its name.
+    Reference(String),
+    /// A trained model: variant, RL (stage 2), the LWM source at evaluation, (K, B) of latent rows.
+    Model { variant: VariantKey, rl: bool, gt_lwm: bool, k: usize, b: usize },
+}
+
+/// [`Variant`] with an order (Table 1's) for sorting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum VariantKey {
+    Lwm0,
+    Latent,
+    None,
+    Text,
+}
+
+impl From<Variant> for VariantKey {
+    fn from(v: Variant) -> Self {
+        match v {
+            Variant::None => VariantKey::None,
+            Variant::Lwm0 => VariantKey::Lwm0,
+            Variant::Latent => VariantKey::Latent,
+            Variant::Text => VariantKey::Text,
+        }
+    }
+}
+
+/// The rows of the paper's Table 1, in its order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Table1Row {
+    Lwm0Star,
+    Lwm0StarRl,
+    LatentStar,
+    LatentStarRl,
+    None,
+    TextCot,
+    Latent,
+    LcDrive,
+}
+
+impl Table1Row {
+    pub const ALL: [Table1Row; 8] = [
+        Table1Row::Lwm0Star,
+        Table1Row::Lwm0StarRl,
+        Table1Row::LatentStar,
+        Table1Row::LatentStarRl,
+        Table1Row::None,
+        Table1Row::TextCot,
+        Table1Row::Latent,
+        Table1Row::LcDrive,
+    ];
+
+    /// (Reason label, GT LWM, RL) as in the paper.
+    pub fn label(self) -> (&'static str, bool, bool) {
+        match self {
+            Table1Row::Lwm0Star => ("LWM0-only*", true, false),
+            Table1Row::Lwm0StarRl => ("LWM0-only*", true, true),
+            Table1Row::LatentStar => ("Latent CoT*", true, false),
+            Table1Row::LatentStarRl => ("Latent CoT*", true, true),
+            Table1Row::None => ("∅ (None)", false, false),
+            Table1Row::TextCot => ("Text CoT", false, false),
+            Table1Row::Latent => ("Latent CoT", false, false),
+            Table1Row::LcDrive => ("**Latent CoT (LCDrive)**", false, true),
+        }
+    }
+
+    /// A short name for prose (claims, figure legends).
+    pub fn short(self) -> &'static str {
+        match self {
+            Table1Row::Lwm0Star => "LWM0-only*",
+            Table1Row::Lwm0StarRl => "LWM0-only* + RL",
+            Table1Row::LatentStar => "Latent CoT*",
+            Table1Row::LatentStarRl => "Latent CoT* + RL",
+            Table1Row::None => "None",
+            Table1Row::TextCot => "Text CoT",
+            Table1Row::Latent => "Latent CoT",
+            Table1Row::LcDrive => "LCDrive",
+        }
+    }
+
+    /// The paper's Table 1 ADE (PhysicalAI-AV), for side-by-side reading only.
+    pub fn paper_ade(self) -> f64 {
+        match self {
+            Table1Row::Lwm0Star => 1.393,
+            Table1Row::Lwm0StarRl => 1.397,
+            Table1Row::LatentStar => 1.268,
+            Table1Row::LatentStarRl => 1.197,
+            Table1Row::None => 1.762,
+            Table1Row::TextCot => 1.650,
+            Table1Row::Latent => 1.668,
+            Table1Row::LcDrive => 1.626,
+        }
+    }
+
+    /// The kind of evaluation this row is, given the main (K, B).
+    pub fn kind(self, main_kb: (usize, usize)) -> RowKind {
+        let (k, b) = main_kb;
+        let m = |variant, rl, gt_lwm, k, b| RowKind::Model { variant, rl, gt_lwm, k, b };
+        match self {
+            Table1Row::Lwm0Star => m(VariantKey::Lwm0, false, true, 0, 0),
+            Table1Row::Lwm0StarRl => m(VariantKey::Lwm0, true, true, 0, 0),
+            Table1Row::LatentStar => m(VariantKey::Latent, false, true, k, b),
+            Table1Row::LatentStarRl => m(VariantKey::Latent, true, true, k, b),
+            Table1Row::None => m(VariantKey::None, false, false, 0, 0),
+            Table1Row::TextCot => m(VariantKey::Text, false, false, 0, 0),
+            Table1Row::Latent => m(VariantKey::Latent, false, false, k, b),
+            Table1Row::LcDrive => m(VariantKey::Latent, true, false, k, b),
+        }
+    }
+}
+
+impl RowKind {
+    pub fn of(m: &Member) -> RowKind {
+        match &m.model {
+            None => RowKind::Reference(m.planner.clone()),
+            Some(mi) => {
+                let latent = mi.variant == Variant::Latent;
+                RowKind::Model {
+                    variant: mi.variant.into(),
+                    rl: mi.rl,
+                    gt_lwm: mi.lwm == Some(LwmSource::Gt),
+                    k: if latent { mi.k } else { 0 },
+                    b: if latent { mi.b } else { 0 },
+                }
+            }
+        }
+    }
+
+    /// A label for rows outside Table 1 (e.g. `latent* K=1 B=2`).
+    pub fn label(&self) -> String {
+        match self {
+            RowKind::Reference(n) => n.clone(),
+            RowKind::Model { variant, rl, gt_lwm, k, b } => {
+                let v = match variant {
+                    VariantKey::Lwm0 => "lwm0",
+                    VariantKey::Latent => "latent",
+                    VariantKey::None => "none",
+                    VariantKey::Text => "text",
+                };
+                let star = if *gt_lwm { "*" } else { "" };
+                let kb = if *k > 0 { format!(" K={k} B={b}") } else { String::new() };
+                let rl = if *rl { " + RL" } else { "" };
+                format!("{v}{star}{kb}{rl}")
+            }
+        }
+    }
+}
+
+/// Mean and spread of one number over a row's seeds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stat {
+    pub values: Vec<f64>,
+}
+
+impl Stat {
+    pub fn n(&self) -> usize {
+        self.values.len()
+    }
+    pub fn mean(&self) -> f64 {
+        self.values.iter().sum::<f64>() / self.values.len().max(1) as f64
+    }
+    /// Sample standard deviation; `None` with fewer than two seeds.
+    pub fn sd(&self) -> Option<f64> {
+        let n = self.values.len();
+        (n >= 2).then(|| {
+            let m = self.mean();
+            (self.values.iter().map(|v| (v - m).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+        })
+    }
+    /// `1.234` or `1.234 ± 0.010`.
+    pub fn fmt(&self, prec: usize) -> String {
+        match self.sd() {
+            Some(sd) => format!("{:.p$} ± {:.p$}", self.mean(), sd, p = prec),
+            None => format!("{:.p$}", self.mean(), p = prec),
+        }
+    }
+}
+
+/// All evaluations of one row (one member per training seed / evaluation).
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub kind: RowKind,
+    pub members: Vec<Member>,
+}
+
+impl Row {
+    /// A number of every member's overall summary; `None` if any member lacks it.
+    pub fn stat(&self, f: impl Fn(&Member) -> Option<f64>) -> Option<Stat> {
+        let values: Option<Vec<f64>> = self.members.iter().map(f).collect();
+        values.filter(|v| !v.is_empty()).map(|values| Stat { values })
+    }
+
+    pub fn ade(&self) -> Stat {
+        self.stat(|m| Some(m.eval.overall.ade)).expect("a row has members")
+    }
+}
+
+/// Everything the report is made of.
+#[derive(Debug, Clone)]
+pub struct Results {
+    pub rows: Vec<Row>,
+    /// The main (K, B): Table 1's latent rows; other latent (K, B) are sweep points.
+    pub main_kb: (usize, usize),
+}
+
+impl Results {
+    /// Group members into rows (sorted by kind, members by training seed).
+    pub fn new(members: Vec<Member>, main_kb: (usize, usize)) -> Self {
+        let mut by: BTreeMap<RowKind, Vec<Member>> = BTreeMap::new();
+        for m in members {
+            by.entry(RowKind::of(&m)).or_default().push(m);
+        }
+        let rows = by
+            .into_iter()
+            .map(|(kind, mut members)| {
+                members.sort_by_key(|m| (m.run_seed(), m.eval.seed));
+                Row { kind, members }
+            })
+            .collect();
+        Results { rows, main_kb }
+    }
+
+    pub fn row(&self, kind: &RowKind) -> Option<&Row> {
+        self.rows.iter().find(|r| &r.kind == kind)
+    }
+
+    pub fn table1(&self, r: Table1Row) -> Option<&Row> {
+        self.row(&r.kind(self.main_kb))
+    }
+
+    /// The App.-C sweep: latent rows with GT LWM and no RL, by reasoning tokens.
+    pub fn sweep(&self) -> Vec<&Row> {
+        let mut v: Vec<&Row> = self
+            .rows
+            .iter()
+            .filter(|r| {
+                matches!(r.kind, RowKind::Model { variant: VariantKey::Latent, rl: false, gt_lwm: true, .. })
+            })
+            .collect();
+        v.sort_by_key(|r| (reasoning_tokens(r), r.kind.clone()));
+        v
+    }
+
+    /// Rows that are neither in Table 1, nor reference planners, nor sweep points.
+    pub fn others(&self) -> Vec<&Row> {
+        let t1: Vec<RowKind> = Table1Row::ALL.iter().map(|r| r.kind(self.main_kb)).collect();
+        let sweep: Vec<RowKind> = self.sweep().iter().map(|r| r.kind.clone()).collect();
+        self.rows
+            .iter()
+            .filter(|r| {
+                !t1.contains(&r.kind) && !sweep.contains(&r.kind) && !matches!(r.kind, RowKind::Reference(_))
+            })
+            .collect()
+    }
+}
+
+/// Reasoning tokens per completion of a row: the evaluator's count when it wrote one, else the
+/// layout's formula ((10 + M)·K·B + 1 + M + B for latent CoT).
+pub fn reasoning_tokens(r: &Row) -> usize {
+    let m = &r.members[0];
+    if let Some(t) = m.cost.as_ref().and_then(|c| c.reasoning_tokens) {
+        return t;
+    }
+    match (&r.kind, &m.model) {
+        (RowKind::Model { variant: VariantKey::Latent, k, b, .. }, Some(mi)) => {
+            1 + mi.m + b * (1 + k * (crate::model::sequence::BLOCK + mi.m))
+        }
+        (RowKind::Model { variant: VariantKey::Lwm0, .. }, Some(mi)) => 1 + mi.m,
+        _ => 0,
+    }
+}
+
+/// Every `eval.json` under `paths` (files are taken as given, directories searched recursively),
+/// sorted.
+pub fn find_eval_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+        for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+            let p = e?.path();
+            if p.is_dir() {
+                walk(&p, out)?;
+            } else if p.file_name().is_some_and(|n| n == "eval.json") {
+                out.push(p);
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            walk(p, &mut out)?;
+        } else if p.is_file() {
+            out.push(p.clone());
+        } else {
+            bail!("{}: no such file or directory", p.display());
+        }
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
+
+/// What `lcdrive report` is given.
+pub struct ReportArgs<'a> {
+    /// eval.json files or directories holding them.
+    pub inputs: &'a [PathBuf],
+    /// The Markdown file to write; figures go to `figures` (relative links from the Markdown).
+    pub out: &'a Path,
+    pub figures: &'a Path,
+    /// The config the rows are described against (its (vla.k, vla.b) is the main (K, B)).
+    pub config: &'a crate::config::Config,
+    /// Where the config came from (printed).
+    pub config_name: &'a str,
+    /// `timings.json` of `lcdrive reproduce`, for the wall-time section.
+    pub timings: Option<&'a Path>,
+}
+
+/// `lcdrive report`: read, merge, write RESULTS.md and the figures. Returns a summary.
+pub fn run(a: &ReportArgs) -> Result<String> {
+    let files = find_eval_files(a.inputs)?;
+    if files.is_empty() {
+        bail!("no eval.json files under {:?}", a.inputs);
+    }
+    let inputs = files.iter().map(|f| EvalInput::read(f)).collect::<Result<Vec<_>>>()?;
+    let members = input::merge_shards(inputs)?;
+    let n_members = members.len();
+    let res = Results::new(members, (a.config.vla.k, a.config.vla.b));
+    std::fs::create_dir_all(a.figures).with_context(|| format!("creating {}", a.figures.display()))?;
+    let mut figures = Vec::new();
+    if let Some(png) = plot::efficiency_curve(&res)? {
+        let p = a.figures.join("efficiency.png");
+        png.write_png(&p)?;
+        figures.push(("efficiency", p));
+    }
+    let timings = a.timings.filter(|p| p.exists()).map(crate::reproduce::Timings::read).transpose()?;
+    let md = markdown::results_md(&res, a, &figures, timings.as_ref())?;
+    crate::fsutil::atomic_write(a.out, md.as_bytes())?;
+    let claims = claims::check(&res);
+    let mut s = format!(
+        "merged {} eval.json files into {} evaluations, {} rows → {}\n",
+        files.len(),
+        n_members,
+        res.rows.len(),
+        a.out.display()
+    );
+    for (_, p) in &figures {
+        s.push_str(&format!("wrote {}\n", p.display()));
+    }
+    for c in &claims {
+        s.push_str(&format!("claim: {} — {}\n", c.claim, c.verdict.word()));
+    }
+    Ok(s)
+}

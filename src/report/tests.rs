@@ -1,0 +1,171 @@
+//! The report over fabricated eval.json files whose numbers are known by construction: a planner
+//! that drives the ground truth shifted sideways by `d` metres has ADE exactly `d`.
+use std::path::{Path, PathBuf};
+
+use serde_json::json;
+
+use super::*;
+use crate::config::Config;
+use crate::data::clip::{Clip, Scenario};
+use crate::data::fixtures::toy_clip;
+use crate::eval::evaluate::{evaluate, EvalFile};
+use crate::eval::{Plan, Planner};
+use crate::geometry::Pose2;
+use crate::rng::Rng;
+
+struct Shifted(f64);
+
+impl Planner for Shifted {
+    fn name(&self) -> String {
+        "model".into()
+    }
+    fn plan(&self, clip: &Clip, samples: usize, _: &mut Rng) -> anyhow::Result<Plan> {
+        let t: Vec<Pose2> =
+            clip.future_poses().iter().map(|p| Pose2::new(p.x, p.y + self.0, p.yaw)).collect();
+        Ok(Plan { trajectories: vec![t; samples], ..Default::default() })
+    }
+}
+
+fn clips() -> Vec<Clip> {
+    (0..6)
+        .map(|i| {
+            let mut c = toy_clip(&format!("c{i}"), 5.0 + i as f32, 0.0, None);
+            if i % 2 == 1 {
+                c.scenario = Scenario::CutIn;
+            }
+            c
+        })
+        .collect()
+}
+
+/// Write an eval.json of a model row with ADE `d` (optionally one shard of it) and return its path.
+#[allow(clippy::too_many_arguments)]
+fn write_row(
+    dir: &Path,
+    name: &str,
+    variant: &str,
+    rl: bool,
+    lwm: Option<&str>,
+    kb: (usize, usize),
+    seed: u64,
+    d: f64,
+    shard: Option<(usize, usize)>,
+) -> PathBuf {
+    let all = clips();
+    let picked: Vec<usize> = match shard {
+        Some((i, n)) => (0..all.len()).filter(|j| j % n == i).collect(),
+        None => (0..all.len()).collect(),
+    };
+    let sub: Vec<Clip> = picked.iter().map(|&j| all[j].clone()).collect();
+    let cfg = Config::default();
+    let ev = evaluate(&sub, &Shifted(d), &cfg.ego, &cfg.eval, seed, None).unwrap();
+    let file = EvalFile { data: "data".into(), split: "val".into(), codebook: None, config: cfg, eval: ev };
+    let mut v = serde_json::to_value(&file).unwrap();
+    v["model"] = json!({
+        "run": format!("/runs/{}", name.split('/').next().unwrap()), "step": 10, "stage": if rl { "2" } else if variant == "latent" { "1" } else { "0" },
+        "variant": variant, "rl": rl, "lwm": lwm, "k": kb.0, "b": kb.1, "m": 2, "run_seed": seed,
+        "temperature": 0.6, "top_p": 0.98
+    });
+    if variant == "latent" {
+        let tokens = 1 + 2 + kb.1 * (1 + kb.0 * 12);
+        v["cost"] = json!({"reasoning_tokens": tokens, "decoder_calls": 100, "latency": {"clips": 3, "median_s": 0.01, "p90_s": 0.02}});
+        // Proposals a bit worse than the final action.
+        for c in v["clips"].as_array_mut().unwrap() {
+            c["reasoning"] = json!({"steps": 50, "branches": kb.1, "diversity": 0.3, "alignment": 0.2, "quality": d + 0.5, "final_action": d});
+        }
+    }
+    if let Some((i, n)) = shard {
+        v["shard"] = json!({"index": i, "count": n});
+        for (c, j) in v["clips"].as_array_mut().unwrap().iter_mut().zip(&picked) {
+            c["index"] = json!(j);
+        }
+    }
+    let p = dir.join(name).join("eval.json");
+    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+    std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+    p
+}
+
+#[test]
+fn shards_merge_back_into_the_unsharded_evaluation() {
+    let d = tempfile::tempdir().unwrap();
+    let whole = write_row(d.path(), "whole", "none", false, None, (0, 0), 0, 0.7, None);
+    let a = write_row(d.path(), "s/0", "none", false, None, (0, 0), 0, 0.7, Some((0, 2)));
+    let b = write_row(d.path(), "s/1", "none", false, None, (0, 0), 0, 0.7, Some((1, 2)));
+    let m = input::merge_shards(vec![EvalInput::read(&a).unwrap(), EvalInput::read(&b).unwrap()]).unwrap();
+    let w = input::merge_shards(vec![EvalInput::read(&whole).unwrap()]).unwrap();
+    assert_eq!(m.len(), 1);
+    assert_eq!(m[0].files.len(), 2);
+    assert_eq!(m[0].eval.overall, w[0].eval.overall);
+    assert_eq!(m[0].eval.per_scenario, w[0].eval.per_scenario);
+    let ids: Vec<&str> = m[0].eval.clips.iter().map(|c| c.id.as_str()).collect();
+    assert_eq!(ids, ["c0", "c1", "c2", "c3", "c4", "c5"]);
+    // A missing shard is an error that names the files.
+    let err = input::merge_shards(vec![EvalInput::read(&a).unwrap()]).unwrap_err().to_string();
+    assert!(err.contains("missing") && err.contains("eval.json"), "{err}");
+}
+
+#[test]
+fn rows_seeds_tables_claims_and_figure() {
+    let d = tempfile::tempdir().unwrap();
+    let e = d.path().join("eval");
+    // Seeds 0 and 1 of the headline rows; everything else once. LCDrive loses to None on
+    // purpose (so that claim must come out "does not hold").
+    for (seed, off) in [(0u64, 0.0), (1, 0.1)] {
+        write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.0 + off, None);
+        write_row(&e, &format!("lat{seed}"), "latent", false, Some("pred"), (5, 2), seed, 0.8 + off, None);
+        write_row(&e, &format!("lcd{seed}"), "latent", true, Some("pred"), (5, 2), seed, 1.2 + off, None);
+    }
+    write_row(&e, "lwm0", "lwm0", false, Some("gt"), (0, 0), 0, 0.9, None);
+    write_row(&e, "lwm0rl", "lwm0", true, Some("gt"), (0, 0), 0, 0.95, None);
+    write_row(&e, "latgt", "latent", false, Some("gt"), (5, 2), 0, 0.5, None);
+    write_row(&e, "latgtrl", "latent", true, Some("gt"), (5, 2), 0, 0.4, None);
+    for (kb, ade) in [((1, 2), 0.8), ((3, 2), 0.6), ((5, 1), 0.55)] {
+        write_row(&e, &format!("k{}b{}", kb.0, kb.1), "latent", false, Some("gt"), kb, 0, ade, None);
+    }
+    let out = d.path().join("RESULTS.md");
+    let figs = d.path().join("results");
+    let cfg = Config::default();
+    let summary = run(&ReportArgs {
+        inputs: &[e.clone()],
+        out: &out,
+        figures: &figs,
+        config: &cfg,
+        config_name: "test",
+        timings: None,
+    })
+    .unwrap();
+    assert!(summary.contains("13 evaluations"), "{summary}");
+    let md = std::fs::read_to_string(&out).unwrap();
+    // Two-seed rows show mean ± s.d.: None 1.05 ± 0.0707.
+    assert!(md.contains("| ∅ (None) |  |  | 1.050 ± 0.071 |"), "{md}");
+    assert!(md.contains("| Latent CoT* | ✓ | ✓ | **0.400** |"), "{md}");
+    assert!(md.contains("| Text CoT |  |  | – |"), "{md}");
+    for row in ["LWM0-only*", "Latent CoT*", "Latent CoT (LCDrive)", "Reasoning Quality", "K=3 B=2"] {
+        assert!(md.contains(row), "{row} missing:\n{md}");
+    }
+    // Reasoning tokens of (5, 2) with M = 2: 1 + 2 + 2·(1 + 5·12) = 125.
+    assert!(md.contains("| 5 | 2 | 125 |"), "{md}");
+    let claims = claims::check(&Results::new(
+        input::merge_shards(
+            find_eval_files(&[e]).unwrap().iter().map(|f| EvalInput::read(f).unwrap()).collect(),
+        )
+        .unwrap(),
+        (5, 2),
+    ));
+    let verdict = |needle: &str| claims.iter().find(|c| c.claim.contains(needle)).unwrap().verdict;
+    use claims::Verdict::*;
+    assert_eq!(verdict("Latent CoT* beats LWM0-only*"), Holds);
+    assert_eq!(verdict("RL helps"), Holds); // −0.1 vs +0.05
+    assert_eq!(verdict("LCDrive beats None"), DoesNotHold);
+    assert_eq!(verdict("no RL) beats None"), Holds);
+    assert_eq!(verdict("Deeper"), Holds); // 0.8, 0.6, 0.5 over K = 1, 3, 5
+    assert_eq!(verdict("Wider"), Holds); // (5,1) 0.55 > (5,2) 0.5
+    assert_eq!(verdict("Every latent-CoT budget"), Holds); // all < 0.9
+    assert_eq!(verdict("final action beats"), Holds);
+    let lcd = claims.iter().find(|c| c.claim.contains("LCDrive beats None")).unwrap();
+    assert!(lcd.evidence.contains("1.250 ± 0.071") && lcd.evidence.contains("exceeds"), "{}", lcd.evidence);
+    // The efficiency curve is written and linked.
+    assert!(figs.join("efficiency.png").is_file());
+    assert!(md.contains("](results/efficiency.png)"), "{md}");
+}

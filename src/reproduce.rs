@@ -1,0 +1,478 @@
+//! `lcdrive reproduce`: the main job. Synthesize the benchmark, fit the codebook, pretrain the
+//! LWM encoder, train every row of Table 1 (and the App.-C (K, B) sweep), evaluate each row,
+//! draw the Fig.-4 pictures and write RESULTS.md — as a plan of `lcdrive` command lines, each
+//! run as its own process with its log in `OUT/logs/`.
+//!
+//! Resumable: a step whose final artefact exists (the last checkpoint at the configured step
+//! count, an `eval.json`, a manifest, a report newer than its inputs) is skipped, so a rerun after
+//! a crash or Ctrl-C continues where it stopped; a training step that was cut short resumes from
+//! its newest checkpoint (`--resume`). Every step's wall time goes to `OUT/timings.json`.
+//!
+//! Optional steps (the Text CoT row while its training path is missing) may fail without
+//! stopping the job; the steps that need them are then skipped and their rows reported as not run.
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Instant, SystemTime};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::config::Config;
+
+/// How a step knows it is finished.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Done {
+    /// Every file exists.
+    Files(Vec<PathBuf>),
+    /// The run directory holds a checkpoint at `steps`.
+    Checkpoint { run: PathBuf, steps: u64 },
+    /// `out` exists and is newer than every file under `inputs` named `eval.json`, and than `also`.
+    NewerThan { out: PathBuf, inputs: PathBuf, also: Vec<PathBuf> },
+}
+
+fn mtime(p: &Path) -> Option<SystemTime> {
+    std::fs::metadata(p).and_then(|m| m.modified()).ok()
+}
+
+impl Done {
+    pub fn is_done(&self) -> Result<bool> {
+        Ok(match self {
+            Done::Files(fs) => fs.iter().all(|f| f.is_file()),
+            Done::Checkpoint { run, steps } => {
+                crate::train::checkpoint::list(run).map(|l| l.last() == Some(steps)).unwrap_or(false)
+            }
+            Done::NewerThan { out, inputs, also } => {
+                let Some(t) = mtime(out) else { return Ok(false) };
+                let evals = if inputs.exists() {
+                    crate::report::find_eval_files(std::slice::from_ref(inputs))?
+                } else {
+                    vec![]
+                };
+                evals.iter().chain(also).all(|f| mtime(f).is_none_or(|m| m <= t))
+            }
+        })
+    }
+}
+
+/// One step of the job: one or several `lcdrive` command lines (several: eval shards, run side
+/// by side, each with an equal share of the rayon threads).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    /// Unique, path-like (`seed0/s0-none`); its log is `OUT/logs/<name>.log`.
+    pub name: String,
+    /// The stage it belongs to, for the per-stage times (`stage 0`, `eval`, …).
+    pub group: String,
+    pub commands: Vec<Vec<String>>,
+    pub done: Done,
+    /// May fail without failing the job.
+    pub optional: bool,
+    /// Steps that must have succeeded (or been done) before this one runs.
+    pub needs: Vec<String>,
+    /// Run again whenever an earlier step ran in this invocation (the pictures and the report,
+    /// which read every row and the timings).
+    pub refresh: bool,
+}
+
+/// What the job records per step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepTime {
+    pub name: String,
+    pub group: String,
+    /// Wall seconds of the run that produced the artefact (kept across reruns that skip it).
+    pub seconds: f64,
+    /// `ran`, `done earlier`, `unavailable: …`, `skipped: needs …`.
+    pub status: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub steps: Vec<StepTime>,
+}
+
+impl Timings {
+    pub fn read(p: &Path) -> Result<Self> {
+        let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        serde_json::from_str(&t).with_context(|| format!("parsing {}", p.display()))
+    }
+    fn write(&self, p: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        // Unchanged timings keep their mtime, so a rerun that skips everything also skips the report.
+        if std::fs::read_to_string(p).ok().as_deref() == Some(text.as_str()) {
+            return Ok(());
+        }
+        crate::fsutil::atomic_write(p, text.as_bytes())
+    }
+}
+
+/// The inputs of a job: the config file, the user's overrides, where everything goes.
+pub struct JobArgs<'a> {
+    pub config_path: &'a Path,
+    /// `--set` overrides (and `seed=N` from `--seed`) applied to every step.
+    pub sets: &'a [String],
+    pub out: &'a Path,
+}
+
+fn s(x: impl AsRef<std::ffi::OsStr>) -> String {
+    x.as_ref().to_string_lossy().into_owned()
+}
+
+/// Builds the command lines of the plan.
+struct Planner<'a> {
+    a: &'a JobArgs<'a>,
+    cfg: &'a Config,
+    steps: Vec<Step>,
+}
+
+impl Planner<'_> {
+    fn out(&self, rel: &str) -> PathBuf {
+        self.a.out.join(rel)
+    }
+
+    /// `--config FILE --set … [--seed N] [--set extra…]`.
+    fn cfg_args(&self, seed: Option<u64>, extra: &[String]) -> Vec<String> {
+        let mut v = vec!["--config".into(), s(self.a.config_path)];
+        for x in self.a.sets.iter().chain(extra) {
+            v.push("--set".into());
+            v.push(x.clone());
+        }
+        if let Some(seed) = seed {
+            v.extend(["--seed".into(), seed.to_string()]);
+        }
+        v
+    }
+
+    fn push(&mut self, name: &str, group: &str, commands: Vec<Vec<String>>, done: Done, needs: &[&str]) {
+        self.steps.push(Step {
+            name: name.into(),
+            group: group.into(),
+            commands,
+            done,
+            optional: false,
+            needs: needs.iter().map(|x| x.to_string()).collect(),
+            refresh: false,
+        });
+    }
+
+    fn steps_of(&self, stage: u8, extra: &[String]) -> Result<u64> {
+        let mut sets = self.a.sets.to_vec();
+        sets.extend_from_slice(extra);
+        let c = Config::load(Some(self.a.config_path), &sets)?;
+        Ok(match stage {
+            0 => c.train.stage0.steps,
+            1 => c.train.stage1.steps,
+            _ => c.train.stage2.steps,
+        } as u64)
+    }
+
+    /// A training step: `train --stage S --variant V [--init RUN]` into `run`.
+    #[allow(clippy::too_many_arguments)]
+    fn train(
+        &mut self,
+        name: &str,
+        stage: u8,
+        variant: &str,
+        seed: u64,
+        init: Option<&str>,
+        extra: &[String],
+        needs: &[&str],
+    ) -> Result<()> {
+        let run = self.out(name);
+        let mut c =
+            vec!["train".into(), "--stage".into(), stage.to_string(), "--variant".into(), variant.into()];
+        c.extend(self.cfg_args(Some(seed), extra));
+        c.extend([
+            "--data".into(),
+            s(self.out("data")),
+            "--codebook".into(),
+            s(self.out("codebook.safetensors")),
+            "--out".into(),
+            s(&run),
+            "--resume".into(),
+        ]);
+        if stage < 2 {
+            c.extend(["--lwm-dir".into(), s(self.out("lwm"))]);
+        }
+        if let Some(i) = init {
+            c.extend(["--init".into(), s(self.out(i))]);
+        }
+        let steps = self.steps_of(stage, extra)?;
+        let group = format!("stage {stage}");
+        self.push(name, &group, vec![c], Done::Checkpoint { run, steps }, needs);
+        Ok(())
+    }
+
+    /// A model evaluation of run `run` with `lwm` (pred | gt) into `eval/<name>/`.
+    fn eval_model(&mut self, name: &str, run: &str, lwm: &str, seed: u64, extra: &[String]) {
+        let r = &self.cfg.reproduce;
+        let n = r.eval_shards;
+        let dir = self.out(&format!("eval/{name}"));
+        let mut cmds = Vec::new();
+        let mut files = Vec::new();
+        for i in 0..n {
+            let out = if n == 1 { dir.clone() } else { dir.join(format!("shard{i}")) };
+            let mut c = vec!["eval".into()];
+            c.extend(self.cfg_args(Some(seed), extra));
+            c.extend([
+                "--data".into(),
+                s(self.out("data")),
+                "--split".into(),
+                "val".into(),
+                "--planner".into(),
+                "model".into(),
+                "--run".into(),
+                s(self.out(run)),
+                "--lwm".into(),
+                lwm.into(),
+                "--out".into(),
+                s(&out),
+                // Latency is timed once per row (the first shard), at batch 1.
+                "--latency".into(),
+                if i == 0 { r.latency_clips.to_string() } else { "0".into() },
+            ]);
+            if n > 1 {
+                c.extend(["--shard".into(), format!("{i}/{n}")]);
+            }
+            files.push(out.join("eval.json"));
+            cmds.push(c);
+        }
+        self.push(&format!("eval/{name}"), "eval", cmds, Done::Files(files), &[run]);
+    }
+}
+
+/// The whole plan, in execution order.
+pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
+    let mut p = Planner { a, cfg, steps: Vec::new() };
+    let base = cfg.seed;
+    let data = p.out("data");
+    let cb = p.out("codebook.safetensors");
+    let mut c = vec!["data".into(), "synth".into()];
+    c.extend(p.cfg_args(None, &[]));
+    c.extend(["--out".into(), s(&data)]);
+    p.push("synth", "synth", vec![c], Done::Files(vec![data.join("manifest.json")]), &[]);
+    let mut c = vec!["codebook".into(), "fit".into()];
+    c.extend(p.cfg_args(None, &[]));
+    c.extend(["--data".into(), s(&data), "--out".into(), s(&cb)]);
+    p.push("codebook", "codebook", vec![c], Done::Files(vec![cb.clone()]), &["synth"]);
+    let lwm = p.out("lwm");
+    let mut c = vec!["train".into(), "--stage".into(), "lwm".into()];
+    c.extend(p.cfg_args(None, &[]));
+    c.extend(["--data".into(), s(&data), "--out".into(), s(&lwm), "--resume".into()]);
+    p.push("lwm", "lwm pretrain", vec![c], Done::Files(vec![lwm.join("pretrain_report.json")]), &["synth"]);
+    for (planner, extra) in [
+        ("gt", vec![]),
+        ("codebook-gt", vec!["--codebook".to_string(), s(&cb)]),
+        ("constant-velocity", vec![]),
+    ] {
+        let out = p.out(&format!("eval/ref/{planner}"));
+        let mut c = vec!["eval".into()];
+        c.extend(p.cfg_args(None, &[]));
+        c.extend(["--data".into(), s(&data), "--planner".into(), planner.into(), "--out".into(), s(&out)]);
+        c.extend(extra);
+        p.push(
+            &format!("eval/ref/{planner}"),
+            "eval",
+            vec![c],
+            Done::Files(vec![out.join("eval.json")]),
+            &["codebook"],
+        );
+    }
+    let (k, b) = (cfg.vla.k, cfg.vla.b);
+    for i in 0..cfg.reproduce.seeds as u64 {
+        let seed = base + i;
+        let first = i == 0;
+        let d = format!("seed{seed}");
+        let r = |x: &str| format!("{d}/{x}");
+        let pre: &[&str] = &["codebook", "lwm"];
+        p.train(&r("s0-none"), 0, "none", seed, None, &[], pre)?;
+        p.train(&r("s0-lwm0"), 0, "lwm0", seed, None, &[], pre)?;
+        p.train(&r("s1-latent"), 1, "latent", seed, Some(&r("s0-lwm0")), &[], &[&r("s0-lwm0")])?;
+        p.train(&r("s2-latent"), 2, "latent", seed, Some(&r("s1-latent")), &[], &[&r("s1-latent")])?;
+        p.eval_model(&r("none"), &r("s0-none"), "pred", seed, &[]);
+        p.eval_model(&r("latent-pred"), &r("s1-latent"), "pred", seed, &[]);
+        p.eval_model(&r("lcdrive-pred"), &r("s2-latent"), "pred", seed, &[]);
+        if !first {
+            continue;
+        }
+        // The oracle rows and the rest of Table 1 (the first seed only, to fit the budget).
+        let gt_rl = ["grpo.lwm=\"gt\"".to_string()];
+        p.train(&r("s2-lwm0"), 2, "lwm0", seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
+        p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), "gt", seed, &[]);
+        p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), "gt", seed, &[]);
+        p.eval_model(&r("latent-gt"), &r("s1-latent"), "gt", seed, &[]);
+        p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), "gt", seed, &[]);
+        // Text CoT (issue #9): optional until its training path exists.
+        p.train(&r("s0-text"), 0, "text", seed, None, &[], pre)?;
+        p.steps.last_mut().expect("pushed").optional = true;
+        p.eval_model(&r("text"), &r("s0-text"), "pred", seed, &[]);
+        // App. C: Stage 1 at other (K, B), from the same Stage-0 model (the proposal bank holds
+        // B samples per clip; K only slices it), evaluated with GT LWM, no RL.
+        for &[kk, bb] in &cfg.reproduce.kb_sweep {
+            if (kk, bb) == (k, b) {
+                continue;
+            }
+            let extra = vec![format!("vla.k={kk}"), format!("vla.b={bb}")];
+            let name = r(&format!("s1-latent-k{kk}b{bb}"));
+            p.train(&name, 1, "latent", seed, Some(&r("s0-lwm0")), &extra, &[&r("s0-lwm0")])?;
+            p.eval_model(&r(&format!("latent-k{kk}b{bb}-gt")), &name, "gt", seed, &extra);
+        }
+    }
+    let figures = p.out("results");
+    let fig4 = figures.join("fig4");
+    let lcdrive_eval = p.out(&format!("eval/seed{base}/lcdrive-pred"));
+    let mut c = vec!["viz".into(), "run".into(), s(&lcdrive_eval), "--data".into(), s(&data)];
+    c.extend(["--out".into(), s(&fig4), "--per-scenario".into(), cfg.reproduce.viz_per_scenario.to_string()]);
+    let lcd_name = format!("eval/seed{base}/lcdrive-pred");
+    p.push(
+        "viz",
+        "report",
+        vec![c],
+        Done::NewerThan { out: fig4.join("index.md"), inputs: lcdrive_eval, also: vec![] },
+        &[&lcd_name],
+    );
+    p.steps.last_mut().expect("pushed").refresh = true;
+    let results = p.out("RESULTS.md");
+    let mut c = vec!["report".into()];
+    c.extend(p.cfg_args(None, &[]));
+    c.extend([
+        "--out".into(),
+        s(&results),
+        "--figures".into(),
+        s(&figures),
+        "--timings".into(),
+        s(p.out("timings.json")),
+        s(p.out("eval")),
+    ]);
+    let done = Done::NewerThan { out: results, inputs: p.out("eval"), also: vec![] };
+    p.push("report", "report", vec![c], done, &[]);
+    p.steps.last_mut().expect("pushed").refresh = true;
+    Ok(p.steps)
+}
+
+/// Run one step's command lines (side by side when several) with output to `log`.
+fn run_commands(exe: &Path, st: &Step, log: &Path) -> Result<()> {
+    std::fs::create_dir_all(log.parent().expect("log has a parent"))?;
+    let threads = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let share = (threads / st.commands.len()).max(1);
+    let mut children = Vec::new();
+    for (i, args) in st.commands.iter().enumerate() {
+        let path =
+            if st.commands.len() == 1 { log.to_path_buf() } else { log.with_extension(format!("{i}.log")) };
+        let f = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
+        let mut cmd = Command::new(exe);
+        cmd.args(args).stdout(f.try_clone()?).stderr(f);
+        if st.commands.len() > 1 {
+            cmd.env("RAYON_NUM_THREADS", share.to_string());
+        }
+        let child = cmd.spawn().with_context(|| format!("starting {}", exe.display()))?;
+        children.push((child, path, args));
+    }
+    let mut failed = Vec::new();
+    for (mut child, path, args) in children {
+        let status = child.wait()?;
+        if !status.success() {
+            let text = std::fs::read_to_string(&path).unwrap_or_default();
+            let tail: Vec<&str> = text.lines().rev().take(8).collect::<Vec<_>>().into_iter().rev().collect();
+            failed.push(format!(
+                "`lcdrive {}` exited with {status} (log {}):\n{}",
+                args.join(" "),
+                path.display(),
+                tail.join("\n")
+            ));
+        }
+    }
+    if !failed.is_empty() {
+        bail!("{}", failed.join("\n"));
+    }
+    Ok(())
+}
+
+/// What one call of [`run`] did per step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outcome {
+    pub name: String,
+    pub status: String,
+    pub seconds: f64,
+}
+
+/// Run the plan with the `lcdrive` binary `exe`. `progress` receives one line per step.
+pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)) -> Result<Vec<Outcome>> {
+    let steps = plan(cfg, a)?;
+    std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let tpath = a.out.join("timings.json");
+    let old = if tpath.exists() { Timings::read(&tpath)? } else { Timings::default() };
+    let mut timings = Timings::default();
+    let mut ok: Vec<String> = Vec::new();
+    let mut ran_any = false;
+    let mut outcomes = Vec::new();
+    let t_job = Instant::now();
+    for (i, st) in steps.iter().enumerate() {
+        let tag = format!("[{:>2}/{}] {}", i + 1, steps.len(), st.name);
+        let previous = old.steps.iter().find(|t| t.name == st.name);
+        let missing: Vec<&String> = st.needs.iter().filter(|n| !ok.contains(n)).collect();
+        let (status, seconds) = if !missing.is_empty() {
+            let names: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
+            (format!("skipped: needs {}", names.join(", ")), 0.0)
+        } else if st.done.is_done()? && !(st.refresh && ran_any) {
+            ok.push(st.name.clone());
+            ("done earlier".to_string(), previous.map(|p| p.seconds).unwrap_or(0.0))
+        } else {
+            let log = a.out.join("logs").join(format!("{}.log", st.name));
+            let t = Instant::now();
+            match run_commands(exe, st, &log) {
+                Ok(()) => {
+                    if !st.done.is_done()? {
+                        bail!("step {}: finished but its artefact is missing ({:?})", st.name, st.done);
+                    }
+                    ok.push(st.name.clone());
+                    ran_any = true;
+                    ("ran".to_string(), t.elapsed().as_secs_f64())
+                }
+                Err(e) if st.optional => {
+                    let first = format!("{e:#}");
+                    let why = first.lines().last().unwrap_or("").trim().to_string();
+                    (format!("unavailable: {why}"), t.elapsed().as_secs_f64())
+                }
+                Err(e) => {
+                    timings.write(&tpath)?;
+                    return Err(e.context(format!("step {} failed", st.name)));
+                }
+            }
+        };
+        progress(&format!("{tag}: {status} ({seconds:.1} s)"));
+        timings.steps.push(StepTime {
+            name: st.name.clone(),
+            group: st.group.clone(),
+            seconds,
+            status: status.clone(),
+        });
+        // Later steps' entries keep their earlier times until they are reached.
+        let mut merged = timings.clone();
+        merged
+            .steps
+            .extend(old.steps.iter().filter(|o| !steps[..=i].iter().any(|s| s.name == o.name)).cloned());
+        merged.write(&tpath)?;
+        outcomes.push(Outcome { name: st.name.clone(), status, seconds });
+    }
+    progress(&format!(
+        "job finished in {:.1} s; report: {}",
+        t_job.elapsed().as_secs_f64(),
+        a.out.join("RESULTS.md").display()
+    ));
+    Ok(outcomes)
+}
+
+/// The plan as shell lines (`lcdrive reproduce --dry-run`).
+pub fn describe(cfg: &Config, a: &JobArgs) -> Result<String> {
+    let mut out = String::new();
+    for st in plan(cfg, a)? {
+        let done = if st.done.is_done()? { "  # done" } else { "" };
+        let opt = if st.optional { "  # optional" } else { "" };
+        for c in &st.commands {
+            out.push_str(&format!("lcdrive {}{done}{opt}\n", c.join(" ")));
+        }
+    }
+    Ok(out)
+}
