@@ -294,7 +294,7 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             continue;
         }
         // The oracle rows and the rest of Table 1 (the first seed only, to fit the budget).
-        let gt_rl = ["grpo.lwm=\"gt\"".to_string()];
+        let gt_rl = ["grpo.lwm=gt".to_string()];
         p.train(&r("s2-lwm0"), 2, "lwm0", seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
         p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), "gt", seed, &[]);
         p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), "gt", seed, &[]);
