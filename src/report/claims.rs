@@ -255,7 +255,7 @@ fn final_beats_proposals(res: &Results) -> Claim {
         [Table1Row::LatentStar, Table1Row::LatentStarRl, Table1Row::Latent, Table1Row::LcDrive]
             .into_iter()
             .filter_map(|r| res.table1(r).map(|row| (r, row)))
-            .filter(|(_, row)| row.members.iter().all(|m| m.reasoning.is_some()))
+            .filter(|(_, row)| row.members.iter().all(|m| m.eval.reasoning.is_some()))
             .collect();
     if rows.is_empty() {
         return Claim {
@@ -265,8 +265,8 @@ fn final_beats_proposals(res: &Results) -> Claim {
             evidence: "no latent row carries the reasoning analysis".into(),
         };
     }
-    let stat = |row: &Row, f: fn(&super::input::ReasoningInfo) -> f64| {
-        row.stat(|m| m.reasoning.as_ref().map(|(_, r)| f(r))).expect("filtered")
+    let stat = |row: &Row, f: fn(&crate::eval::reasoning::Reasoning) -> f64| {
+        row.stat(|m| m.eval.reasoning.as_ref().map(|r| f(&r.mean))).expect("filtered")
     };
     let mut holds = true;
     let ev: Vec<String> = rows

@@ -5,8 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
-use crate::data::clip::Scenario;
-use crate::eval::evaluate::{ClipMetrics, Evaluation, ScenarioSummary, Summary};
+use crate::eval::evaluate::{ClipMetrics, Evaluation};
 use crate::model::generate::LwmSource;
 use crate::model::sequence::Variant;
 
@@ -59,17 +58,6 @@ pub struct CostInfo {
     pub text_tokens_max: Option<f64>,
 }
 
-/// App.-B metrics of one clip (mean over its samples).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
-pub struct ReasoningInfo {
-    pub steps: usize,
-    pub branches: usize,
-    pub diversity: Option<f64>,
-    pub alignment: f64,
-    pub quality: f64,
-    pub final_action: f64,
-}
-
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 struct ShardInfo {
     index: usize,
@@ -92,9 +80,8 @@ pub struct EvalInput {
     /// The evaluation's config as written (JSON of [`crate::config::Config`]).
     pub config: serde_json::Value,
     pub clips: Vec<ClipMetrics>,
-    /// Per clip: its index in the split (rows order) and its reasoning analysis, if any.
+    /// Per clip: its index in the split (the merge order; files without it: the row order).
     pub index: Vec<usize>,
-    pub reasoning: Vec<Option<ReasoningInfo>>,
 }
 
 fn field<T: serde::de::DeserializeOwned>(v: &serde_json::Value, key: &str, path: &Path) -> Result<Option<T>> {
@@ -118,11 +105,9 @@ impl EvalInput {
         let raw_clips: Vec<serde_json::Value> = required(&v, "clips", path)?;
         let mut clips = Vec::with_capacity(raw_clips.len());
         let mut index = Vec::with_capacity(raw_clips.len());
-        let mut reasoning = Vec::with_capacity(raw_clips.len());
         for (i, c) in raw_clips.into_iter().enumerate() {
             let at = |what: &str| format!("{}: clips[{i}]: {what}", path.display());
             index.push(field::<usize>(&c, "index", path).with_context(|| at("index"))?.unwrap_or(i));
-            reasoning.push(field::<ReasoningInfo>(&c, "reasoning", path).with_context(|| at("reasoning"))?);
             let mut c = c;
             // The report needs the metrics, not the trajectories (viz reads those itself).
             if let Some(o) = c.as_object_mut() {
@@ -144,7 +129,6 @@ impl EvalInput {
             config: v.get("config").cloned().unwrap_or(serde_json::Value::Null),
             clips,
             index,
-            reasoning,
         })
     }
 }
@@ -160,9 +144,8 @@ pub struct Member {
     pub model: Option<ModelInfo>,
     pub cost: Option<CostInfo>,
     pub config: serde_json::Value,
+    /// Summaries recomputed from the per-clip rows (App.-B analysis included).
     pub eval: Evaluation,
-    /// Mean App.-B metrics over the clips that have them.
-    pub reasoning: Option<(usize, ReasoningInfo)>,
 }
 
 impl Member {
@@ -170,37 +153,6 @@ impl Member {
     pub fn run_seed(&self) -> u64 {
         self.model.as_ref().map(|m| m.run_seed).unwrap_or(self.eval.seed)
     }
-}
-
-/// Overall and per-scenario summaries of `rows` (the evaluator's aggregation).
-pub fn summarise(rows: &[ClipMetrics]) -> (Summary, Vec<ScenarioSummary>) {
-    let per = Scenario::ALL
-        .iter()
-        .filter_map(|sc| {
-            let sel: Vec<&ClipMetrics> = rows.iter().filter(|r| r.scenario == sc.name()).collect();
-            (!sel.is_empty())
-                .then(|| ScenarioSummary { scenario: sc.name().to_string(), summary: Summary::of(sel) })
-        })
-        .collect();
-    (Summary::of(rows), per)
-}
-
-fn mean_reasoning(rs: &[ReasoningInfo]) -> Option<(usize, ReasoningInfo)> {
-    let r0 = *rs.first()?;
-    let n = rs.len() as f64;
-    let m = |f: &dyn Fn(&ReasoningInfo) -> f64| rs.iter().map(f).sum::<f64>() / n;
-    let div: Option<Vec<f64>> = rs.iter().map(|r| r.diversity).collect();
-    Some((
-        rs.len(),
-        ReasoningInfo {
-            steps: r0.steps,
-            branches: r0.branches,
-            diversity: div.map(|d| d.iter().sum::<f64>() / n),
-            alignment: m(&|r| r.alignment),
-            quality: m(&|r| r.quality),
-            final_action: m(&|r| r.final_action),
-        },
-    ))
 }
 
 /// Group files that are pieces of one evaluation (same planner, model run, LWM source, split,
@@ -238,19 +190,16 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             }
         }
         let first = &g[0];
-        let mut rows: Vec<(usize, ClipMetrics, Option<ReasoningInfo>)> = Vec::new();
+        let mut rows: Vec<ClipMetrics> = Vec::new();
         for e in &g {
-            for ((c, i), r) in e.clips.iter().zip(&e.index).zip(&e.reasoning) {
-                rows.push((*i, c.clone(), *r));
+            for (c, i) in e.clips.iter().zip(&e.index) {
+                rows.push(ClipMetrics { index: *i, ..c.clone() });
             }
         }
-        rows.sort_by_key(|r| r.0);
-        if rows.windows(2).any(|w| w[0].0 == w[1].0) {
+        rows.sort_by_key(|r| r.index);
+        if rows.windows(2).any(|w| w[0].index == w[1].index) {
             bail!("evaluation pieces overlap (a clip index appears twice): {}", names(&g));
         }
-        let reasoning: Vec<ReasoningInfo> = rows.iter().filter_map(|r| r.2).collect();
-        let clips: Vec<ClipMetrics> = rows.into_iter().map(|r| r.1).collect();
-        let (overall, per_scenario) = summarise(&clips);
         let cost = merge_costs(g.iter().filter_map(|e| e.cost.clone()).collect());
         out.push(Member {
             files: g.iter().map(|e| e.path.clone()).collect(),
@@ -260,16 +209,8 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             model: first.model.clone(),
             cost,
             config: first.config.clone(),
-            reasoning: mean_reasoning(&reasoning),
-            eval: Evaluation {
-                planner: first.planner.clone(),
-                samples: first.samples,
-                seed: first.seed,
-                ego: first.ego,
-                overall,
-                per_scenario,
-                clips,
-            },
+            eval: Evaluation::from_rows(first.planner.clone(), first.samples, first.seed, first.ego, rows)
+                .with_context(|| names(&g))?,
         });
     }
     Ok(out)

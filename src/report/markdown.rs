@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 
 use super::claims;
-use super::input::{Member, ReasoningInfo};
+use super::input::Member;
 use super::{reasoning_tokens, ReportArgs, Results, Row, RowKind, Stat, Table1Row};
 use crate::data::clip::Scenario;
+use crate::eval::reasoning::Reasoning;
 use crate::eval::Summary;
 use crate::reproduce::Timings;
 
@@ -158,8 +159,8 @@ pub fn table2(res: &Results) -> String {
     s
 }
 
-fn reasoning_stat(row: &Row, f: fn(&ReasoningInfo) -> Option<f64>) -> Option<Stat> {
-    row.stat(|m| m.reasoning.as_ref().and_then(|(_, r)| f(r)))
+fn reasoning_stat(row: &Row, f: fn(&Reasoning) -> Option<f64>) -> Option<Stat> {
+    row.stat(|m| m.eval.reasoning.as_ref().and_then(|r| f(&r.mean)))
 }
 
 /// App. B: the four reasoning metrics for every latent Table-1 row that has them.
@@ -168,20 +169,20 @@ pub fn reasoning(res: &Results) -> String {
         [Table1Row::LatentStar, Table1Row::LatentStarRl, Table1Row::Latent, Table1Row::LcDrive]
             .into_iter()
             .filter_map(|r| res.table1(r).map(|row| (r, row)))
-            .filter(|(_, row)| row.members.iter().all(|m| m.reasoning.is_some()))
+            .filter(|(_, row)| row.members.iter().all(|m| m.eval.reasoning.is_some()))
             .collect();
     if cols.is_empty() {
         return "Not available: no latent row's eval.json carries the reasoning analysis.\n".into();
     }
     let mut s = String::from("| Metric (ADE, m) |");
     for (r, row) in &cols {
-        let (n, info) = row.members[0].reasoning.expect("filtered");
-        let _ = write!(s, " {} ({n} clips, H = {}) |", r.short(), info.steps);
+        let r0 = row.members[0].eval.reasoning.expect("filtered");
+        let _ = write!(s, " {} ({} clips, H = {}) |", r.short(), r0.clips, r0.mean.steps);
     }
     s.push_str(" paper No RL / With RL (GT LWM) |\n|---|");
     s.push_str(&"---|".repeat(cols.len() + 1));
     s.push('\n');
-    let metrics: [(&str, fn(&ReasoningInfo) -> Option<f64>, &str); 4] = [
+    let metrics: [(&str, fn(&Reasoning) -> Option<f64>, &str); 4] = [
         ("Reasoning Diversity", |r| r.diversity, "0.412 / 0.353"),
         ("Reasoning–Action Alignment", |r| Some(r.alignment), "0.614 / 0.581"),
         ("Reasoning Quality", |r| Some(r.quality), "0.976 / 0.961"),
@@ -217,8 +218,9 @@ pub fn cost(res: &Results) -> String {
     );
     for (name, row) in rows {
         let c = row.members[0].cost.as_ref();
-        let formula =
-            c.and_then(|c| c.reasoning_formula.clone()).map(|f| format!(" = {f}")).unwrap_or_default();
+        // The evaluator's formula ends in the count itself, e.g. `(10 + 2)·5·2 + (1 + 2 + 2) = 125`.
+        let tokens =
+            c.and_then(|c| c.reasoning_formula.clone()).unwrap_or_else(|| reasoning_tokens(row).to_string());
         let opt = |v: Option<usize>| v.map(|x| x.to_string()).unwrap_or_else(|| "n/a".into());
         let lat = |f: fn(&super::input::LatencyInfo) -> f64| {
             row.stat(|m| m.cost.as_ref().and_then(|c| c.latency.as_ref()).map(f))
@@ -230,8 +232,7 @@ pub fn cost(res: &Results) -> String {
             .sum();
         let _ = writeln!(
             s,
-            "| {name} | {}{formula} | {} | {} | {} | {} | {timed} |",
-            reasoning_tokens(row),
+            "| {name} | {tokens} | {} | {} | {} | {} | {timed} |",
             opt(c.and_then(|c| c.sampled_tokens)),
             opt(c.and_then(|c| c.decoder_calls)),
             lat(|l| l.median_s).map(|x| x.fmt(4)).unwrap_or_else(|| "n/a".into()),

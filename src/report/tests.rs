@@ -59,7 +59,16 @@ fn write_row(
     let sub: Vec<Clip> = picked.iter().map(|&j| all[j].clone()).collect();
     let cfg = Config::default();
     let ev = evaluate(&sub, &Shifted(d), &cfg.ego, &cfg.eval, seed, None).unwrap();
-    let file = EvalFile { data: "data".into(), split: "val".into(), codebook: None, config: cfg, eval: ev };
+    let file = EvalFile {
+        data: "data".into(),
+        split: "val".into(),
+        codebook: None,
+        config: cfg,
+        model: None,
+        shard: None,
+        cost: None,
+        eval: ev,
+    };
     let mut v = serde_json::to_value(&file).unwrap();
     v["model"] = json!({
         "run": format!("/runs/{}", name.split('/').next().unwrap()), "step": 10, "stage": if rl { "2" } else if variant == "latent" { "1" } else { "0" },

@@ -1,0 +1,116 @@
+//! The main job end to end on `configs/tiny.toml` (cut further to seconds): every step runs, a
+//! rerun skips every finished step, a removed artefact is rebuilt alone, and RESULTS.md has every
+//! row of Table 1, the reference rows, both seeds and the figures.
+use std::path::Path;
+use std::process::Command;
+
+const SETS: &[&str] = &[
+    "data.train_clips=16",
+    "data.val_clips=8",
+    "lwm.pretrain.steps=4",
+    "lwm.pretrain.val_every=4",
+    "lwm.pretrain.checkpoint_every=4",
+    "lwm.probe_steps=4",
+    "train.stage0.steps=2",
+    "train.stage0.checkpoint_every=2",
+    "train.stage1.steps=2",
+    "train.stage1.checkpoint_every=2",
+    "train.stage2.steps=1",
+    "train.stage2.checkpoint_every=1",
+    "reproduce.kb_sweep=[[1, 2]]",
+    "reproduce.eval_shards=2",
+    "reproduce.latency_clips=2",
+    "reproduce.viz_per_scenario=1",
+];
+
+fn job(out: &Path) -> String {
+    let cfg = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml");
+    let mut c = Command::new(env!("CARGO_BIN_EXE_lcdrive"));
+    c.args(["reproduce", "--config"]).arg(&cfg).arg("--out").arg(out);
+    for s in SETS {
+        c.args(["--set", s]);
+    }
+    let o = c.output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+    assert!(o.status.success(), "reproduce failed:\n{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    stdout
+}
+
+/// `(step, status)` of every progress line.
+fn statuses(stdout: &str) -> Vec<(String, String)> {
+    stdout
+        .lines()
+        .filter(|l| l.starts_with('['))
+        .map(|l| {
+            let rest = l.split_once("] ").unwrap().1;
+            let (name, status) = rest.split_once(": ").unwrap();
+            (name.to_string(), status.to_string())
+        })
+        .collect()
+}
+
+#[test]
+fn main_job_runs_resumes_and_reports_every_row() {
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("job");
+    let first = statuses(&job(&out));
+    let ran = |v: &[(String, String)]| -> Vec<String> {
+        v.iter().filter(|(_, s)| s.starts_with("ran")).map(|(n, _)| n.clone()).collect()
+    };
+    assert!(first.len() > 25, "{first:?}");
+    for (name, status) in &first {
+        // Only the Text CoT slot may be unavailable (issue #9), and its eval then skipped.
+        if name.contains("text") {
+            assert!(
+                status.starts_with("ran")
+                    || status.starts_with("unavailable")
+                    || status.starts_with("skipped")
+            );
+        } else {
+            assert!(status.starts_with("ran"), "{name}: {status}");
+        }
+    }
+    let md = std::fs::read_to_string(out.join("RESULTS.md")).unwrap();
+    for row in [
+        "| LWM0-only* | ✓ |  |",
+        "| LWM0-only* | ✓ | ✓ |",
+        "| Latent CoT* | ✓ |  |",
+        "| Latent CoT* | ✓ | ✓ |",
+        "| ∅ (None) |  |  |",
+        "| Text CoT |  |  |",
+        "| Latent CoT |  |  |",
+        "| **Latent CoT (LCDrive)** |  | ✓ |",
+        "| gt |",
+        "| codebook-gt (k=64) |",
+        "| constant-velocity |",
+        "## Claims check",
+        "## Wall time",
+        "](results/efficiency.png)",
+    ] {
+        assert!(md.contains(row), "RESULTS.md lacks `{row}`:\n{md}");
+    }
+    // Every trained row has numbers; the headline rows have two seeds (mean ± s.d.).
+    let line = |prefix: &str| md.lines().find(|l| l.starts_with(prefix)).unwrap().to_string();
+    for prefix in ["| LWM0-only* | ✓ |  |", "| Latent CoT* | ✓ | ✓ |", "| ∅ (None) |"] {
+        assert!(!line(prefix).contains("not run"), "{}", line(prefix));
+    }
+    for prefix in ["| ∅ (None) |", "| Latent CoT |  |  |", "| **Latent CoT (LCDrive)**"] {
+        assert!(line(prefix).contains(" ± ") && line(prefix).contains("| 0, 1 |"), "{}", line(prefix));
+    }
+    // Sharded evaluations were merged: each model row's eval dir has two shard files.
+    assert!(out.join("eval/seed0/none/shard1/eval.json").is_file());
+    assert!(out.join("results/efficiency.png").is_file());
+    assert!(out.join("results/fig4/index.md").is_file());
+
+    // A rerun skips every step.
+    let second = statuses(&job(&out));
+    assert_eq!(second.len(), first.len());
+    assert!(ran(&second).is_empty(), "rerun ran {:?}", ran(&second));
+    // A lost artefact is rebuilt alone; the pictures and the report follow it.
+    std::fs::remove_file(out.join("eval/seed1/none/shard0/eval.json")).unwrap();
+    let third = statuses(&job(&out));
+    assert_eq!(ran(&third), ["eval/seed1/none", "viz", "report"]);
+    let timings: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
+    assert_eq!(timings["steps"].as_array().unwrap().len(), first.len());
+}
