@@ -8,8 +8,8 @@
 //! a crash or Ctrl-C continues where it stopped; a training step that was cut short resumes from
 //! its newest checkpoint (`--resume`). Every step's wall time goes to `OUT/timings.json`.
 //!
-//! Optional steps (the Text CoT row while its training path is missing) may fail without
-//! stopping the job; the steps that need them are then skipped and their rows reported as not run.
+//! An optional step may fail without stopping the job; the steps that need it are then skipped
+//! and their rows reported as not run.
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Instant, SystemTime};
@@ -300,10 +300,15 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), "gt", seed, &[]);
         p.eval_model(&r("latent-gt"), &r("s1-latent"), "gt", seed, &[]);
         p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), "gt", seed, &[]);
-        // Text CoT (issue #9): optional until its training path exists.
-        p.train(&r("s0-text"), 0, "text", seed, None, &[], pre)?;
-        p.steps.last_mut().expect("pushed").optional = true;
-        p.eval_model(&r("text"), &r("s0-text"), "pred", seed, &[]);
+        // Text CoT: a BPE on the train rationales, Stage 0 on text + actions (same backbone).
+        let tok = p.out("text-tokenizer.json");
+        let mut c = vec!["text-tokenizer".into(), "fit".into()];
+        c.extend(p.cfg_args(None, &[]));
+        c.extend(["--data".into(), s(&data), "--out".into(), s(&tok)]);
+        p.push("text-tokenizer", "text", vec![c], Done::Files(vec![tok.clone()]), &["synth"]);
+        let text = [format!("text.tokenizer={}", s(&tok))];
+        p.train(&r("s0-text"), 0, "text", seed, None, &text, &["codebook", "lwm", "text-tokenizer"])?;
+        p.eval_model(&r("text"), &r("s0-text"), "pred", seed, &text);
         // App. C: Stage 1 at other (K, B), from the same Stage-0 model (the proposal bank holds
         // B samples per clip; K only slices it), evaluated with GT LWM, no RL.
         for &[kk, bb] in &cfg.reproduce.kb_sweep {

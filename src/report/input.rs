@@ -52,10 +52,6 @@ pub struct CostInfo {
     pub eval_seconds: Option<f64>,
     pub threads: Option<usize>,
     pub latency: Option<LatencyInfo>,
-    /// Text CoT: generated text tokens per completion (mean, 75th percentile, max).
-    pub text_tokens_mean: Option<f64>,
-    pub text_tokens_p75: Option<f64>,
-    pub text_tokens_max: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -84,6 +80,10 @@ pub struct EvalInput {
     pub index: Vec<usize>,
 }
 
+/// The per-clip extras [`crate::text::eval::TextEval::of`] reads.
+const TEXT_EXTRAS: [&str; 5] =
+    ["text_tokens", "text_ended", "consistency", "gt_text_tokens", "gt_consistency"];
+
 fn field<T: serde::de::DeserializeOwned>(v: &serde_json::Value, key: &str, path: &Path) -> Result<Option<T>> {
     match v.get(key) {
         None | Some(serde_json::Value::Null) => Ok(None),
@@ -109,9 +109,10 @@ impl EvalInput {
             let at = |what: &str| format!("{}: clips[{i}]: {what}", path.display());
             index.push(field::<usize>(&c, "index", path).with_context(|| at("index"))?.unwrap_or(i));
             let mut c = c;
-            // The report needs the metrics, not the trajectories (viz reads those itself).
-            if let Some(o) = c.as_object_mut() {
-                o.remove("extras");
+            // The report needs the metrics and the text rows' counts, not the trajectories (viz
+            // reads those itself).
+            if let Some(ex) = c.get_mut("extras").and_then(|e| e.as_object_mut()) {
+                ex.retain(|k, _| TEXT_EXTRAS.contains(&k.as_str()));
             }
             clips.push(serde_json::from_value::<ClipMetrics>(c).with_context(|| at("metrics"))?);
         }
@@ -146,6 +147,8 @@ pub struct Member {
     pub config: serde_json::Value,
     /// Summaries recomputed from the per-clip rows (App.-B analysis included).
     pub eval: Evaluation,
+    /// Text-CoT rows: token statistics and consistency, recomputed from the rows.
+    pub text: Option<crate::text::eval::TextEval>,
 }
 
 impl Member {
@@ -209,6 +212,7 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             model: first.model.clone(),
             cost,
             config: first.config.clone(),
+            text: crate::text::eval::TextEval::of(&rows).with_context(|| names(&g))?,
             eval: Evaluation::from_rows(first.planner.clone(), first.samples, first.seed, first.ego, rows)
                 .with_context(|| names(&g))?,
         });

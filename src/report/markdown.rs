@@ -239,18 +239,37 @@ pub fn cost(res: &Results) -> String {
             lat(|l| l.p90_s).map(|x| x.fmt(4)).unwrap_or_else(|| "n/a".into()),
         );
     }
-    if let Some(row) = res.table1(Table1Row::TextCot) {
-        if let Some(c) = row.members[0].cost.as_ref().filter(|c| c.text_tokens_mean.is_some()) {
-            let f = |v: Option<f64>| v.map(|x| format!("{x:.1}")).unwrap_or_else(|| "n/a".into());
+    if let Some(t) = res.table1(Table1Row::TextCot).and_then(|row| row.members[0].text.as_ref()) {
+        let k = &t.tokens;
+        let _ = writeln!(
+            s,
+            "\nText CoT generated text tokens per completion: mean {:.1}, 75th percentile {:.1}, max {} over \
+             {} completions ({:.0} % ended with [/TXT]); the paper's AR1 text CoT: 71.8 / 80 / 252.",
+            k.mean,
+            k.p75,
+            k.max,
+            k.count,
+            100.0 * t.ended
+        );
+        if let Some(g) = &t.gt_tokens {
             let _ = writeln!(
                 s,
-                "\nText CoT rationale tokens per completion: mean {}, 75th percentile {}, max {} \
-                 (paper, AR1 on PhysicalAI-AV: 71.8 / 80 / 252).",
-                f(c.text_tokens_mean),
-                f(c.text_tokens_p75),
-                f(c.text_tokens_max)
+                "The dataset's rationales: mean {:.1}, p75 {:.1}, max {} tokens.",
+                g.mean, g.p75, g.max
             );
         }
+        let pct = |v: Option<f64>| v.map(|x| format!("{:.1} %", 100.0 * x)).unwrap_or_else(|| "n/a".into());
+        let c = &t.consistency;
+        let _ = writeln!(
+            s,
+            "Text–trajectory consistency (rule-based, `text::consistency`): {} of the {} samples that make \
+             a claim (speed {}, lateral {}); the same rules on the dataset's rationales vs the expert: {}.",
+            pct(c.consistency),
+            c.with_claims,
+            pct(c.speed_consistency),
+            pct(c.lateral_consistency),
+            pct(t.gt_consistency.consistency)
+        );
     }
     s
 }
