@@ -67,6 +67,7 @@ fn write_row(
         model: None,
         shard: None,
         cost: None,
+        text: None,
         eval: ev,
     };
     let mut v = serde_json::to_value(&file).unwrap();
