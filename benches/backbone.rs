@@ -4,7 +4,7 @@
 //! + 128 ids, next-token cross-entropy on the 128 id positions. Generation: 64-token prompt,
 //! 200 new tokens, greedy, batch 1 and 8. `scripts/torch_bench.py` measures the same in PyTorch.
 //!
-//! cargo bench --bench backbone [-- --quick]
+//! cargo bench --bench backbone [-- --quick] [--train-only]
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -44,6 +44,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
+    lcdrive::model::ops::keep_freed_memory();
     let quick = std::env::args().any(|a| a == "--quick");
     let reps = if quick { 2 } else { 5 };
     let dev = Device::Cpu;
@@ -69,7 +70,7 @@ fn main() -> anyhow::Result<()> {
     let ids: Vec<u32> = (0..B * N_IDS).map(|i| ((i * 7919) % c.vocab_size) as u32).collect();
     let ids = Tensor::from_vec(ids, (B, N_IDS), &dev)?;
     let targets = ids.flatten_all()?;
-    let mut step = || -> anyhow::Result<(f64, f64)> {
+    let mut step = || -> anyhow::Result<(f64, f64, f64)> {
         let t0 = Instant::now();
         let x = Tensor::cat(&[emb.clone(), dec.embed(&ids)?], 1)?;
         let h = dec.forward_embeds(&x, 0, None)?;
@@ -78,24 +79,31 @@ fn main() -> anyhow::Result<()> {
         loss.to_scalar::<f32>()?;
         let t1 = Instant::now();
         let grads = loss.backward()?;
+        let t2 = Instant::now();
         opt.step(&grads, 1e-4, 1.0)?;
-        Ok((t1.duration_since(t0).as_secs_f64(), t1.elapsed().as_secs_f64()))
+        let (f, b) = (t1.duration_since(t0).as_secs_f64(), t2.duration_since(t1).as_secs_f64());
+        Ok((f, b, t2.elapsed().as_secs_f64()))
     };
     step()?;
-    let (mut fw, mut tot) = (vec![], vec![]);
+    let (mut fw, mut bw, mut ad, mut tot) = (vec![], vec![], vec![], vec![]);
     for _ in 0..reps {
-        let (f, b) = step()?;
+        let (f, b, a) = step()?;
         fw.push(f);
-        tot.push(f + b);
+        bw.push(b);
+        ad.push(a);
+        tot.push(f + b + a);
     }
-    let (fw, tot) = (median(fw), median(tot));
+    let (fw, bw, ad, tot) = (median(fw), median(bw), median(ad), median(tot));
     let gf = 3.0 * train_flops(&c) / tot / 1e9;
     println!(
-        "train step (B {B} x {} tok, fwd+bwd+AdamW): {tot:.3} s (forward {fw:.3} s); {gf:.0} GFLOP/s = {:.0}% of matmul peak",
+        "train step (B {B} x {} tok, fwd+bwd+AdamW): {tot:.3} s (forward {fw:.3} s, backward {bw:.3} s, AdamW {ad:.3} s); {gf:.0} GFLOP/s = {:.0}% of matmul peak",
         N_EMB + N_IDS,
         100.0 * gf / peak
     );
 
+    if std::env::args().any(|a| a == "--train-only") {
+        return Ok(());
+    }
     for &bs in &[1usize, 8] {
         let prompt: Vec<u32> = (0..bs * 64).map(|i| ((i * 31) % c.vocab_size) as u32).collect();
         let prompt = Tensor::from_vec(prompt, (bs, 64), &dev)?;

@@ -123,19 +123,26 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// Several projections of the same input as one matmul: weights (and biases) stacked along
+    /// the outputs, so the result is `[a | b | …]` along the last dimension.
+    pub fn forward_stacked(parts: &[&Linear], x: &Tensor) -> Result<Tensor> {
+        let w = Tensor::cat(&parts.iter().map(|l| &l.weight).collect::<Vec<_>>(), 0)?;
+        let y = ops::linear(x, &w)?;
+        match parts.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
+            Some(b) if !b.is_empty() => y.broadcast_add(&Tensor::cat(&b, 0)?),
+            _ => Ok(y),
+        }
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims().to_vec();
-        let in_dim = dims[dims.len() - 1];
-        let rows = x.elem_count() / in_dim;
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        let mut out = dims;
-        *out.last_mut().expect("rank ≥ 1") = self.weight.dim(0)?;
-        y.reshape(out)
+        let y = ops::linear(x, &self.weight)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
     }
 }
 
@@ -158,11 +165,13 @@ impl Module for RmsNorm {
     }
 }
 
-/// cos/sin tables for every position up to `max_position_embeddings`, built once.
+/// cos/sin tables for every position up to `max_position_embeddings`, built once; `cs` holds
+/// both as rows `[cos | sin]` for the packed attention op.
 #[derive(Debug, Clone)]
 struct RopeTable {
     cos: Tensor,
     sin: Tensor,
+    cs: Tensor,
 }
 
 impl RopeTable {
@@ -183,19 +192,30 @@ impl RopeTable {
                 sin.push(a.sin());
             }
         }
-        Ok(Self {
-            cos: Tensor::from_vec(cos, (n, half), dev)?.to_dtype(dtype)?,
-            sin: Tensor::from_vec(sin, (n, half), dev)?.to_dtype(dtype)?,
-        })
+        let cos = Tensor::from_vec(cos, (n, half), dev)?.to_dtype(dtype)?;
+        let sin = Tensor::from_vec(sin, (n, half), dev)?.to_dtype(dtype)?;
+        let cs = Tensor::cat(&[&cos, &sin], 1)?;
+        Ok(Self { cos, sin, cs })
     }
 
-    fn at(&self, offset: usize, len: usize) -> Result<(Tensor, Tensor)> {
+    fn at(&self, offset: usize, len: usize) -> Result<Rope> {
         let n = self.cos.dim(0)?;
         if offset + len > n {
             bail!("positions {offset}..{} exceed max_position_embeddings = {n}", offset + len);
         }
-        Ok((self.cos.narrow(0, offset, len)?, self.sin.narrow(0, offset, len)?))
+        Ok(Rope {
+            cos: self.cos.narrow(0, offset, len)?,
+            sin: self.sin.narrow(0, offset, len)?,
+            cs: self.cs.narrow(0, offset, len)?,
+        })
     }
+}
+
+/// The RoPE tables of one forward's positions.
+struct Rope {
+    cos: Tensor,
+    sin: Tensor,
+    cs: Tensor,
 }
 
 #[derive(Debug, Clone)]
@@ -230,25 +250,28 @@ impl SelfAttention {
         })
     }
 
-    fn forward(
-        &self,
-        x: &Tensor,
-        cos: &Tensor,
-        sin: &Tensor,
-        cache: Option<(&mut KvCache, usize)>,
-    ) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, rope: &Rope, cache: Option<(&mut KvCache, usize)>) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let hd = self.head_dim;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let Some(cache) = cache else {
+            // Without a cache (training, scoring): one projection matmul and one attention node
+            // (the decode loop below keeps q/k/v apart: stacking copies the weights per call).
+            let qkv = Linear::forward_stacked(&[&self.q_proj, &self.k_proj, &self.v_proj], x)?;
+            let nw = Tensor::cat(&[&self.q_norm.weight, &self.k_norm.weight], 0)?;
+            let eps = self.q_norm.eps;
+            let a = ops::qkv_attention(&qkv, &nw, &rope.cs, self.heads, self.kv_heads, eps, scale)?;
+            return self.o_proj.forward(&a);
+        };
+        let (cos, sin) = (&rope.cos, &rope.sin);
         let q = self.q_proj.forward(x)?.reshape((b, t, self.heads, hd))?;
         let k = self.k_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
         let v = self.v_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
         let q = ops::rope(&self.q_norm.forward(&q)?, cos, sin)?;
         let k = ops::rope(&self.k_norm.forward(&k)?, cos, sin)?;
-        let (k, v) = match cache {
-            Some((c, layer)) => c.append(layer, &k, &v)?,
-            None => (k, v),
-        };
-        let a = ops::attention(&q, &k, &v, true, 1.0 / (hd as f64).sqrt())?;
+        let (c, layer) = cache;
+        let (k, v) = c.append(layer, &k, &v)?;
+        let a = ops::attention(&q, &k, &v, true, scale)?;
         self.o_proj.forward(&a.reshape((b, t, self.heads * hd))?)
     }
 }
@@ -271,9 +294,15 @@ impl Mlp {
     }
 }
 
-impl Module for Mlp {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
+impl Mlp {
+    /// `stacked`: gate and up as one matmul (one graph node for training); the decode loop
+    /// keeps them apart, as stacking copies the weights on every call.
+    fn forward(&self, x: &Tensor, stacked: bool) -> Result<Tensor> {
+        let h = if stacked {
+            ops::silu_mul_packed(&Linear::forward_stacked(&[&self.gate_proj, &self.up_proj], x)?)?
+        } else {
+            ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?
+        };
         self.down_proj.forward(&h)
     }
 }
@@ -300,16 +329,11 @@ impl DecoderLayer {
         })
     }
 
-    fn forward(
-        &self,
-        x: &Tensor,
-        cos: &Tensor,
-        sin: &Tensor,
-        cache: Option<(&mut KvCache, usize)>,
-    ) -> Result<Tensor> {
-        let h = self.self_attn.forward(&self.input_layernorm.forward(x)?, cos, sin, cache)?;
+    fn forward(&self, x: &Tensor, rope: &Rope, cache: Option<(&mut KvCache, usize)>) -> Result<Tensor> {
+        let stacked = cache.is_none();
+        let h = self.self_attn.forward(&self.input_layernorm.forward(x)?, rope, cache)?;
         let x = (x + h)?;
-        let h = self.mlp.forward(&self.post_attention_layernorm.forward(&x)?)?;
+        let h = self.mlp.forward(&self.post_attention_layernorm.forward(&x)?, stacked)?;
         x + h
     }
 }
@@ -400,10 +424,10 @@ impl Decoder {
                 bail!("forward_embeds: offset {offset} but the cache holds {} positions", c.len());
             }
         }
-        let (cos, sin) = self.rope.at(offset, t)?;
+        let rope = self.rope.at(offset, t)?;
         let mut h = x.clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h, &cos, &sin, cache.as_deref_mut().map(|c| (c, i)))?;
+            h = layer.forward(&h, &rope, cache.as_deref_mut().map(|c| (c, i)))?;
         }
         if let Some(c) = cache {
             c.advance(t);
@@ -418,12 +442,7 @@ impl Decoder {
 
     /// Logits over the vocabulary for hidden states `(…, hidden)`.
     pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        let dims = h.dims().to_vec();
-        let d = self.cfg.hidden_size;
-        let y = h.reshape((h.elem_count() / d, d))?.matmul(&self.lm_head.t()?)?;
-        let mut out = dims;
-        *out.last_mut().expect("rank ≥ 1") = self.cfg.vocab_size;
-        y.reshape(out)
+        ops::linear(h, &self.lm_head)
     }
 
     /// Autoregressive sampling of `max_new` tokens after `prompt: (B, T)` ids, with a fresh cache.

@@ -52,9 +52,134 @@ fn cpu_tensor(v: Vec<f32>, shape: impl Into<Shape>) -> Result<Tensor> {
     Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
 }
 
-/// Uninitialised-free allocation without touching every page twice: callers overwrite all.
+/// An output buffer that the caller overwrites in full before anything reads it: left
+/// unwritten (as candle's own kernels do), since a memset of every buffer costs a pass over it.
+#[allow(clippy::uninit_vec)]
 fn alloc(n: usize) -> Vec<f32> {
-    vec![0f32; n]
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns, and every caller writes all `n` values first.
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// Keep freed memory in the process instead of returning it to the kernel: a training step
+/// frees and reallocates hundreds of MB of activations and gradients, and glibc's defaults
+/// (large blocks via `mmap`, heap trimmed on free) made each reuse a fresh page fault — 7× the
+/// page faults and ~10 % of a decoder step. Call once at start-up (the CLI and benches do).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        // The largest mmap threshold glibc accepts (32 MiB on 64-bit); never trim the heap.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Vectorised exp for softmax and SiLU. glibc's `expf` is scalar and was ~10 % of a training
+// step; this is Cephes' expf (relative error < 2e-7 on its clamped range), written so that
+// LLVM vectorises the loops, compiled for AVX-512 / AVX2 when the CPU has them.
+
+#[inline(always)]
+fn exp_cephes(x: f32) -> f32 {
+    // Below −87 the result (< 2e-38) is flushed to exp(−87): callers only add or scale it.
+    let x = x.clamp(-87.0, 88.0);
+    let fx = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let x = x - fx * 0.693_359_4 + fx * 2.121_944_4e-4;
+    let z = x * x;
+    let y = ((((1.987_569_1e-4 * x + 1.398_199_9e-3) * x + 8.333_452e-3) * x + 4.166_579_6e-2) * x
+        + 1.666_666_5e-1)
+        * x
+        + 5.000_000_1e-1;
+    let y = y * z + x + 1.0;
+    // SAFETY: the clamp keeps fx + 127 in 2..=254 (an `as` cast would not vectorise).
+    let e: i32 = unsafe { (fx + 127.0).to_int_unchecked() };
+    y * f32::from_bits((e as u32) << 23)
+}
+
+#[inline(always)]
+fn sigmoid_fast(x: f32) -> f32 {
+    1.0 / (1.0 + exp_cephes(-x))
+}
+
+/// Defines `$name` running `$body` compiled for AVX-512, AVX2+FMA or the baseline, picked once
+/// per call from the CPU's features.
+macro_rules! simd_fn {
+    ($(#[$m:meta])* fn $name:ident($($a:ident: $t:ty),*) $(-> $r:ty)? $body:block) => {
+        $(#[$m])*
+        fn $name($($a: $t),*) $(-> $r)? {
+            #[inline(always)]
+            fn imp($($a: $t),*) $(-> $r)? $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                unsafe fn v4($($a: $t),*) $(-> $r)? { imp($($a),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn v3($($a: $t),*) $(-> $r)? { imp($($a),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    return unsafe { v4($($a),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                    return unsafe { v3($($a),*) };
+                }
+            }
+            imp($($a),*)
+        }
+    };
+}
+
+simd_fn! {
+    /// In-place softmax of a row.
+    fn softmax_inplace(row: &mut [f32]) {
+        const L: usize = 16;
+        let mut mx = [f32::NEG_INFINITY; L];
+        let chunks = row.chunks_exact(L);
+        let rem = chunks.remainder();
+        for c in chunks {
+            for j in 0..L {
+                mx[j] = if c[j] > mx[j] { c[j] } else { mx[j] };
+            }
+        }
+        let mx = mx.iter().chain(rem).copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut acc = [0f32; L];
+        let mut chunks = row.chunks_exact_mut(L);
+        for c in &mut chunks {
+            for j in 0..L {
+                c[j] = exp_cephes(c[j] - mx);
+                acc[j] += c[j];
+            }
+        }
+        let mut sum = acc.iter().sum::<f32>();
+        for v in chunks.into_remainder() {
+            *v = exp_cephes(*v - mx);
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        for v in row.iter_mut() {
+            *v *= inv;
+        }
+    }
+}
+
+simd_fn! {
+    /// `o = silu(g) · u`.
+    fn silu_mul_row(g: &[f32], u: &[f32], o: &mut [f32]) {
+        for ((o, &g), &u) in o.iter_mut().zip(g).zip(u) {
+            *o = g * sigmoid_fast(g) * u;
+        }
+    }
+}
+
+simd_fn! {
+    /// Backward of [`silu_mul_row`] for the output gradient `gr`.
+    fn silu_mul_bwd_row(g: &[f32], u: &[f32], gr: &[f32], dg: &mut [f32], du: &mut [f32]) {
+        let n = g.len().min(u.len()).min(gr.len()).min(dg.len()).min(du.len());
+        for j in 0..n {
+            let s = sigmoid_fast(g[j]);
+            du[j] = gr[j] * g[j] * s;
+            dg[j] = gr[j] * u[j] * s * (1.0 + g[j] * (1.0 - s));
+        }
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -396,10 +521,6 @@ pub fn rope_reference(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> 
 
 struct SiluMul;
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
-
 impl CustomOp2 for SiluMul {
     fn name(&self) -> &'static str {
         "lcdrive-silu-mul"
@@ -419,12 +540,7 @@ impl CustomOp2 for SiluMul {
         }
         let mut out = alloc(g.len());
         let d = l1.shape().dims().last().copied().unwrap_or(1).max(1);
-        rows_map(&mut out, d, |i, o| {
-            for j in 0..o.len() {
-                let gv = g[i * d + j];
-                o[j] = gv * sigmoid(gv) * u[i * d + j];
-            }
-        });
+        rows_map(&mut out, d, |i, o| silu_mul_row(&g[i * d..(i + 1) * d], &u[i * d..(i + 1) * d], o));
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -441,16 +557,15 @@ impl CustomOp2 for SiluMul {
                     let n = gt.len();
                     let mut dg = alloc(n);
                     let mut du = alloc(n);
-                    let body = |(i, (a, b)): (usize, (&mut f32, &mut f32))| {
-                        let x = gt[i];
-                        let s = sigmoid(x);
-                        *b = gr[i] * x * s;
-                        *a = gr[i] * u[i] * s * (1.0 + x * (1.0 - s));
+                    const CH: usize = 4096;
+                    let body = |(c, (a, b)): (usize, (&mut [f32], &mut [f32]))| {
+                        let r = c * CH..(c * CH + a.len());
+                        silu_mul_bwd_row(&gt[r.clone()], &u[r.clone()], &gr[r], a, b);
                     };
                     if n >= PAR_MIN {
-                        dg.par_iter_mut().zip(du.par_iter_mut()).enumerate().for_each(body);
+                        dg.par_chunks_mut(CH).zip(du.par_chunks_mut(CH)).enumerate().for_each(body);
                     } else {
-                        dg.iter_mut().zip(du.iter_mut()).enumerate().for_each(body);
+                        dg.chunks_mut(CH).zip(du.chunks_mut(CH)).enumerate().for_each(body);
                     }
                     Ok((dg, du))
                 })
@@ -471,6 +586,248 @@ pub fn silu_mul(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 
 pub fn silu_mul_reference(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
     gate.silu()? * up
+}
+
+// ---------------------------------------------------------------------------------------------
+// Linear: y = x Wᵀ as one graph node
+
+/// gemm's thread split for a whole-tensor product (the callers of [`mm`] parallelise themselves).
+fn gemm_par(m: usize, n: usize, k: usize) -> Parallelism {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && m * n * k >= PAR_MIN * 64 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    }
+}
+
+struct LinearOp;
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "lcdrive-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "linear x")?;
+        let w = contiguous_f32(s2, l2, "linear weight")?;
+        let (n_out, n_in) = l2.shape().dims2()?;
+        let dims = l1.shape().dims();
+        if dims.last() != Some(&n_in) {
+            bail!("linear: input {:?} does not end in the weight's {n_in} inputs", l1.shape());
+        }
+        let rows = x.len() / n_in;
+        let mut y = alloc(rows * n_out);
+        // y (rows × out) = x (rows × in) · Wᵀ, Wᵀ read through strides: no transposed copy.
+        unsafe {
+            gemm_into(
+                rows,
+                n_out,
+                n_in,
+                y.as_mut_ptr(),
+                n_out,
+                false,
+                x.as_ptr(),
+                n_in,
+                1,
+                w.as_ptr(),
+                1,
+                n_in,
+            )
+        };
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("rank ≥ 1") = n_out;
+        Ok((CpuStorage::F32(y), Shape::from(out)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n_out, n_in) = w.dims2()?;
+        let rows = x.elem_count() / n_in;
+        let (dx, dw) = with_data(x, |x| {
+            with_data(w, |w| {
+                with_data(g, |g| {
+                    let mut dx = alloc(rows * n_in);
+                    let mut dw = alloc(n_out * n_in);
+                    unsafe {
+                        // dx = g W; dW = gᵀ x (gᵀ through strides).
+                        gemm_into(
+                            rows,
+                            n_in,
+                            n_out,
+                            dx.as_mut_ptr(),
+                            n_in,
+                            false,
+                            g.as_ptr(),
+                            n_out,
+                            1,
+                            w.as_ptr(),
+                            n_in,
+                            1,
+                        );
+                        gemm_into(
+                            n_out,
+                            n_in,
+                            rows,
+                            dw.as_mut_ptr(),
+                            n_in,
+                            false,
+                            g.as_ptr(),
+                            1,
+                            n_out,
+                            x.as_ptr(),
+                            n_in,
+                            1,
+                        );
+                    }
+                    Ok((dx, dw))
+                })
+            })
+        })?;
+        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dw, w.shape())?)))
+    }
+}
+
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    acc: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !acc {
+            for i in 0..m {
+                std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
+            }
+        }
+        return;
+    }
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        acc,
+        lhs,
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs,
+        rhs_cs as isize,
+        rhs_rs as isize,
+        1.0,
+        1.0,
+        false,
+        false,
+        false,
+        gemm_par(m, n, k),
+    )
+}
+
+/// `x Wᵀ` over the last dimension of `x: (…, in)` for `w: (out, in)`: one graph node (no reshape
+/// or transpose nodes, whose gradients candle would each accumulate into fresh buffers).
+pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if fused(x) && fused(w) {
+        x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp)
+    } else {
+        linear_reference(x, w)
+    }
+}
+
+pub fn linear_reference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let n_in = dims[dims.len() - 1];
+    let y = x.reshape((x.elem_count() / n_in, n_in))?.matmul(&w.t()?)?;
+    let mut out = dims;
+    *out.last_mut().expect("rank ≥ 1") = w.dim(0)?;
+    y.reshape(out)
+}
+
+// ---------------------------------------------------------------------------------------------
+// SwiGLU over a packed `[gate | up]` projection
+
+struct SiluMulPacked;
+
+impl candle_core::CustomOp1 for SiluMulPacked {
+    fn name(&self) -> &'static str {
+        "lcdrive-silu-mul-packed"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "silu_mul_packed x")?;
+        let dims = l.shape().dims();
+        let w = *dims.last().unwrap_or(&0);
+        if w % 2 != 0 {
+            bail!("silu_mul_packed: last dimension {w} is odd");
+        }
+        let i = w / 2;
+        let mut out = alloc(x.len() / 2);
+        rows_map(&mut out, i.max(1), |r, o| {
+            let (g, u) = x[r * w..(r + 1) * w].split_at(i);
+            silu_mul_row(g, u, o);
+        });
+        let mut od = dims.to_vec();
+        *od.last_mut().expect("rank ≥ 1") = i;
+        Ok((CpuStorage::F32(out), Shape::from(od)))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let w = x.dims().last().copied().unwrap_or(0);
+        let i = w / 2;
+        let dx = with_data(x, |x| {
+            with_data(g, |gr| {
+                let mut dx = alloc(x.len());
+                rows_map(&mut dx, w.max(1), |r, o| {
+                    let (gt, u) = x[r * w..(r + 1) * w].split_at(i);
+                    let gg = &gr[r * i..(r + 1) * i];
+                    let (dg, du) = o.split_at_mut(i);
+                    silu_mul_bwd_row(gt, u, gg, dg, du);
+                });
+                Ok(dx)
+            })
+        })?;
+        Ok(Some(cpu_tensor(dx, x.shape())?))
+    }
+}
+
+/// `silu(gate) * up` for `x = [gate | up]` along the last dimension (`(…, 2I)` → `(…, I)`), so
+/// gate and up come from one matmul.
+pub fn silu_mul_packed(x: &Tensor) -> Result<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(SiluMulPacked)
+    } else {
+        silu_mul_packed_reference(x)
+    }
+}
+
+pub fn silu_mul_packed_reference(x: &Tensor) -> Result<Tensor> {
+    let i = x.dim(D::Minus1)? / 2;
+    silu_mul_reference(&x.narrow(D::Minus1, 0, i)?, &x.narrow(D::Minus1, i, i)?)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -675,16 +1032,7 @@ fn softmax_rows(s: &mut [f32], rs: usize, i0: usize, rows: usize, nk: usize, g: 
     for r in 0..rows {
         let valid = g.keys_for_row(i0 + r).min(nk);
         let row = &mut s[r * rs..r * rs + nk];
-        let mx = row[..valid].iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for v in row[..valid].iter_mut() {
-            *v = (*v - mx).exp();
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        for v in row[..valid].iter_mut() {
-            *v *= inv;
-        }
+        softmax_inplace(&mut row[..valid]);
         row[valid..].fill(0.0);
     }
 }
@@ -774,8 +1122,9 @@ fn attention_bwd(
     let (d, hq, hkv) = (g.d, g.hq, g.hkv);
     let rep = hq / hkv;
     let mut dq = alloc(g.b * g.tq * hq * d);
-    let mut dk = alloc(g.b * g.tk * hkv * d);
-    let mut dv = alloc(g.b * g.tk * hkv * d);
+    // Accumulated over query blocks.
+    let mut dk = vec![0f32; g.b * g.tk * hkv * d];
+    let mut dv = vec![0f32; g.b * g.tk * hkv * d];
     let (dqp, dkp, dvp) = (SyncPtr(dq.as_mut_ptr()), SyncPtr(dk.as_mut_ptr()), SyncPtr(dv.as_mut_ptr()));
     let (qp, kp, vp) = (SyncConstPtr(q.as_ptr()), SyncConstPtr(k.as_ptr()), SyncConstPtr(v.as_ptr()));
     let (op, gop) = (SyncConstPtr(o.as_ptr()), SyncConstPtr(go.as_ptr()));
@@ -904,6 +1253,263 @@ impl CustomOp3 for Attention {
             Some(cpu_tensor(dv, v.shape())?),
         ))
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Qwen3 self-attention over a packed `[q | k | v]` projection: q/k RMSNorm, RoPE and causal
+// attention in one graph node (the normalised, rotated q/k are recomputed in backward rather
+// than kept, and no per-step gradient buffers exist for them).
+
+struct QkvAttention {
+    hq: usize,
+    hkv: usize,
+    eps: f32,
+    scale: f32,
+}
+
+impl QkvAttention {
+    fn geom(&self, l: &Layout, ltab: &Layout, lw: &Layout) -> Result<(usize, usize, usize, Geom)> {
+        let (b, t, w) = l.shape().dims3()?;
+        let (hq, hkv) = (self.hq, self.hkv);
+        if hkv == 0 || hq % hkv != 0 || w % (hq + 2 * hkv) != 0 {
+            bail!("qkv_attention: width {w} does not split into {hq} q + 2 × {hkv} kv heads");
+        }
+        let d = w / (hq + 2 * hkv);
+        if ltab.shape().dims() != [t, d] || lw.shape().dims() != [2 * d] {
+            bail!(
+                "qkv_attention: rope table {:?} (expected [{t}, {d}]), norm weights {:?} (expected [{}])",
+                ltab.shape(),
+                lw.shape(),
+                2 * d
+            );
+        }
+        let g = Geom {
+            b,
+            tq: t,
+            tk: t,
+            hq,
+            hkv,
+            d,
+            q_bs: t * hq * d,
+            k_bs: t * hkv * d,
+            v_bs: t * hkv * d,
+            causal: true,
+            scale: self.scale,
+        };
+        Ok((b, t, w, g))
+    }
+
+    /// Split packed rows into normalised + rotated q, k and plain v (heads-last layouts).
+    fn unpack(&self, x: &[f32], nw: &[f32], tab: &[f32], g: &Geom) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let (d, hq, hkv) = (g.d, g.hq, g.hkv);
+        let w = (hq + 2 * hkv) * d;
+        let mut q = alloc(g.b * g.tq * hq * d);
+        let mut k = alloc(g.b * g.tq * hkv * d);
+        let mut v = alloc(g.b * g.tq * hkv * d);
+        let body = |(row, ((qr, kr), vr)): (usize, ((&mut [f32], &mut [f32]), &mut [f32]))| {
+            let xr = &x[row * w..(row + 1) * w];
+            let cs = &tab[(row % g.tq) * d..(row % g.tq + 1) * d];
+            for (h, o) in qr.chunks_mut(d).enumerate() {
+                norm_rope_row(&xr[h * d..(h + 1) * d], &nw[..d], cs, self.eps, o);
+            }
+            for (h, o) in kr.chunks_mut(d).enumerate() {
+                norm_rope_row(&xr[(hq + h) * d..(hq + h + 1) * d], &nw[d..], cs, self.eps, o);
+            }
+            vr.copy_from_slice(&xr[(hq + hkv) * d..]);
+        };
+        let it = q.chunks_mut(hq * d).zip(k.chunks_mut(hkv * d)).zip(v.chunks_mut(hkv * d));
+        if x.len() >= PAR_MIN {
+            let it = q.par_chunks_mut(hq * d).zip(k.par_chunks_mut(hkv * d)).zip(v.par_chunks_mut(hkv * d));
+            it.enumerate().for_each(body);
+        } else {
+            it.enumerate().for_each(body);
+        }
+        (q, k, v)
+    }
+}
+
+/// `o = rope(rms_norm(x) · w)` for one head row; `cs = [cos | sin]` of its position.
+fn norm_rope_row(x: &[f32], w: &[f32], cs: &[f32], eps: f32, o: &mut [f32]) {
+    let d = x.len();
+    let half = d / 2;
+    let r = 1.0 / (x.iter().map(|v| v * v).sum::<f32>() / d as f32 + eps).sqrt();
+    let (c, s) = cs.split_at(half);
+    for i in 0..half {
+        let x1 = x[i] * r * w[i];
+        let x2 = x[i + half] * r * w[i + half];
+        o[i] = x1 * c[i] - x2 * s[i];
+        o[i + half] = x2 * c[i] + x1 * s[i];
+    }
+}
+
+/// Backward of [`norm_rope_row`]: `dx` written, `dw` accumulated.
+fn norm_rope_row_bwd(x: &[f32], w: &[f32], cs: &[f32], eps: f32, g: &[f32], dx: &mut [f32], dw: &mut [f32]) {
+    let d = x.len();
+    let half = d / 2;
+    let r = 1.0 / (x.iter().map(|v| v * v).sum::<f32>() / d as f32 + eps).sqrt();
+    let (c, s) = cs.split_at(half);
+    // Gradient w.r.t. the normalised row: the transposed rotation, kept in `dx` for now.
+    for i in 0..half {
+        let (g1, g2) = (g[i], g[i + half]);
+        dx[i] = g1 * c[i] + g2 * s[i];
+        dx[i + half] = g2 * c[i] - g1 * s[i];
+    }
+    let mut dot = 0f32;
+    for j in 0..d {
+        let xh = x[j] * r;
+        dw[j] += dx[j] * xh;
+        dot += dx[j] * w[j] * xh;
+    }
+    let mean = dot / d as f32;
+    for j in 0..d {
+        dx[j] = r * (dx[j] * w[j] - x[j] * r * mean);
+    }
+}
+
+impl CustomOp3 for QkvAttention {
+    fn name(&self) -> &'static str {
+        "lcdrive-qkv-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, t, _, g) = self.geom(l1, l3, l2)?;
+        let x = contiguous_f32(s1, l1, "qkv_attention qkv")?;
+        let nw = contiguous_f32(s2, l2, "qkv_attention norm weights")?;
+        let tab = contiguous_f32(s3, l3, "qkv_attention rope table")?;
+        let (q, k, v) = self.unpack(x, nw, tab, &g);
+        let out = attention_fwd(&q, &k, &v, g);
+        Ok((CpuStorage::F32(out), Shape::from((b, t, self.hq * g.d))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        nw: &Tensor,
+        tab: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (x, nw, tab) = (x.contiguous()?, nw.contiguous()?, tab.contiguous()?);
+        let (_, _, w, g) = self.geom(x.layout(), tab.layout(), nw.layout())?;
+        let (d, hq, hkv) = (g.d, g.hq, g.hkv);
+        let (dx, dnw) = with_data(&x, |xd| {
+            with_data(&nw, |nwd| {
+                with_data(&tab, |td| {
+                    with_data(res, |od| {
+                        with_data(grad, |gd| {
+                            let (q, k, v) = self.unpack(xd, nwd, td, &g);
+                            let (dq, dk, dv) = attention_bwd(&q, &k, &v, od, gd, g);
+                            drop((q, k, v));
+                            let rows = g.b * g.tq;
+                            let mut dx = alloc(rows * w);
+                            let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+                            let partial: Vec<Vec<f32>> = dx
+                                .par_chunks_mut(chunk * w)
+                                .enumerate()
+                                .map(|(c, dxc)| {
+                                    let mut dnw = vec![0f32; 2 * d];
+                                    let (dwq, dwk) = dnw.split_at_mut(d);
+                                    for (kk, dxr) in dxc.chunks_mut(w).enumerate() {
+                                        let row = c * chunk + kk;
+                                        let xr = &xd[row * w..(row + 1) * w];
+                                        let cs = &td[(row % g.tq) * d..(row % g.tq + 1) * d];
+                                        let (dxq, rest) = dxr.split_at_mut(hq * d);
+                                        let (dxk, dxv) = rest.split_at_mut(hkv * d);
+                                        let gq = &dq[row * hq * d..(row + 1) * hq * d];
+                                        for (h, o) in dxq.chunks_mut(d).enumerate() {
+                                            let xh = &xr[h * d..(h + 1) * d];
+                                            norm_rope_row_bwd(
+                                                xh,
+                                                &nwd[..d],
+                                                cs,
+                                                self.eps,
+                                                &gq[h * d..(h + 1) * d],
+                                                o,
+                                                dwq,
+                                            );
+                                        }
+                                        let gk = &dk[row * hkv * d..(row + 1) * hkv * d];
+                                        for (h, o) in dxk.chunks_mut(d).enumerate() {
+                                            let xh = &xr[(hq + h) * d..(hq + h + 1) * d];
+                                            norm_rope_row_bwd(
+                                                xh,
+                                                &nwd[d..],
+                                                cs,
+                                                self.eps,
+                                                &gk[h * d..(h + 1) * d],
+                                                o,
+                                                dwk,
+                                            );
+                                        }
+                                        dxv.copy_from_slice(&dv[row * hkv * d..(row + 1) * hkv * d]);
+                                    }
+                                    dnw
+                                })
+                                .collect();
+                            let mut dnw = vec![0f32; 2 * d];
+                            for p in partial {
+                                for (a, b) in dnw.iter_mut().zip(p) {
+                                    *a += b;
+                                }
+                            }
+                            Ok((dx, dnw))
+                        })
+                    })
+                })
+            })
+        })?;
+        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dnw, nw.shape())?), None))
+    }
+}
+
+/// Causal Qwen3 attention on a packed projection `qkv: (B, T, (Hq + 2·Hkv)·D)` (q heads, then k,
+/// then v): RMSNorm of each q / k head with `norm_w = [q_norm | k_norm]` (`2·D`), RoPE with
+/// `rope_cs: (T, D)` rows `[cos | sin]` of positions, scaled causal attention. `(B, T, Hq·D)`.
+#[allow(clippy::too_many_arguments)]
+pub fn qkv_attention(
+    qkv: &Tensor,
+    norm_w: &Tensor,
+    rope_cs: &Tensor,
+    hq: usize,
+    hkv: usize,
+    eps: f64,
+    scale: f64,
+) -> Result<Tensor> {
+    if fused(qkv) && fused(norm_w) && fused(rope_cs) {
+        let op = QkvAttention { hq, hkv, eps: eps as f32, scale: scale as f32 };
+        qkv.contiguous()?.apply_op3(&norm_w.contiguous()?, &rope_cs.contiguous()?, op)
+    } else {
+        qkv_attention_reference(qkv, norm_w, rope_cs, hq, hkv, eps, scale)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn qkv_attention_reference(
+    qkv: &Tensor,
+    norm_w: &Tensor,
+    rope_cs: &Tensor,
+    hq: usize,
+    hkv: usize,
+    eps: f64,
+    scale: f64,
+) -> Result<Tensor> {
+    let (b, t, w) = qkv.dims3()?;
+    let d = w / (hq + 2 * hkv);
+    let heads = |start: usize, n: usize| qkv.narrow(2, start * d, n * d)?.reshape((b, t, n, d));
+    let (cos, sin) = (rope_cs.narrow(1, 0, d / 2)?, rope_cs.narrow(1, d / 2, d / 2)?);
+    let q = rope_reference(&rms_norm_reference(&heads(0, hq)?, &norm_w.narrow(0, 0, d)?, eps)?, &cos, &sin)?;
+    let k =
+        rope_reference(&rms_norm_reference(&heads(hq, hkv)?, &norm_w.narrow(0, d, d)?, eps)?, &cos, &sin)?;
+    let v = heads(hq + hkv, hkv)?;
+    attention_reference(&q, &k, &v, true, scale)?.reshape((b, t, hq * d))
 }
 
 /// Scaled dot-product attention, `q: (B, Tq, Hq, D)`, `k, v: (B, Tk, Hkv, D)` with `Hq` a multiple
@@ -1048,6 +1654,56 @@ mod tests {
                 |t| attention_reference(&t[0], &t[1], &t[2], causal, 0.3).unwrap(),
             );
         }
+    }
+
+    #[test]
+    fn fast_exp_and_softmax_match_std() {
+        let xs: Vec<f32> = (0..20001).map(|i| -86.0 + i as f32 * (174.0 / 20000.0)).collect();
+        for &x in &xs {
+            let (a, b) = (exp_cephes(x), x.exp());
+            assert!(((a - b) / b).abs() < 5e-7, "exp({x}) = {a}, std {b}");
+        }
+        assert!(exp_cephes(-1e4) < 1e-37 && exp_cephes(f32::NEG_INFINITY) < 1e-37);
+        // Lengths around the 16-lane split.
+        for n in [1usize, 15, 16, 17, 70] {
+            let mut row: Vec<f32> = (0..n).map(|i| ((i * 37) % 11) as f32 - 5.0).collect();
+            let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let sum: f32 = row.iter().map(|v| (v - mx).exp()).sum();
+            let want: Vec<f32> = row.iter().map(|v| (v - mx).exp() / sum).collect();
+            softmax_inplace(&mut row);
+            for (a, b) in row.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-6, "softmax over {n}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn linear_matches_reference() {
+        let x = randn(&[3, 5, 16], 50);
+        let w = randn(&[7, 16], 51);
+        check(&[x, w], |t| linear(&t[0], &t[1]).unwrap(), |t| linear_reference(&t[0], &t[1]).unwrap());
+    }
+
+    #[test]
+    fn silu_mul_packed_matches_reference() {
+        let x = (randn(&[2, 5, 24], 52) * 3.0).unwrap();
+        check(&[x], |t| silu_mul_packed(&t[0]).unwrap(), |t| silu_mul_packed_reference(&t[0]).unwrap());
+    }
+
+    #[test]
+    fn qkv_attention_matches_reference() {
+        // T > Q_BLOCK (causal block split), 4 q heads over 2 kv heads of 8.
+        let (t, hq, hkv, d) = (70usize, 4usize, 2usize, 8usize);
+        let qkv = randn(&[2, t, (hq + 2 * hkv) * d], 53);
+        let nw = (randn(&[2 * d], 54) + 1.0).unwrap();
+        let ang = (randn(&[t, d / 2], 55) * 3.0).unwrap();
+        let tab = Tensor::cat(&[ang.cos().unwrap(), ang.sin().unwrap()], 1).unwrap();
+        let tab2 = tab.clone();
+        check(
+            &[qkv, nw],
+            move |x| qkv_attention(&x[0], &x[1], &tab, hq, hkv, 1e-6, 0.3).unwrap(),
+            move |x| qkv_attention_reference(&x[0], &x[1], &tab2, hq, hkv, 1e-6, 0.3).unwrap(),
+        );
     }
 
     #[test]
