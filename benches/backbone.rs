@@ -38,6 +38,14 @@ fn train_flops(c: &Qwen3Config) -> f64 {
     2.0 * (B as f64 * (t * per_tok * layers + attn * layers) + (B * N_IDS) as f64 * d * c.vocab_size as f64)
 }
 
+/// CPU seconds used by the whole process (all threads): on the shared machine this moves less
+/// than wall time when other jobs take the cores.
+fn cpu_seconds() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -70,7 +78,8 @@ fn main() -> anyhow::Result<()> {
     let ids: Vec<u32> = (0..B * N_IDS).map(|i| ((i * 7919) % c.vocab_size) as u32).collect();
     let ids = Tensor::from_vec(ids, (B, N_IDS), &dev)?;
     let targets = ids.flatten_all()?;
-    let mut step = || -> anyhow::Result<(f64, f64, f64)> {
+    let mut step = || -> anyhow::Result<(f64, f64, f64, f64)> {
+        let c0 = cpu_seconds();
         let t0 = Instant::now();
         let x = Tensor::cat(&[emb.clone(), dec.embed(&ids)?], 1)?;
         let h = dec.forward_embeds(&x, 0, None)?;
@@ -82,21 +91,22 @@ fn main() -> anyhow::Result<()> {
         let t2 = Instant::now();
         opt.step(&grads, 1e-4, 1.0)?;
         let (f, b) = (t1.duration_since(t0).as_secs_f64(), t2.duration_since(t1).as_secs_f64());
-        Ok((f, b, t2.elapsed().as_secs_f64()))
+        Ok((f, b, t2.elapsed().as_secs_f64(), cpu_seconds() - c0))
     };
     step()?;
-    let (mut fw, mut bw, mut ad, mut tot) = (vec![], vec![], vec![], vec![]);
+    let (mut fw, mut bw, mut ad, mut tot, mut cpu) = (vec![], vec![], vec![], vec![], vec![]);
     for _ in 0..reps {
-        let (f, b, a) = step()?;
+        let (f, b, a, c) = step()?;
         fw.push(f);
         bw.push(b);
         ad.push(a);
         tot.push(f + b + a);
+        cpu.push(c);
     }
-    let (fw, bw, ad, tot) = (median(fw), median(bw), median(ad), median(tot));
+    let (fw, bw, ad, tot, cpu) = (median(fw), median(bw), median(ad), median(tot), median(cpu));
     let gf = 3.0 * train_flops(&c) / tot / 1e9;
     println!(
-        "train step (B {B} x {} tok, fwd+bwd+AdamW): {tot:.3} s (forward {fw:.3} s, backward {bw:.3} s, AdamW {ad:.3} s); {gf:.0} GFLOP/s = {:.0}% of matmul peak",
+        "train step (B {B} x {} tok, fwd+bwd+AdamW): {tot:.3} s (forward {fw:.3} s, backward {bw:.3} s, AdamW {ad:.3} s; process CPU {cpu:.3} s); {gf:.0} GFLOP/s = {:.0}% of matmul peak",
         N_EMB + N_IDS,
         100.0 * gf / peak
     );

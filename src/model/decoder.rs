@@ -2,7 +2,7 @@
 //! optional tied embeddings. It runs over arbitrary input embeddings (`forward_embeds`), so the
 //! VLA can interleave continuous and discrete tokens; parameter names are the HF
 //! `Qwen3ForCausalLM` names, so released checkpoints load and saved ones open in transformers.
-use candle_core::{bail, DType, Device, Module, Result, Tensor, D};
+use candle_core::{bail, DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -295,14 +295,14 @@ impl Mlp {
 }
 
 impl Mlp {
-    /// `stacked`: gate and up as one matmul (one graph node for training); the decode loop
-    /// keeps them apart, as stacking copies the weights on every call.
+    /// `stacked`: the whole MLP as one graph node with gate and up as one matmul (training);
+    /// the decode loop keeps them apart, as stacking copies the weights on every call.
     fn forward(&self, x: &Tensor, stacked: bool) -> Result<Tensor> {
-        let h = if stacked {
-            ops::silu_mul_packed(&Linear::forward_stacked(&[&self.gate_proj, &self.up_proj], x)?)?
-        } else {
-            ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?
-        };
+        if stacked {
+            let gate_up = Tensor::cat(&[self.gate_proj.weight(), self.up_proj.weight()], 0)?;
+            return ops::swiglu_mlp(x, &gate_up, self.down_proj.weight());
+        }
+        let h = ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
         self.down_proj.forward(&h)
     }
 }
@@ -477,8 +477,4 @@ impl Decoder {
 }
 
 /// Mean token cross-entropy of `logits: (N, V)` against `targets: (N,)` (differentiable).
-pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    let picked = lsm.gather(&targets.unsqueeze(1)?, 1)?;
-    picked.mean_all()?.neg()
-}
+pub use super::ops::cross_entropy;

@@ -1,4 +1,7 @@
-//! Differentiable fused ops: RMSNorm, LayerNorm, RoPE, SwiGLU and (masked) attention.
+//! Differentiable fused ops: RMSNorm, LayerNorm, RoPE, SwiGLU and (masked) attention, plus the
+//! one-node ops of the decoder's training path (linear, packed q/k/v attention, whole SwiGLU
+//! MLP, cross-entropy): candle's backward allocates and adds a gradient buffer for every edge
+//! of the graph, so fewer, larger nodes train faster.
 //!
 //! candle's own fused versions (`ops::rms_norm`, `softmax_last_dim`, `rotary_emb::rope`, CPU
 //! `flash_attn`) have no backward and drop gradients silently. Each op here is a `CustomOp` with
@@ -769,65 +772,296 @@ pub fn linear_reference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// SwiGLU over a packed `[gate | up]` projection
+// The whole SwiGLU MLP as one node: `down(silu(x Wgᵀ) · x Wuᵀ)` with `[gate | up]` stacked.
+// Its two intermediates (12 and 25 MB per layer at the training batch) stay inside the
+// op for backward, instead of being graph tensors whose gradients candle would each
+// accumulate into fresh zero-filled buffers.
 
-struct SiluMulPacked;
+struct SwiGluMlp {
+    /// `(x [Wg | Wu]ᵀ, silu(gate) · up)` of the forward pass, read by backward.
+    saved: std::sync::Mutex<Option<(Vec<f32>, Vec<f32>)>>,
+}
 
-impl candle_core::CustomOp1 for SiluMulPacked {
-    fn name(&self) -> &'static str {
-        "lcdrive-silu-mul-packed"
+impl SwiGluMlp {
+    fn dims(lx: &Layout, lgu: &Layout, ld: &Layout) -> Result<(usize, usize, usize)> {
+        let (i2, d) = lgu.shape().dims2()?;
+        let (d2, i) = ld.shape().dims2()?;
+        if lx.shape().dims().last() != Some(&d) || d2 != d || i2 != 2 * i {
+            bail!(
+                "swiglu_mlp: x {:?}, gate_up {:?}, down {:?} do not match",
+                lx.shape(),
+                lgu.shape(),
+                ld.shape()
+            );
+        }
+        Ok((lx.shape().elem_count() / d.max(1), d, i))
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "silu_mul_packed x")?;
-        let dims = l.shape().dims();
-        let w = *dims.last().unwrap_or(&0);
-        if w % 2 != 0 {
-            bail!("silu_mul_packed: last dimension {w} is odd");
-        }
-        let i = w / 2;
-        let mut out = alloc(x.len() / 2);
-        rows_map(&mut out, i.max(1), |r, o| {
-            let (g, u) = x[r * w..(r + 1) * w].split_at(i);
+    fn hidden(x: &[f32], wgu: &[f32], rows: usize, d: usize, i: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut gu = alloc(rows * 2 * i);
+        unsafe {
+            gemm_into(rows, 2 * i, d, gu.as_mut_ptr(), 2 * i, false, x.as_ptr(), d, 1, wgu.as_ptr(), 1, d)
+        };
+        let mut h = alloc(rows * i);
+        rows_map(&mut h, i.max(1), |r, o| {
+            let (g, u) = gu[r * 2 * i..(r + 1) * 2 * i].split_at(i);
             silu_mul_row(g, u, o);
         });
-        let mut od = dims.to_vec();
-        *od.last_mut().expect("rank ≥ 1") = i;
-        Ok((CpuStorage::F32(out), Shape::from(od)))
+        (gu, h)
+    }
+}
+
+impl CustomOp3 for SwiGluMlp {
+    fn name(&self) -> &'static str {
+        "lcdrive-swiglu-mlp"
     }
 
-    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        let w = x.dims().last().copied().unwrap_or(0);
-        let i = w / 2;
-        let dx = with_data(x, |x| {
-            with_data(g, |gr| {
-                let mut dx = alloc(x.len());
-                rows_map(&mut dx, w.max(1), |r, o| {
-                    let (gt, u) = x[r * w..(r + 1) * w].split_at(i);
-                    let gg = &gr[r * i..(r + 1) * i];
-                    let (dg, du) = o.split_at_mut(i);
-                    silu_mul_bwd_row(gt, u, gg, dg, du);
-                });
-                Ok(dx)
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (rows, d, i) = Self::dims(l1, l2, l3)?;
+        let x = contiguous_f32(s1, l1, "swiglu_mlp x")?;
+        let wgu = contiguous_f32(s2, l2, "swiglu_mlp gate_up")?;
+        let wd = contiguous_f32(s3, l3, "swiglu_mlp down")?;
+        let (gu, h) = Self::hidden(x, wgu, rows, d, i);
+        let mut y = alloc(rows * d);
+        unsafe { gemm_into(rows, d, i, y.as_mut_ptr(), d, false, h.as_ptr(), i, 1, wd.as_ptr(), 1, i) };
+        *self.saved.lock().expect("swiglu_mlp state") = Some((gu, h));
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wgu: &Tensor,
+        wd: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, d, i) = Self::dims(x.layout(), wgu.layout(), wd.layout())?;
+        let (dx, dwgu, dwd) = with_data(x, |x| {
+            with_data(wgu, |wgu| {
+                with_data(wd, |wd| {
+                    with_data(g, |g| {
+                        let mut saved = self.saved.lock().expect("swiglu_mlp state");
+                        let (gu, h) = saved.get_or_insert_with(|| Self::hidden(x, wgu, rows, d, i));
+                        let mut dwd = alloc(d * i);
+                        let mut dh = alloc(rows * i);
+                        let mut dgu = alloc(rows * 2 * i);
+                        let mut dwgu = alloc(2 * i * d);
+                        let mut dx = alloc(rows * d);
+                        unsafe {
+                            // dWd = gᵀ h, dh = g Wd
+                            gemm_into(
+                                d,
+                                i,
+                                rows,
+                                dwd.as_mut_ptr(),
+                                i,
+                                false,
+                                g.as_ptr(),
+                                1,
+                                d,
+                                h.as_ptr(),
+                                i,
+                                1,
+                            );
+                            gemm_into(
+                                rows,
+                                i,
+                                d,
+                                dh.as_mut_ptr(),
+                                i,
+                                false,
+                                g.as_ptr(),
+                                d,
+                                1,
+                                wd.as_ptr(),
+                                i,
+                                1,
+                            );
+                        }
+                        rows_map(&mut dgu, (2 * i).max(1), |r, o| {
+                            let (gt, up) = gu[r * 2 * i..(r + 1) * 2 * i].split_at(i);
+                            let (dg, du) = o.split_at_mut(i);
+                            silu_mul_bwd_row(gt, up, &dh[r * i..(r + 1) * i], dg, du);
+                        });
+                        drop(dh);
+                        unsafe {
+                            // d[Wg | Wu] = dguᵀ x, dx = dgu [Wg | Wu]
+                            gemm_into(
+                                2 * i,
+                                d,
+                                rows,
+                                dwgu.as_mut_ptr(),
+                                d,
+                                false,
+                                dgu.as_ptr(),
+                                1,
+                                2 * i,
+                                x.as_ptr(),
+                                d,
+                                1,
+                            );
+                            gemm_into(
+                                rows,
+                                d,
+                                2 * i,
+                                dx.as_mut_ptr(),
+                                d,
+                                false,
+                                dgu.as_ptr(),
+                                2 * i,
+                                1,
+                                wgu.as_ptr(),
+                                d,
+                                1,
+                            );
+                        }
+                        Ok((dx, dwgu, dwd))
+                    })
+                })
             })
         })?;
-        Ok(Some(cpu_tensor(dx, x.shape())?))
+        Ok((
+            Some(cpu_tensor(dx, x.shape())?),
+            Some(cpu_tensor(dwgu, wgu.shape())?),
+            Some(cpu_tensor(dwd, wd.shape())?),
+        ))
     }
 }
 
-/// `silu(gate) * up` for `x = [gate | up]` along the last dimension (`(…, 2I)` → `(…, I)`), so
-/// gate and up come from one matmul.
-pub fn silu_mul_packed(x: &Tensor) -> Result<Tensor> {
-    if fused(x) {
-        x.contiguous()?.apply_op1(SiluMulPacked)
+/// The SwiGLU MLP `down(silu(gate(x)) · up(x))` for `gate_up = [Wg | Wu]` stacked along the
+/// outputs (`(2I, D)`) and `down: (D, I)`, as one graph node.
+pub fn swiglu_mlp(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Result<Tensor> {
+    if fused(x) && fused(gate_up) && fused(down) {
+        let op = SwiGluMlp { saved: std::sync::Mutex::new(None) };
+        x.contiguous()?.apply_op3(&gate_up.contiguous()?, &down.contiguous()?, op)
     } else {
-        silu_mul_packed_reference(x)
+        swiglu_mlp_reference(x, gate_up, down)
     }
 }
 
-pub fn silu_mul_packed_reference(x: &Tensor) -> Result<Tensor> {
-    let i = x.dim(D::Minus1)? / 2;
-    silu_mul_reference(&x.narrow(D::Minus1, 0, i)?, &x.narrow(D::Minus1, i, i)?)
+pub fn swiglu_mlp_reference(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Result<Tensor> {
+    let gu = linear_reference(x, gate_up)?;
+    let i = gu.dim(D::Minus1)? / 2;
+    linear_reference(&silu_mul_reference(&gu.narrow(D::Minus1, 0, i)?, &gu.narrow(D::Minus1, i, i)?)?, down)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cross-entropy as one node (candle's log_softmax + gather + mean is ~8 nodes over the logits)
+
+struct CrossEntropy;
+
+fn targets_u32(s: &CpuStorage, l: &Layout) -> Result<Vec<u32>> {
+    if !l.is_contiguous() {
+        bail!("cross_entropy: expected contiguous targets");
+    }
+    let r = l.start_offset()..l.start_offset() + l.shape().elem_count();
+    Ok(match s {
+        CpuStorage::U32(v) => v[r].to_vec(),
+        CpuStorage::U8(v) => v[r].iter().map(|&t| t as u32).collect(),
+        CpuStorage::I64(v) => v[r].iter().map(|&t| t.max(0) as u32).collect(),
+        _ => bail!("cross_entropy: targets must be u32, u8 or i64"),
+    })
+}
+
+simd_fn! {
+    /// `log Σ exp(row)`.
+    fn logsumexp(row: &[f32]) -> f32 {
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        const L: usize = 16;
+        let mut acc = [0f32; L];
+        let chunks = row.chunks_exact(L);
+        let rem = chunks.remainder();
+        for c in chunks {
+            for j in 0..L {
+                acc[j] += exp_cephes(c[j] - mx);
+            }
+        }
+        let sum = acc.iter().sum::<f32>() + rem.iter().map(|&v| exp_cephes(v - mx)).sum::<f32>();
+        mx + sum.ln()
+    }
+}
+
+impl CustomOp2 for CrossEntropy {
+    fn name(&self) -> &'static str {
+        "lcdrive-cross-entropy"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, v) = l1.shape().dims2()?;
+        let x = contiguous_f32(s1, l1, "cross_entropy logits")?;
+        let t = targets_u32(s2, l2)?;
+        if t.len() != n {
+            bail!("cross_entropy: {} targets for {n} rows", t.len());
+        }
+        if let Some(&bad) = t.iter().find(|&&t| t as usize >= v) {
+            bail!("cross_entropy: target {bad} outside the {v} classes");
+        }
+        let nll: Vec<f32> = if n * v >= PAR_MIN {
+            (0..n)
+                .into_par_iter()
+                .map(|i| logsumexp(&x[i * v..(i + 1) * v]) - x[i * v + t[i] as usize])
+                .collect()
+        } else {
+            (0..n).map(|i| logsumexp(&x[i * v..(i + 1) * v]) - x[i * v + t[i] as usize]).collect()
+        };
+        // Summed in row order: the same value for any thread count.
+        let mean = (nll.iter().map(|&l| l as f64).sum::<f64>() / n.max(1) as f64) as f32;
+        Ok((CpuStorage::F32(vec![mean]), Shape::from(())))
+    }
+
+    fn bwd(
+        &self,
+        logits: &Tensor,
+        targets: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, v) = logits.dims2()?;
+        let scale = g.to_dtype(DType::F32)?.to_scalar::<f32>()? / n.max(1) as f32;
+        let t = targets.to_dtype(DType::U32)?.to_vec1::<u32>()?;
+        let dx = with_data(logits, |x| {
+            let mut dx = alloc(x.len());
+            rows_map(&mut dx, v.max(1), |i, o| {
+                o.copy_from_slice(&x[i * v..(i + 1) * v]);
+                softmax_inplace(o);
+                o[t[i] as usize] -= 1.0;
+                for e in o.iter_mut() {
+                    *e *= scale;
+                }
+            });
+            Ok(dx)
+        })?;
+        Ok((Some(cpu_tensor(dx, logits.shape())?), None))
+    }
+}
+
+/// Mean cross-entropy of `logits: (N, V)` against class ids `targets: (N,)`.
+pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    if fused(logits) && targets.device().is_cpu() {
+        logits.contiguous()?.apply_op2(&targets.contiguous()?, CrossEntropy)
+    } else {
+        cross_entropy_reference(logits, targets)
+    }
+}
+
+pub fn cross_entropy_reference(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+    let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    lsm.gather(&targets.unsqueeze(1)?, 1)?.mean_all()?.neg()
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1678,16 +1912,35 @@ mod tests {
     }
 
     #[test]
+    fn cross_entropy_matches_reference() {
+        let x = (randn(&[37, 70], 56) * 4.0).unwrap();
+        let t = Tensor::from_vec((0..37u32).map(|i| (i * 13) % 70).collect::<Vec<_>>(), 37, &Device::Cpu)
+            .unwrap();
+        let t2 = t.clone();
+        check(
+            &[x],
+            move |a| (cross_entropy(&a[0], &t).unwrap() * 3.0).unwrap(),
+            move |a| (cross_entropy_reference(&a[0], &t2).unwrap() * 3.0).unwrap(),
+        );
+    }
+
+    #[test]
+    fn swiglu_mlp_matches_reference() {
+        let x = randn(&[2, 5, 16], 57);
+        let wgu = (randn(&[24, 16], 58) * 0.5).unwrap();
+        let wd = (randn(&[16, 12], 59) * 0.5).unwrap();
+        check(
+            &[x, wgu, wd],
+            |t| swiglu_mlp(&t[0], &t[1], &t[2]).unwrap(),
+            |t| swiglu_mlp_reference(&t[0], &t[1], &t[2]).unwrap(),
+        );
+    }
+
+    #[test]
     fn linear_matches_reference() {
         let x = randn(&[3, 5, 16], 50);
         let w = randn(&[7, 16], 51);
         check(&[x, w], |t| linear(&t[0], &t[1]).unwrap(), |t| linear_reference(&t[0], &t[1]).unwrap());
-    }
-
-    #[test]
-    fn silu_mul_packed_matches_reference() {
-        let x = (randn(&[2, 5, 24], 52) * 3.0).unwrap();
-        check(&[x], |t| silu_mul_packed(&t[0]).unwrap(), |t| silu_mul_packed_reference(&t[0]).unwrap());
     }
 
     #[test]
