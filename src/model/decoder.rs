@@ -260,8 +260,12 @@ impl SelfAttention {
             let qkv = Linear::forward_stacked(&[&self.q_proj, &self.k_proj, &self.v_proj], x)?;
             let nw = Tensor::cat(&[&self.q_norm.weight, &self.k_norm.weight], 0)?;
             let eps = self.q_norm.eps;
-            let a = ops::qkv_attention(&qkv, &nw, &rope.cs, self.heads, self.kv_heads, eps, scale)?;
-            return self.o_proj.forward(&a);
+            let wo = self.o_proj.weight();
+            let y = ops::qkv_attention(&qkv, &nw, &rope.cs, wo, self.heads, self.kv_heads, eps, scale)?;
+            return match &self.o_proj.bias {
+                Some(bias) => y.broadcast_add(bias),
+                None => Ok(y),
+            };
         };
         let (cos, sin) = (&rope.cos, &rope.sin);
         let q = self.q_proj.forward(x)?.reshape((b, t, self.heads, hd))?;

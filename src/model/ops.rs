@@ -1490,31 +1490,43 @@ impl CustomOp3 for Attention {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Qwen3 self-attention over a packed `[q | k | v]` projection: q/k RMSNorm, RoPE and causal
-// attention in one graph node (the normalised, rotated q/k are recomputed in backward rather
-// than kept, and no per-step gradient buffers exist for them).
+// Qwen3 self-attention over a packed `[q | k | v]` projection: q/k RMSNorm, RoPE, causal
+// attention and the output projection in one graph node. The normalised, rotated q/k, v and
+// the attention output stay inside the op for backward (no graph tensors, hence no gradient
+// buffers, for them).
+
+/// q, k, v (heads-last) and the attention output of a forward pass.
+type AttnSaved = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
 
 struct QkvAttention {
     hq: usize,
     hkv: usize,
     eps: f32,
     scale: f32,
+    /// `(T, D)` rows `[cos | sin]` of the positions (a constant: no gradient).
+    rope_cs: Tensor,
+    saved: std::sync::Mutex<Option<AttnSaved>>,
 }
 
 impl QkvAttention {
-    fn geom(&self, l: &Layout, ltab: &Layout, lw: &Layout) -> Result<(usize, usize, usize, Geom)> {
+    /// `(rows, model width, packed width, geometry)`.
+    fn geom(&self, l: &Layout, lw: &Layout, lo: &Layout) -> Result<(usize, usize, usize, Geom)> {
         let (b, t, w) = l.shape().dims3()?;
         let (hq, hkv) = (self.hq, self.hkv);
         if hkv == 0 || hq % hkv != 0 || w % (hq + 2 * hkv) != 0 {
             bail!("qkv_attention: width {w} does not split into {hq} q + 2 × {hkv} kv heads");
         }
         let d = w / (hq + 2 * hkv);
-        if ltab.shape().dims() != [t, d] || lw.shape().dims() != [2 * d] {
+        let (dm, od) = lo.shape().dims2()?;
+        if self.rope_cs.dims() != [t, d] || lw.shape().dims() != [2 * d] || od != hq * d {
             bail!(
-                "qkv_attention: rope table {:?} (expected [{t}, {d}]), norm weights {:?} (expected [{}])",
-                ltab.shape(),
+                "qkv_attention: rope table {:?} (expected [{t}, {d}]), norm weights {:?} (expected [{}]), \
+                 o_proj {:?} (expected [_, {}])",
+                self.rope_cs.dims(),
                 lw.shape(),
-                2 * d
+                2 * d,
+                lo.shape(),
+                hq * d
             );
         }
         let g = Geom {
@@ -1530,7 +1542,7 @@ impl QkvAttention {
             causal: true,
             scale: self.scale,
         };
-        Ok((b, t, w, g))
+        Ok((b * t, dm, w, g))
     }
 
     /// Split packed rows into normalised + rotated q, k and plain v (heads-last layouts).
@@ -1559,6 +1571,14 @@ impl QkvAttention {
             it.enumerate().for_each(body);
         }
         (q, k, v)
+    }
+
+    fn attend(&self, x: &[f32], nw: &[f32], g: Geom) -> Result<AttnSaved> {
+        with_data(&self.rope_cs, |tab| {
+            let (q, k, v) = self.unpack(x, nw, tab, &g);
+            let a = attention_fwd(&q, &k, &v, g);
+            Ok((q, k, v, a))
+        })
     }
 }
 
@@ -1614,35 +1634,78 @@ impl CustomOp3 for QkvAttention {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (b, t, _, g) = self.geom(l1, l3, l2)?;
+        let (rows, dm, _, g) = self.geom(l1, l2, l3)?;
         let x = contiguous_f32(s1, l1, "qkv_attention qkv")?;
         let nw = contiguous_f32(s2, l2, "qkv_attention norm weights")?;
-        let tab = contiguous_f32(s3, l3, "qkv_attention rope table")?;
-        let (q, k, v) = self.unpack(x, nw, tab, &g);
-        let out = attention_fwd(&q, &k, &v, g);
-        Ok((CpuStorage::F32(out), Shape::from((b, t, self.hq * g.d))))
+        let wo = contiguous_f32(s3, l3, "qkv_attention o_proj")?;
+        let saved = self.attend(x, nw, g)?;
+        let od = self.hq * g.d;
+        let mut y = alloc(rows * dm);
+        unsafe {
+            gemm_into(rows, dm, od, y.as_mut_ptr(), dm, false, saved.3.as_ptr(), od, 1, wo.as_ptr(), 1, od)
+        };
+        *self.saved.lock().expect("qkv_attention state") = Some(saved);
+        Ok((CpuStorage::F32(y), Shape::from((g.b, g.tq, dm))))
     }
 
     fn bwd(
         &self,
         x: &Tensor,
         nw: &Tensor,
-        tab: &Tensor,
-        res: &Tensor,
+        wo: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (x, nw, tab) = (x.contiguous()?, nw.contiguous()?, tab.contiguous()?);
-        let (_, _, w, g) = self.geom(x.layout(), tab.layout(), nw.layout())?;
+        let (x, nw, wo) = (x.contiguous()?, nw.contiguous()?, wo.contiguous()?);
+        let (rows, dm, w, g) = self.geom(x.layout(), nw.layout(), wo.layout())?;
         let (d, hq, hkv) = (g.d, g.hq, g.hkv);
-        let (dx, dnw) = with_data(&x, |xd| {
+        let od = hq * d;
+        let (dx, dnw, dwo) = with_data(&x, |xd| {
             with_data(&nw, |nwd| {
-                with_data(&tab, |td| {
-                    with_data(res, |od| {
-                        with_data(grad, |gd| {
-                            let (q, k, v) = self.unpack(xd, nwd, td, &g);
-                            let (dq, dk, dv) = attention_bwd(&q, &k, &v, od, gd, g);
-                            drop((q, k, v));
-                            let rows = g.b * g.tq;
+                with_data(&wo, |wod| {
+                    with_data(grad, |gd| {
+                        let mut saved = self.saved.lock().expect("qkv_attention state");
+                        if saved.is_none() {
+                            *saved = Some(self.attend(xd, nwd, g)?);
+                        }
+                        let (q, k, v, a) = saved.as_ref().expect("set above");
+                        // dWo = gᵀ a, da = g Wo
+                        let mut dwo = alloc(dm * od);
+                        let mut da = alloc(rows * od);
+                        unsafe {
+                            gemm_into(
+                                dm,
+                                od,
+                                rows,
+                                dwo.as_mut_ptr(),
+                                od,
+                                false,
+                                gd.as_ptr(),
+                                1,
+                                dm,
+                                a.as_ptr(),
+                                od,
+                                1,
+                            );
+                            gemm_into(
+                                rows,
+                                od,
+                                dm,
+                                da.as_mut_ptr(),
+                                od,
+                                false,
+                                gd.as_ptr(),
+                                dm,
+                                1,
+                                wod.as_ptr(),
+                                od,
+                                1,
+                            );
+                        }
+                        let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g);
+                        drop(da);
+                        let tab_t = self.rope_cs.clone();
+                        let (dx, dnw) = with_data(&tab_t, |td| {
                             let mut dx = alloc(rows * w);
                             let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
                             let partial: Vec<Vec<f32>> = dx
@@ -1695,33 +1758,47 @@ impl CustomOp3 for QkvAttention {
                                 }
                             }
                             Ok((dx, dnw))
-                        })
+                        })?;
+                        Ok((dx, dnw, dwo))
                     })
                 })
             })
         })?;
-        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dnw, nw.shape())?), None))
+        Ok((
+            Some(cpu_tensor(dx, x.shape())?),
+            Some(cpu_tensor(dnw, nw.shape())?),
+            Some(cpu_tensor(dwo, wo.shape())?),
+        ))
     }
 }
 
-/// Causal Qwen3 attention on a packed projection `qkv: (B, T, (Hq + 2·Hkv)·D)` (q heads, then k,
-/// then v): RMSNorm of each q / k head with `norm_w = [q_norm | k_norm]` (`2·D`), RoPE with
-/// `rope_cs: (T, D)` rows `[cos | sin]` of positions, scaled causal attention. `(B, T, Hq·D)`.
+/// Qwen3 causal self-attention on a packed projection `qkv: (B, T, (Hq + 2·Hkv)·D)` (q heads,
+/// then k, then v): RMSNorm of each q / k head with `norm_w = [q_norm | k_norm]` (`2·D`), RoPE
+/// with `rope_cs: (T, D)` rows `[cos | sin]` of the positions, scaled causal attention, then the
+/// output projection `o_proj: (M, Hq·D)`. Returns `(B, T, M)`.
 #[allow(clippy::too_many_arguments)]
 pub fn qkv_attention(
     qkv: &Tensor,
     norm_w: &Tensor,
     rope_cs: &Tensor,
+    o_proj: &Tensor,
     hq: usize,
     hkv: usize,
     eps: f64,
     scale: f64,
 ) -> Result<Tensor> {
-    if fused(qkv) && fused(norm_w) && fused(rope_cs) {
-        let op = QkvAttention { hq, hkv, eps: eps as f32, scale: scale as f32 };
-        qkv.contiguous()?.apply_op3(&norm_w.contiguous()?, &rope_cs.contiguous()?, op)
+    if fused(qkv) && fused(norm_w) && fused(rope_cs) && fused(o_proj) {
+        let op = QkvAttention {
+            hq,
+            hkv,
+            eps: eps as f32,
+            scale: scale as f32,
+            rope_cs: rope_cs.contiguous()?.detach(),
+            saved: std::sync::Mutex::new(None),
+        };
+        qkv.contiguous()?.apply_op3(&norm_w.contiguous()?, &o_proj.contiguous()?, op)
     } else {
-        qkv_attention_reference(qkv, norm_w, rope_cs, hq, hkv, eps, scale)
+        qkv_attention_reference(qkv, norm_w, rope_cs, o_proj, hq, hkv, eps, scale)
     }
 }
 
@@ -1730,6 +1807,7 @@ pub fn qkv_attention_reference(
     qkv: &Tensor,
     norm_w: &Tensor,
     rope_cs: &Tensor,
+    o_proj: &Tensor,
     hq: usize,
     hkv: usize,
     eps: f64,
@@ -1743,7 +1821,8 @@ pub fn qkv_attention_reference(
     let k =
         rope_reference(&rms_norm_reference(&heads(hq, hkv)?, &norm_w.narrow(0, d, d)?, eps)?, &cos, &sin)?;
     let v = heads(hq + hkv, hkv)?;
-    attention_reference(&q, &k, &v, true, scale)?.reshape((b, t, hq * d))
+    let a = attention_reference(&q, &k, &v, true, scale)?.reshape((b, t, hq * d))?;
+    linear_reference(&a, o_proj)
 }
 
 /// Scaled dot-product attention, `q: (B, Tq, Hq, D)`, `k, v: (B, Tk, Hkv, D)` with `Hq` a multiple
@@ -1952,10 +2031,11 @@ mod tests {
         let ang = (randn(&[t, d / 2], 55) * 3.0).unwrap();
         let tab = Tensor::cat(&[ang.cos().unwrap(), ang.sin().unwrap()], 1).unwrap();
         let tab2 = tab.clone();
+        let wo = (randn(&[12, hq * d], 60) * 0.5).unwrap();
         check(
-            &[qkv, nw],
-            move |x| qkv_attention(&x[0], &x[1], &tab, hq, hkv, 1e-6, 0.3).unwrap(),
-            move |x| qkv_attention_reference(&x[0], &x[1], &tab2, hq, hkv, 1e-6, 0.3).unwrap(),
+            &[qkv, nw, wo],
+            move |x| qkv_attention(&x[0], &x[1], &tab, &x[2], hq, hkv, 1e-6, 0.3).unwrap(),
+            move |x| qkv_attention_reference(&x[0], &x[1], &tab2, &x[2], hq, hkv, 1e-6, 0.3).unwrap(),
         );
     }
 
