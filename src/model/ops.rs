@@ -1238,6 +1238,15 @@ unsafe fn mm(
     if m == 0 || n == 0 {
         return;
     }
+    if k == 0 {
+        // An empty product: the (unzeroed) output rows are zero.
+        if !acc {
+            for i in 0..m {
+                std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
+            }
+        }
+        return;
+    }
     gemm::gemm(
         m,
         n,
@@ -1517,6 +1526,9 @@ impl QkvAttention {
             bail!("qkv_attention: width {w} does not split into {hq} q + 2 × {hkv} kv heads");
         }
         let d = w / (hq + 2 * hkv);
+        if d % 2 != 0 {
+            bail!("qkv_attention: head size {d} must be even (RoPE)");
+        }
         let (dm, od) = lo.shape().dims2()?;
         if self.rope_cs.dims() != [t, d] || lw.shape().dims() != [2 * d] || od != hq * d {
             bail!(
