@@ -10,14 +10,17 @@ use anyhow::{bail, Context, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::codebook::Codebook;
 use crate::data::Clip;
+use crate::geometry::Pose2;
 use crate::lwm::LatentWorldModel;
 use crate::model::generate::{generate, GenInputs, LwmSource};
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{Layout, BLOCK};
 use crate::model::vla::Vla;
+
+/// Clips per teacher batch while building a bank.
+const BATCH: usize = 32;
 
 /// What a bank was built from; a bank is reused only when this matches exactly.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -81,7 +84,8 @@ pub struct Teacher<'a> {
     pub vla: &'a Vla,
     pub layout: &'a Layout,
     pub lwm: Option<&'a LatentWorldModel>,
-    pub codebook: &'a Codebook,
+    /// The codebook's Δ-poses (the teacher's closed-loop rollout).
+    pub code_deltas: &'a [Pose2],
 }
 
 /// Load the bank at `path` if its metadata matches `meta`, else build it and write it.
@@ -102,42 +106,56 @@ pub fn build_or_load(
             Err(e) => eprintln!("proposal bank {}: unreadable ({e:#}); rebuilding", path.display()),
         }
     }
+    let bank = sample(meta, teacher, clips, BATCH)?;
+    write(path, meta, &bank)?;
+    Ok((bank, false))
+}
+
+/// `bank[clip][branch]`: the teacher's samples, `batch` clips per decoder batch.
+fn sample(meta: &BankMeta, teacher: &Teacher, clips: &[Clip], batch: usize) -> Result<Vec<Vec<Vec<u32>>>> {
     let dev = teacher.vla.device().clone();
     let pb = indicatif::ProgressBar::new(clips.len() as u64);
     pb.set_message("proposal bank");
     let mut bank = Vec::with_capacity(clips.len());
-    for (i, clip) in clips.iter().enumerate() {
-        // One sampler per clip: the bank does not depend on batching or thread count.
-        let mut sampler = Sampler::new(
-            meta.temperature,
-            meta.top_p,
-            crate::rng::rng_for(meta.seed, "proposal-bank", i as u64),
-        );
-        let images = image_batch(&[clip], &dev)?;
-        let ego = ego_batch(&[clip], teacher.vla.spec.vla.ego_tokens, &dev)?;
+    // Clips are sampled batch at a time (per-op overhead dominates a small model's decode step),
+    // each completion from its own stream, so the bank does not depend on the batch size.
+    for (chunk_i, chunk) in clips.chunks(batch.max(1)).enumerate() {
+        let refs: Vec<&Clip> = chunk.iter().collect();
+        let streams = (0..chunk.len())
+            .flat_map(|j| {
+                let clip_i = (chunk_i * batch + j) as u64;
+                (0..meta.b).map(move |s| {
+                    crate::rng::rng_for(meta.seed, "proposal-bank", clip_i * meta.b as u64 + s as u64)
+                })
+            })
+            .collect();
+        let mut sampler = Sampler::per_row(meta.temperature, meta.top_p, streams);
+        let images = image_batch(&refs, &dev)?;
+        let ego = ego_batch(&refs, teacher.vla.spec.vla.ego_tokens, &dev)?;
         let rolls = generate(
             teacher.vla,
             &GenInputs {
                 layout: teacher.layout,
-                clips: &[clip],
+                clips: &refs,
                 images: &images,
                 ego: &ego,
                 samples: meta.b,
                 source: LwmSource::Gt,
                 lwm: teacher.lwm,
-                code_deltas: &teacher.codebook.deltas,
+                code_deltas: teacher.code_deltas,
             },
             &mut sampler,
         )
-        .with_context(|| format!("proposal bank: clip {}", clip.id))?;
-        bank.push(rolls.into_iter().map(|r| r.codes[..meta.k * BLOCK].to_vec()).collect());
-        pb.inc(1);
+        .with_context(|| format!("proposal bank: clips {} … {}", chunk[0].id, chunk[chunk.len() - 1].id))?;
+        // Rollouts are clip-major: clip j's B completions are rows j·B … j·B + B − 1.
+        for per_clip in rolls.chunks(meta.b) {
+            bank.push(per_clip.iter().map(|r| r.codes[..meta.k * BLOCK].to_vec()).collect());
+        }
+        pb.inc(chunk.len() as u64);
     }
     pb.finish_and_clear();
-    write(path, meta, &bank)?;
-    Ok((bank, false))
+    Ok(bank)
 }
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -163,5 +181,32 @@ mod tests {
         let (m, back) = read(&p).unwrap();
         assert_eq!(m, meta);
         assert_eq!(back, bank);
+    }
+
+    /// Each completion has its own stream, so the bank is the same whatever the batch size.
+    #[test]
+    fn bank_does_not_depend_on_the_batch() {
+        let t = crate::model::generate::tests::tiny();
+        let layout =
+            t.vla.spec.layout_spec(crate::model::sequence::Variant::Lwm0, 0).build(&t.vla.spec.vocab());
+        let teacher = Teacher { vla: &t.vla, layout: &layout, lwm: Some(&t.lwm), code_deltas: &t.deltas };
+        let meta = BankMeta {
+            teacher_hash: "t".into(),
+            teacher_variant: "lwm0".into(),
+            k: 2,
+            b: 3,
+            temperature: 1.0,
+            top_p: 1.0,
+            seed: 5,
+            data_hash: "d".into(),
+        };
+        let clips: Vec<Clip> = t.clips.iter().chain(&t.clips).chain(&t.clips[..1]).cloned().collect();
+        let one = sample(&meta, &teacher, &clips, 1).unwrap();
+        assert_eq!(one.len(), 5);
+        assert!(one.iter().all(|c| c.len() == 3 && c.iter().all(|r| r.len() == 2 * BLOCK)));
+        // Samples differ between branches (not one stream copied B times).
+        assert!(one[0][0] != one[0][1] || one[0][1] != one[0][2]);
+        assert_eq!(sample(&meta, &teacher, &clips, 2).unwrap(), one);
+        assert_eq!(sample(&meta, &teacher, &clips, 32).unwrap(), one);
     }
 }

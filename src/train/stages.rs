@@ -364,7 +364,7 @@ fn proposal_bank(
     let (bank, reused) = bank::build_or_load(
         &path,
         &meta,
-        &Teacher { vla: &tm.vla, layout: &tlayout, lwm: Some(&tm.lwm), codebook: &tcb },
+        &Teacher { vla: &tm.vla, layout: &tlayout, lwm: Some(&tm.lwm), code_deltas: &tcb.deltas },
         train,
     )?;
     Ok((bank, path, reused))
