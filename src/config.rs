@@ -390,6 +390,10 @@ pub struct ReproduceConfig {
     pub latency_clips: usize,
     /// Clips per scenario category drawn by `lcdrive viz run` (Fig. 4).
     pub viz_per_scenario: usize,
+    /// Processes run side by side (independent steps, eval shards), each with an equal share of
+    /// the threads; 0: one per core. The demo's small models are bound by per-op overhead, so
+    /// one thread per process and several processes use a multi-core CPU best.
+    pub jobs: usize,
 }
 
 impl Default for ReproduceConfig {
@@ -400,6 +404,7 @@ impl Default for ReproduceConfig {
             eval_shards: 1,
             latency_clips: 20,
             viz_per_scenario: 2,
+            jobs: 0,
         }
     }
 }

@@ -55,7 +55,7 @@ impl Done {
 }
 
 /// One step of the job: one or several `lcdrive` command lines (several: eval shards, run side
-/// by side, each with an equal share of the rayon threads).
+/// by side, each taking one of the job's process slots).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Step {
     /// Unique, path-like (`seed0/s0-none`); its log is `OUT/logs/<name>.log`.
@@ -87,6 +87,10 @@ pub struct StepTime {
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 pub struct Timings {
     pub steps: Vec<StepTime>,
+    /// Wall seconds of the invocations that did the work (the steps run side by side, so this is
+    /// less than the sum of the steps' times). 0 in files written before it was recorded.
+    #[serde(default)]
+    pub wall_seconds: f64,
 }
 
 impl Timings {
@@ -317,7 +321,10 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             }
             let extra = vec![format!("vla.k={kk}"), format!("vla.b={bb}")];
             let name = r(&format!("s1-latent-k{kk}b{bb}"));
-            p.train(&name, 1, "latent", seed, Some(&r("s0-lwm0")), &extra, &[&r("s0-lwm0")])?;
+            // With the main B the bank of `s1-latent` is reused: wait for it rather than build it twice.
+            let main = r("s1-latent");
+            let needs: &[&str] = if bb == b { &[&r("s0-lwm0"), &main] } else { &[&r("s0-lwm0")] };
+            p.train(&name, 1, "latent", seed, Some(&r("s0-lwm0")), &extra, needs)?;
             p.eval_model(&r(&format!("latent-k{kk}b{bb}-gt")), &name, "gt", seed, &extra);
         }
     }
@@ -354,13 +361,8 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
 }
 
 /// Run one step's command lines (side by side when several) with output to `log`.
-fn run_commands(exe: &Path, st: &Step, log: &Path) -> Result<()> {
+fn run_commands(exe: &Path, st: &Step, log: &Path, threads: usize) -> Result<()> {
     std::fs::create_dir_all(log.parent().expect("log has a parent"))?;
-    let threads = std::env::var("RAYON_NUM_THREADS")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
-    let share = (threads / st.commands.len()).max(1);
     let mut children = Vec::new();
     for (i, args) in st.commands.iter().enumerate() {
         let path =
@@ -368,9 +370,7 @@ fn run_commands(exe: &Path, st: &Step, log: &Path) -> Result<()> {
         let f = std::fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?;
         let mut cmd = Command::new(exe);
         cmd.args(args).stdout(f.try_clone()?).stderr(f);
-        if st.commands.len() > 1 {
-            cmd.env("RAYON_NUM_THREADS", share.to_string());
-        }
+        cmd.env("RAYON_NUM_THREADS", threads.to_string());
         let child = cmd.spawn().with_context(|| format!("starting {}", exe.display()))?;
         children.push((child, path, args));
     }
@@ -402,71 +402,164 @@ pub struct Outcome {
     pub seconds: f64,
 }
 
-/// Run the plan with the `lcdrive` binary `exe`. `progress` receives one line per step.
+/// Processes side by side: `reproduce.jobs`, 0 = one per core.
+fn job_slots(cfg: &Config) -> usize {
+    match cfg.reproduce.jobs {
+        0 => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        n => n,
+    }
+}
+
+/// Run the plan with the `lcdrive` binary `exe`, up to `reproduce.jobs` processes at a time: a
+/// step starts once every step it needs has succeeded (the pictures and the report once every
+/// earlier step has finished), earlier steps first. `progress` receives one line per step.
 pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)) -> Result<Vec<Outcome>> {
     let steps = plan(cfg, a)?;
+    for (i, st) in steps.iter().enumerate() {
+        for need in &st.needs {
+            if !steps[..i].iter().any(|e| &e.name == need) {
+                bail!("plan: step {} needs {need}, which is not an earlier step", st.name);
+            }
+        }
+    }
     std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let tpath = a.out.join("timings.json");
     let old = if tpath.exists() { Timings::read(&tpath)? } else { Timings::default() };
-    let mut timings = Timings::default();
+    let slots = job_slots(cfg);
+    let threads = std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    // Fixed per process (not per moment), so a step's numerics do not depend on what ran beside it.
+    let per_process = |st: &Step| (threads / slots.max(st.commands.len())).max(1);
+    let n = steps.len();
+    // Per step: None = not finished; Some(time) once it has a status.
+    let mut results: Vec<Option<StepTime>> = vec![None; n];
+    let mut started = vec![false; n];
     let mut ok: Vec<String> = Vec::new();
     let mut ran_any = false;
-    let mut outcomes = Vec::new();
+    let mut failure: Option<anyhow::Error> = None;
     let t_job = Instant::now();
-    for (i, st) in steps.iter().enumerate() {
-        let tag = format!("[{:>2}/{}] {}", i + 1, steps.len(), st.name);
-        let previous = old.steps.iter().find(|t| t.name == st.name);
-        let missing: Vec<&String> = st.needs.iter().filter(|n| !ok.contains(n)).collect();
-        let (status, seconds) = if !missing.is_empty() {
-            let names: Vec<&str> = missing.iter().map(|s| s.as_str()).collect();
-            (format!("skipped: needs {}", names.join(", ")), 0.0)
-        } else if st.done.is_done()? && !(st.refresh && ran_any) {
-            ok.push(st.name.clone());
-            ("done earlier".to_string(), previous.map(|p| p.seconds).unwrap_or(0.0))
-        } else {
-            let log = a.out.join("logs").join(format!("{}.log", st.name));
-            let t = Instant::now();
-            match run_commands(exe, st, &log) {
-                Ok(()) => {
-                    if !st.done.is_done()? {
-                        bail!("step {}: finished but its artefact is missing ({:?})", st.name, st.done);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<()>, f64)>();
+    let mut busy = 0usize;
+    let write_timings = |results: &[Option<StepTime>], wall: f64| -> Result<()> {
+        // Steps not reached yet keep their earlier entries, so the file always lists the plan.
+        let steps: Vec<StepTime> = steps
+            .iter()
+            .zip(results)
+            .filter_map(|(st, r)| r.clone().or_else(|| old.steps.iter().find(|o| o.name == st.name).cloned()))
+            .collect();
+        Timings { steps, wall_seconds: old.wall_seconds + wall }.write(&tpath)
+    };
+    let mut finish =
+        |i: usize, status: String, seconds: f64, results: &mut Vec<Option<StepTime>>| -> Result<()> {
+            let st = &steps[i];
+            progress(&format!("[{:>2}/{}] {}: {status} ({seconds:.1} s)", i + 1, n, st.name));
+            results[i] = Some(StepTime { name: st.name.clone(), group: st.group.clone(), seconds, status });
+            // Only invocations that did work add to the wall time (a rerun that skips everything
+            // leaves the file, and so the report, untouched).
+            let worked =
+                results.iter().flatten().any(|r| r.status == "ran" || r.status.starts_with("unavailable"));
+            write_timings(results, if worked { t_job.elapsed().as_secs_f64() } else { 0.0 })
+        };
+    std::thread::scope(|scope| -> Result<()> {
+        loop {
+            // Start (or settle without running) every step that can go now, in plan order.
+            let mut progressed = true;
+            while progressed && failure.is_none() {
+                progressed = false;
+                for i in 0..n {
+                    if started[i] {
+                        continue;
                     }
+                    let st = &steps[i];
+                    let earlier_pending =
+                        started[..i].iter().zip(&results[..i]).any(|(&s, r)| !s || r.is_none());
+                    if st.refresh && earlier_pending {
+                        continue;
+                    }
+                    let finished = |name: &String| {
+                        steps.iter().zip(&results).any(|(s, r)| &s.name == name && r.is_some())
+                    };
+                    if !st.needs.iter().all(finished) {
+                        continue;
+                    }
+                    let missing: Vec<&str> =
+                        st.needs.iter().filter(|x| !ok.contains(x)).map(|x| x.as_str()).collect();
+                    if !missing.is_empty() {
+                        started[i] = true;
+                        finish(i, format!("skipped: needs {}", missing.join(", ")), 0.0, &mut results)?;
+                        progressed = true;
+                        continue;
+                    }
+                    if st.done.is_done()? && !(st.refresh && ran_any) {
+                        started[i] = true;
+                        ok.push(st.name.clone());
+                        let prev = old.steps.iter().find(|t| t.name == st.name).map(|p| p.seconds);
+                        finish(i, "done earlier".into(), prev.unwrap_or(0.0), &mut results)?;
+                        progressed = true;
+                        continue;
+                    }
+                    let need = st.commands.len().min(slots).max(1);
+                    // A step wider than the free slots waits, unless nothing runs (it could never start).
+                    if busy > 0 && busy + need > slots {
+                        continue;
+                    }
+                    started[i] = true;
+                    busy += need;
+                    let log = a.out.join("logs").join(format!("{}.log", st.name));
+                    let tx = tx.clone();
+                    let threads = per_process(st);
+                    scope.spawn(move || {
+                        let t = Instant::now();
+                        let r = run_commands(exe, st, &log, threads);
+                        let _ = tx.send((i, r, t.elapsed().as_secs_f64()));
+                    });
+                    progressed = true;
+                }
+            }
+            if busy == 0 {
+                return Ok(());
+            }
+            let (i, r, secs) = rx.recv().expect("a running step reports back");
+            let st = &steps[i];
+            busy -= st.commands.len().min(slots).max(1);
+            match r.and_then(|()| match st.done.is_done()? {
+                true => Ok(()),
+                false => bail!("step {}: finished but its artefact is missing ({:?})", st.name, st.done),
+            }) {
+                Ok(()) => {
                     ok.push(st.name.clone());
                     ran_any = true;
-                    ("ran".to_string(), t.elapsed().as_secs_f64())
+                    finish(i, "ran".into(), secs, &mut results)?;
                 }
                 Err(e) if st.optional => {
                     let first = format!("{e:#}");
                     let why = first.lines().last().unwrap_or("").trim().to_string();
-                    (format!("unavailable: {why}"), t.elapsed().as_secs_f64())
+                    finish(i, format!("unavailable: {why}"), secs, &mut results)?;
                 }
+                // Let the running steps finish (their work is kept), start nothing new.
                 Err(e) => {
-                    timings.write(&tpath)?;
-                    return Err(e.context(format!("step {} failed", st.name)));
+                    failure.get_or_insert(e.context(format!("step {} failed", st.name)));
                 }
             }
-        };
-        progress(&format!("{tag}: {status} ({seconds:.1} s)"));
-        timings.steps.push(StepTime {
-            name: st.name.clone(),
-            group: st.group.clone(),
-            seconds,
-            status: status.clone(),
-        });
-        // Later steps' entries keep their earlier times until they are reached.
-        let mut merged = timings.clone();
-        merged
-            .steps
-            .extend(old.steps.iter().filter(|o| !steps[..=i].iter().any(|s| s.name == o.name)).cloned());
-        merged.write(&tpath)?;
-        outcomes.push(Outcome { name: st.name.clone(), status, seconds });
+        }
+    })?;
+    if let Some(e) = failure {
+        return Err(e);
     }
     progress(&format!(
-        "job finished in {:.1} s; report: {}",
+        "job finished in {:.1} s ({slots} processes side by side); report: {}",
         t_job.elapsed().as_secs_f64(),
         a.out.join("RESULTS.md").display()
     ));
-    Ok(outcomes)
+    Ok(steps
+        .iter()
+        .zip(results)
+        .filter_map(|(st, r)| {
+            r.map(|t| Outcome { name: st.name.clone(), status: t.status, seconds: t.seconds })
+        })
+        .collect())
 }
 
 /// The plan as shell lines (`lcdrive reproduce --dry-run`).

@@ -21,6 +21,8 @@ const SETS: &[&str] = &[
     "reproduce.eval_shards=2",
     "reproduce.latency_clips=2",
     "reproduce.viz_per_scenario=1",
+    // Two processes side by side: the scheduler must respect every step's needs.
+    "reproduce.jobs=2",
 ];
 
 fn job(out: &Path) -> String {
@@ -113,4 +115,19 @@ fn main_job_runs_resumes_and_reports_every_row() {
     let timings: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
     assert_eq!(timings["steps"].as_array().unwrap().len(), first.len());
+    // Plan order is kept in the file whatever order the steps finished in.
+    let names: Vec<&str> =
+        timings["steps"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
+    let plan: Vec<&str> = first.iter().map(|(n, _)| n.as_str()).collect();
+    let mut sorted_plan = plan.clone();
+    sorted_plan.sort();
+    let mut sorted_names = names.clone();
+    sorted_names.sort();
+    assert_eq!(sorted_names, sorted_plan);
+    assert_eq!(names[0], "synth");
+    assert_eq!(*names.last().unwrap(), "report");
+    // The job's wall time is recorded and, with steps side by side, is at most their sum.
+    let wall = timings["wall_seconds"].as_f64().unwrap();
+    let sum: f64 = timings["steps"].as_array().unwrap().iter().map(|t| t["seconds"].as_f64().unwrap()).sum();
+    assert!(wall > 0.0 && wall <= sum * 1.05 + 1.0, "wall {wall} s vs sum {sum} s");
 }

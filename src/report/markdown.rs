@@ -398,7 +398,15 @@ fn timings_section(t: &Timings) -> String {
         *by_group.entry(st.group.clone()).or_default() += st.seconds;
     }
     let total: f64 = t.steps.iter().map(|x| x.seconds).sum();
-    let _ = writeln!(s, "| **total** | **{total:.1}** ({:.1} min) | |", total / 60.0);
+    let _ = writeln!(s, "| **sum of the steps** | **{total:.1}** ({:.1} min) | |", total / 60.0);
+    if t.wall_seconds > 0.0 {
+        let _ = writeln!(
+            s,
+            "| **job wall time** | **{:.1}** ({:.1} min) | steps side by side |",
+            t.wall_seconds,
+            t.wall_seconds / 60.0
+        );
+    }
     s.push_str("\nBy stage: ");
     let parts: Vec<String> = by_group.iter().map(|(g, x)| format!("{g} {x:.0} s")).collect();
     s.push_str(&parts.join(", "));
@@ -445,12 +453,22 @@ pub fn results_md(
     }
     if let Some(t) = timings {
         let total: f64 = t.steps.iter().map(|x| x.seconds).sum();
-        let _ = writeln!(
-            s,
-            "Produced by `lcdrive reproduce` in {:.1} min of wall time (sum of the steps below, see \
-             \"Wall time\").\n",
-            total / 60.0
-        );
+        if t.wall_seconds > 0.0 {
+            let _ = writeln!(
+                s,
+                "Produced by `lcdrive reproduce` in {:.1} min of wall time (independent steps side by \
+                 side; the steps' own times, see \"Wall time\", sum to {:.1} min).\n",
+                t.wall_seconds / 60.0,
+                total / 60.0
+            );
+        } else {
+            let _ = writeln!(
+                s,
+                "Produced by `lcdrive reproduce` in {:.1} min of wall time (sum of the steps below, see \
+                 \"Wall time\").\n",
+                total / 60.0
+            );
+        }
     }
     s.push_str("## Table 1 — main results\n\n");
     s.push_str(&table1(res));
