@@ -718,10 +718,32 @@ unsafe fn gemm_into(
     rhs_rs: usize,
     rhs_cs: usize,
 ) {
+    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, 1.0, gemm_par(m, n, k))
+}
+
+/// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` (strided, row-major `dst`) through gemm.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    acc: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+    beta: f32,
+    par: Parallelism,
+) {
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
+        // An empty product: the (unzeroed) output rows are zero.
         if !acc {
             for i in 0..m {
                 std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
@@ -744,11 +766,11 @@ unsafe fn gemm_into(
         rhs_cs as isize,
         rhs_rs as isize,
         1.0,
-        1.0,
+        beta,
         false,
         false,
         false,
-        gemm_par(m, n, k),
+        par,
     )
 }
 
@@ -1235,39 +1257,7 @@ unsafe fn mm(
     rhs_cs: usize,
     beta: f32,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        // An empty product: the (unzeroed) output rows are zero.
-        if !acc {
-            for i in 0..m {
-                std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
-            }
-        }
-        return;
-    }
-    gemm::gemm(
-        m,
-        n,
-        k,
-        dst,
-        1,
-        dst_rs as isize,
-        acc,
-        lhs,
-        lhs_cs as isize,
-        lhs_rs as isize,
-        rhs,
-        rhs_cs as isize,
-        rhs_rs as isize,
-        1.0,
-        beta,
-        false,
-        false,
-        false,
-        Parallelism::None,
-    )
+    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, beta, Parallelism::None)
 }
 
 /// Masked softmax of the rows of `s` (row stride `rs`), rows `i0..`, `nk` computed columns.
