@@ -1,52 +1,16 @@
 //! Stage 0 (none, lwm0) and Stage 1 (latent) end to end on `configs/tiny.toml`, through the
 //! library: losses fall, LWM_0 prediction improves, the proposal bank is built once and reused;
 //! then Stage 2 (GRPO) from the Stage-1 run, whose directory then holds the whole model.
+mod common;
+
 use std::path::Path;
+
+use common::{dataset, losses};
 
 use lcdrive::codebook::{training_deltas, Codebook};
 use lcdrive::config::Config;
-use lcdrive::data::fixtures::toy_clip;
-use lcdrive::data::{Clip, Manifest, ShardWriter};
 use lcdrive::model::sequence::Variant;
 use lcdrive::train::stages::{load_run, run_grpo, run_sft, GrpoArgs, RunInfo, SftArgs};
-
-fn clips(prefix: &str, n: usize) -> Vec<Clip> {
-    (0..n)
-        .map(|i| {
-            let speed = 2.0 + (i % 7) as f32 * 1.5;
-            let yaw_rate = ((i % 5) as f32 - 2.0) * 0.05;
-            let mut c = toy_clip(&format!("{prefix}{i}"), speed, yaw_rate, Some((1, 20, 32)));
-            // Make the pictures depend on the motion so there is something to learn from them.
-            if let Some(cam) = c.cameras.as_mut() {
-                for (k, p) in cam.pixels.iter_mut().enumerate() {
-                    *p = ((k as f32 * 0.37 + speed * 20.0 + yaw_rate * 300.0) as u32 % 256) as u8;
-                }
-            }
-            c
-        })
-        .collect()
-}
-
-fn dataset(dir: &Path) {
-    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec!["wide".into(), "tele".into()]);
-    for (split, n) in [("train", 24), ("val", 8)] {
-        let mut w = ShardWriter::new(dir, split);
-        w.write(&clips(split, n)).unwrap();
-        let (s, info) = w.finish();
-        m.splits.insert(s, info);
-    }
-    m.write(dir).unwrap();
-}
-
-fn losses(run: &Path, key: &str) -> Vec<f64> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter_map(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64())
-        })
-        .collect()
-}
 
 #[test]
 fn stages_0_1_2_train_and_reuse_the_bank() {

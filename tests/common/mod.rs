@@ -1,0 +1,52 @@
+//! The toy dataset the end-to-end training tests share: 24 train / 8 val clips with cameras whose
+//! pixels depend on the motion, and a rationale per clip (for Text CoT).
+use std::path::Path;
+
+use lcdrive::data::fixtures::toy_clip;
+use lcdrive::data::{Clip, Manifest, ShardWriter};
+
+pub fn clips(prefix: &str, n: usize) -> Vec<Clip> {
+    (0..n)
+        .map(|i| {
+            let speed = 2.0 + (i % 7) as f32 * 1.5;
+            let yaw_rate = ((i % 5) as f32 - 2.0) * 0.05;
+            let mut c = toy_clip(&format!("{prefix}{i}"), speed, yaw_rate, Some((1, 20, 32)));
+            // Make the pictures depend on the motion so there is something to learn from them.
+            if let Some(cam) = c.cameras.as_mut() {
+                for (k, p) in cam.pixels.iter_mut().enumerate() {
+                    *p = ((k as f32 * 0.37 + speed * 20.0 + yaw_rate * 300.0) as u32 % 256) as u8;
+                }
+            }
+            let side = if yaw_rate > 0.0 { "left" } else { "right" };
+            c.rationale = Some(if yaw_rate == 0.0 {
+                format!("lane ahead is clear, keep lane at about {speed:.0} m/s")
+            } else {
+                format!("road curves {side} ahead, follow it at about {speed:.0} m/s")
+            });
+            c
+        })
+        .collect()
+}
+
+/// Train and val shards plus a manifest under `dir`.
+pub fn dataset(dir: &Path) {
+    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec!["wide".into(), "tele".into()]);
+    for (split, n) in [("train", 24), ("val", 8)] {
+        let mut w = ShardWriter::new(dir, split);
+        w.write(&clips(split, n)).unwrap();
+        let (s, info) = w.finish();
+        m.splits.insert(s, info);
+    }
+    m.write(dir).unwrap();
+}
+
+/// Every value of `key` in the run's metrics.jsonl, in order.
+pub fn losses(run: &Path, key: &str) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64())
+        })
+        .collect()
+}
