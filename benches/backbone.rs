@@ -11,8 +11,8 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use lcdrive::model::decoder::{cross_entropy, Decoder, Qwen3Config};
 use lcdrive::model::sampling::Sampler;
+use lcdrive::nn::params::{seeded_varbuilder, sorted_params};
 use lcdrive::train::optim::{AdamW, AdamWConfig};
-use lcdrive::train::{seeded_varbuilder, sorted_params};
 
 const B: usize = 16;
 const N_EMB: usize = 256;
@@ -52,7 +52,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    lcdrive::model::ops::keep_freed_memory();
+    lcdrive::nn::keep_freed_memory();
     let quick = std::env::args().any(|a| a == "--quick");
     let reps = if quick { 2 } else { 5 };
     let dev = Device::Cpu;

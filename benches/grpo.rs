@@ -14,8 +14,8 @@ use lcdrive::geometry::Pose2;
 use lcdrive::model::sampling::Sampler;
 use lcdrive::model::sequence::Variant;
 use lcdrive::model::vla::{Vla, VlaConfig, VlaSpec};
+use lcdrive::nn::params::seeded_varbuilder;
 use lcdrive::train::grpo::{group_advantages, Grpo, ValSampling};
-use lcdrive::train::seeded_varbuilder;
 
 fn main() -> anyhow::Result<()> {
     let cfg = Config::load(Some(std::path::Path::new("configs/demo.toml")), &[])?;

@@ -14,8 +14,8 @@ use lcdrive::geometry::Pose2;
 use lcdrive::lwm::features::{history_window, Window, WindowBatch};
 use lcdrive::lwm::targets::{action_conditioned_targets, block_windows, BlockRequest};
 use lcdrive::lwm::{LatentWorldModel, PREFIX};
+use lcdrive::nn::params::{seeded_varbuilder, sorted_params};
 use lcdrive::train::optim::{AdamW, AdamWConfig};
-use lcdrive::train::{seeded_varbuilder, sorted_params};
 
 /// The toy clip plus enough moving agents to fill `n` slots.
 fn crowded_clip(id: usize, n: usize) -> Clip {

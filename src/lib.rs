@@ -30,6 +30,7 @@ pub mod fsutil;
 pub mod geometry;
 pub mod lwm;
 pub mod model;
+pub mod nn;
 pub mod report;
 pub mod reproduce;
 pub mod rng;

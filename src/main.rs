@@ -2,7 +2,7 @@
 use clap::Parser;
 
 fn main() {
-    lcdrive::model::ops::keep_freed_memory();
+    lcdrive::nn::keep_freed_memory();
     let cli = lcdrive::cli::Cli::parse();
     if let Err(e) = lcdrive::cli::run(cli) {
         eprintln!("error: {e:#}");

@@ -81,7 +81,7 @@ fn stages_0_1_2_train_and_reuse_the_bank() {
     let (m2, _, _) = load_run(&s2, &candle_core::Device::Cpu).unwrap();
     let (m1, _, _) = load_run(&s1, &candle_core::Device::Cpu).unwrap();
     let get = |m: &lcdrive::train::stages::Model, prefix: &str| -> Vec<f32> {
-        lcdrive::train::sorted_params(&m.varmap)
+        lcdrive::nn::params::sorted_params(&m.varmap)
             .into_iter()
             .filter(|(n, _)| n.starts_with(prefix))
             .flat_map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())

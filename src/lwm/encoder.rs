@@ -4,12 +4,13 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
 use super::features::{WindowBatch, FEATS, WINDOW};
-use super::layers::{CrossAttention, Dense, Mlp, Norm, EMB_INIT};
+use super::layers::{CrossAttention, Mlp, Norm, EMB_INIT};
 use crate::config::LwmConfig;
 use crate::data::AgentClass;
+use crate::nn::Linear;
 
 pub struct AgentEncoder {
-    input: Dense,
+    input: Linear,
     /// Learned timestep embedding `[WINDOW, d]`, added along the temporal axis.
     time: Tensor,
     /// Agent-type embedding, shared over timesteps.
@@ -27,7 +28,7 @@ impl AgentEncoder {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.d_lwm;
         Ok(Self {
-            input: Dense::new(FEATS, d, vb.pp("input"))?,
+            input: Linear::kaiming(vb.pp("input"), FEATS, d, true)?,
             time: vb.get_with_hints((WINDOW, d), "time_emb", EMB_INIT)?,
             agent_type: Embedding::new(vb.get_with_hints((AgentClass::COUNT, d), "type_emb", EMB_INIT)?, d),
             blocks: (0..cfg.mlp_blocks)

@@ -1,6 +1,8 @@
 //! Differentiable building blocks of the LWM (no fused candle ops: those drop gradients).
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+use crate::nn::Linear;
 
 /// Small-normal init for embeddings, queries and positional tables (candle's default is N(0, 1)).
 pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
@@ -8,42 +10,6 @@ pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 /// Large negative additive bias for masked keys: exp underflows to exactly 0 next to any unmasked
 /// key, and stays finite (no NaN) when a row is fully masked.
 const MASKED: f64 = -1e9;
-
-/// A linear layer applied to the last axis of any-rank input as ONE 2-D matmul (candle's
-/// `Linear` runs rank-3/4 input as batched matmuls against a broadcast weight: 1.3× slower
-/// forward + backward on the [B, N, T, d] agent features, BENCHMARKS.md).
-#[derive(Debug, Clone)]
-pub struct Dense(Linear);
-
-impl Dense {
-    pub fn new(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self(candle_nn::linear(i, o, vb)?))
-    }
-
-    /// Near-zero weights and zero bias: an output layer that starts as (almost) the identity
-    /// correction, yet passes gradient upstream from the first step.
-    pub fn new_small(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
-        let w = vb.get_with_hints((o, i), "weight", Init::Randn { mean: 0.0, stdev: 1e-3 })?;
-        let b = vb.get_with_hints(o, "bias", Init::Const(0.0))?;
-        Ok(Self(Linear::new(w, Some(b))))
-    }
-
-    pub fn new_no_bias(i: usize, o: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self(candle_nn::linear_no_bias(i, o, vb)?))
-    }
-}
-
-impl Module for Dense {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let dims = x.dims();
-        let i = dims[dims.len() - 1];
-        let rows = x.elem_count() / i.max(1);
-        let y = self.0.forward(&x.reshape((rows, i))?)?;
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("rank ≥ 1") = y.dim(1)?;
-        y.reshape(out)
-    }
-}
 
 /// LayerNorm through `layer_norm_slow` (the fused `LayerNorm::forward` has no backward).
 #[derive(Debug, Clone)]
@@ -72,16 +38,16 @@ impl Module for Norm {
 #[derive(Debug, Clone)]
 pub struct Mlp {
     norm: Norm,
-    fc1: Dense,
-    fc2: Dense,
+    fc1: Linear,
+    fc2: Linear,
 }
 
 impl Mlp {
     pub fn new(d: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             norm: Norm::new(d, vb.pp("norm"))?,
-            fc1: Dense::new(d, hidden, vb.pp("fc1"))?,
-            fc2: Dense::new(hidden, d, vb.pp("fc2"))?,
+            fc1: Linear::kaiming(vb.pp("fc1"), d, hidden, true)?,
+            fc2: Linear::kaiming(vb.pp("fc2"), hidden, d, true)?,
         })
     }
 }
@@ -95,22 +61,22 @@ impl Module for Mlp {
 /// Multi-head cross-attention with an additive key mask.
 #[derive(Debug, Clone)]
 pub struct CrossAttention {
-    q: Dense,
-    k: Dense,
-    v: Dense,
-    o: Dense,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
     heads: usize,
 }
 
 impl CrossAttention {
     pub fn new(d: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            q: Dense::new(d, d, vb.pp("q"))?,
+            q: Linear::kaiming(vb.pp("q"), d, d, true)?,
             // No key bias: it shifts every score of a query equally, so softmax cancels it and it
             // could never receive a gradient.
-            k: Dense::new_no_bias(d, d, vb.pp("k"))?,
-            v: Dense::new(d, d, vb.pp("v"))?,
-            o: Dense::new(d, d, vb.pp("o"))?,
+            k: Linear::kaiming(vb.pp("k"), d, d, false)?,
+            v: Linear::kaiming(vb.pp("v"), d, d, true)?,
+            o: Linear::kaiming(vb.pp("o"), d, d, true)?,
             heads,
         })
     }

@@ -57,7 +57,7 @@ impl LatentWorldModel {
     /// it). Its variables stay trainable (Stage 1 keeps optimising them).
     pub fn load(dir: &Path, varmap: &VarMap, dev: &Device) -> Result<Self> {
         let cfg = Self::load_config(dir)?;
-        let model = Self::new(&cfg, crate::train::seeded_varbuilder(varmap, 0, dev).pp(PREFIX))?;
+        let model = Self::new(&cfg, crate::nn::params::seeded_varbuilder(varmap, 0, dev).pp(PREFIX))?;
         Self::load_weights(dir, varmap)?;
         Ok(model)
     }
@@ -72,13 +72,13 @@ impl LatentWorldModel {
     /// Fill the `lwm.*` variables of `varmap` (an LWM built under [`PREFIX`], possibly inside a
     /// larger model) from `dir`.
     pub fn load_weights(dir: &Path, varmap: &VarMap) -> Result<()> {
-        crate::train::load_params(&dir.join(WEIGHTS_FILE), &lwm_params(varmap)).map(|_| ())
+        crate::nn::params::load_params(&dir.join(WEIGHTS_FILE), &lwm_params(varmap)).map(|_| ())
     }
 
     /// Save the `lwm.*` variables of `varmap` (names without the prefix) and the config, atomically.
     pub fn save(&self, dir: &Path, varmap: &VarMap) -> Result<()> {
         let meta = std::collections::HashMap::from([("format".to_string(), "lcdrive-lwm-1".to_string())]);
-        crate::train::save_params(&dir.join(WEIGHTS_FILE), &lwm_params(varmap), &meta)?;
+        crate::nn::params::save_params(&dir.join(WEIGHTS_FILE), &lwm_params(varmap), &meta)?;
         crate::fsutil::atomic_write(
             &dir.join(CONFIG_FILE),
             serde_json::to_string_pretty(&self.cfg)?.as_bytes(),
@@ -87,9 +87,9 @@ impl LatentWorldModel {
 }
 
 /// The LWM's variables in `varmap`, sorted, with the `lwm.` prefix stripped.
-pub fn lwm_params(varmap: &VarMap) -> crate::train::Params {
+pub fn lwm_params(varmap: &VarMap) -> crate::nn::params::Params {
     let pre = format!("{PREFIX}.");
-    crate::train::sorted_params(varmap)
+    crate::nn::params::sorted_params(varmap)
         .into_iter()
         .filter_map(|(n, v)| n.strip_prefix(&pre).map(|s| (s.to_string(), v)))
         .collect()

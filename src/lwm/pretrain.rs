@@ -17,7 +17,7 @@ use anyhow::{bail, Result};
 use candle_core::{Device, Module, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
 
-use super::layers::Dense;
+use crate::nn::Linear;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -27,8 +27,8 @@ use super::{LatentWorldModel, PREFIX};
 use crate::config::{Config, LwmConfig};
 use crate::data::clip::{Clip, DT, T0};
 use crate::geometry::Pose2;
+use crate::nn::params::{seeded_varbuilder, sorted_params};
 use crate::train::runner::{self, Runner};
-use crate::train::{seeded_varbuilder, sorted_params};
 
 /// Windows per clip: ending at t0, t0 + 1 s, t0 + 2 s, t0 + 3 s.
 pub const ANCHORS: usize = 4;
@@ -112,12 +112,12 @@ pub fn forecast_sample(clip: &Clip, anchor: usize, n: usize, h: usize) -> Foreca
 /// The forecasting head: per agent, its token plus a context vector from the LWM tokens; for the
 /// ego, its own recent poses plus the same context. Outputs corrections to constant velocity.
 pub struct ForecastHead {
-    ctx: Dense,
-    agent1: Dense,
-    agent2: Dense,
-    ego_in: Dense,
-    ego1: Dense,
-    ego2: Dense,
+    ctx: Linear,
+    agent1: Linear,
+    agent2: Linear,
+    ego_in: Linear,
+    ego1: Linear,
+    ego2: Linear,
     horizon: usize,
 }
 
@@ -125,12 +125,12 @@ impl ForecastHead {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (d, h) = (cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult);
         Ok(Self {
-            ctx: Dense::new(cfg.queries * d, d, vb.pp("ctx"))?,
-            agent1: Dense::new(2 * d, h, vb.pp("agent1"))?,
-            agent2: Dense::new_small(h, 2 * cfg.horizon, vb.pp("agent2"))?,
-            ego_in: Dense::new(EGO_IN, d, vb.pp("ego_in"))?,
-            ego1: Dense::new(2 * d, h, vb.pp("ego1"))?,
-            ego2: Dense::new_small(h, 2 * cfg.horizon, vb.pp("ego2"))?,
+            ctx: Linear::kaiming(vb.pp("ctx"), cfg.queries * d, d, true)?,
+            agent1: Linear::kaiming(vb.pp("agent1"), 2 * d, h, true)?,
+            agent2: Linear::small(vb.pp("agent2"), h, 2 * cfg.horizon)?,
+            ego_in: Linear::kaiming(vb.pp("ego_in"), EGO_IN, d, true)?,
+            ego1: Linear::kaiming(vb.pp("ego1"), 2 * d, h, true)?,
+            ego2: Linear::small(vb.pp("ego2"), h, 2 * cfg.horizon)?,
             horizon: cfg.horizon,
         })
     }

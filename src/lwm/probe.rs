@@ -8,7 +8,7 @@ use anyhow::Result;
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{VarBuilder, VarMap};
 
-use super::layers::Dense;
+use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use super::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
@@ -17,18 +17,18 @@ use super::LatentWorldModel;
 use crate::config::LwmConfig;
 use crate::data::loader::BatchSampler;
 use crate::geometry::OrientedBox;
+use crate::nn::params::{save_params, seeded_varbuilder, sorted_params};
 use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
-use crate::train::{save_params, seeded_varbuilder, sorted_params};
 
 /// Decoded per agent: x, y, sin ψ, cos ψ, length, width (the encoder's normalisation).
 pub const BOX: usize = 6;
 pub const WEIGHTS_FILE: &str = "probe.safetensors";
 
 pub struct Probe {
-    fc1: Dense,
-    fc2: Dense,
-    boxes: Dense,
-    exists: Dense,
+    fc1: Linear,
+    fc2: Linear,
+    boxes: Linear,
+    exists: Linear,
     agents: usize,
 }
 
@@ -36,10 +36,10 @@ impl Probe {
     pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
         let (i, h, p) = (cfg.queries * cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult, cfg.probe_agents);
         Ok(Self {
-            fc1: Dense::new(i, h, vb.pp("fc1"))?,
-            fc2: Dense::new(h, h, vb.pp("fc2"))?,
-            boxes: Dense::new(h, p * BOX, vb.pp("boxes"))?,
-            exists: Dense::new(h, p, vb.pp("exists"))?,
+            fc1: Linear::kaiming(vb.pp("fc1"), i, h, true)?,
+            fc2: Linear::kaiming(vb.pp("fc2"), h, h, true)?,
+            boxes: Linear::kaiming(vb.pp("boxes"), h, p * BOX, true)?,
+            exists: Linear::kaiming(vb.pp("exists"), h, p, true)?,
             agents: p,
         })
     }

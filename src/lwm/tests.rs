@@ -9,7 +9,7 @@ use super::{LatentWorldModel, PREFIX};
 use crate::config::LwmConfig;
 use crate::data::fixtures::toy_clip;
 use crate::geometry::{deltas, Pose2};
-use crate::train::{seeded_varbuilder, sorted_params};
+use crate::nn::params::{seeded_varbuilder, sorted_params};
 
 fn cfg() -> LwmConfig {
     LwmConfig { d_lwm: 32, agents: 8, queries: 2, mlp_blocks: 2, heads: 4, ..LwmConfig::default() }

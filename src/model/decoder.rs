@@ -7,8 +7,8 @@ use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use super::kv_cache::KvCache;
-use super::ops;
 use super::sampling::Sampler;
+use crate::nn::{self, Linear};
 
 /// Mirrors the fields of HF `Qwen3Config` (`config.json`) that shape the model. Unknown keys in
 /// `config.json` are ignored (HF files carry many).
@@ -104,48 +104,6 @@ impl Qwen3Config {
     }
 }
 
-/// `y = x Wᵀ (+ b)` over the last dimension, for `(…, in)` inputs.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    weight: Tensor,
-    bias: Option<Tensor>,
-}
-
-impl Linear {
-    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool, std: f64) -> Result<Self> {
-        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: std })?;
-        let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?) } else { None };
-        Ok(Self { weight, bias })
-    }
-
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
-    }
-}
-
-impl Linear {
-    /// Several projections of the same input as one matmul: weights (and biases) stacked along
-    /// the outputs, so the result is `[a | b | …]` along the last dimension.
-    pub fn forward_stacked(parts: &[&Linear], x: &Tensor) -> Result<Tensor> {
-        let w = Tensor::cat(&parts.iter().map(|l| &l.weight).collect::<Vec<_>>(), 0)?;
-        let y = ops::linear(x, &w)?;
-        match parts.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
-            Some(b) if !b.is_empty() => y.broadcast_add(&Tensor::cat(&b, 0)?),
-            _ => Ok(y),
-        }
-    }
-}
-
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = ops::linear(x, &self.weight)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
-    }
-}
-
 /// RMSNorm with a learned scale (differentiable fused op).
 #[derive(Debug, Clone)]
 pub struct RmsNorm {
@@ -161,7 +119,7 @@ impl RmsNorm {
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ops::rms_norm(x, &self.weight, self.eps)
+        nn::rms_norm(x, &self.weight, self.eps)
     }
 }
 
@@ -261,8 +219,8 @@ impl SelfAttention {
             let nw = Tensor::cat(&[&self.q_norm.weight, &self.k_norm.weight], 0)?;
             let eps = self.q_norm.eps;
             let wo = self.o_proj.weight();
-            let y = ops::qkv_attention(&qkv, &nw, &rope.cs, wo, self.heads, self.kv_heads, eps, scale)?;
-            return match &self.o_proj.bias {
+            let y = nn::qkv_attention(&qkv, &nw, &rope.cs, wo, self.heads, self.kv_heads, eps, scale)?;
+            return match self.o_proj.bias() {
                 Some(bias) => y.broadcast_add(bias),
                 None => Ok(y),
             };
@@ -271,11 +229,11 @@ impl SelfAttention {
         let q = self.q_proj.forward(x)?.reshape((b, t, self.heads, hd))?;
         let k = self.k_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
         let v = self.v_proj.forward(x)?.reshape((b, t, self.kv_heads, hd))?;
-        let q = ops::rope(&self.q_norm.forward(&q)?, cos, sin)?;
-        let k = ops::rope(&self.k_norm.forward(&k)?, cos, sin)?;
+        let q = nn::rope(&self.q_norm.forward(&q)?, cos, sin)?;
+        let k = nn::rope(&self.k_norm.forward(&k)?, cos, sin)?;
         let (c, layer) = cache;
         let (k, v) = c.append(layer, &k, &v)?;
-        let a = ops::attention(&q, &k, &v, true, scale)?;
+        let a = nn::attention(&q, &k, &v, true, scale)?;
         self.o_proj.forward(&a.reshape((b, t, self.heads * hd))?)
     }
 }
@@ -304,9 +262,9 @@ impl Mlp {
     fn forward(&self, x: &Tensor, stacked: bool) -> Result<Tensor> {
         if stacked {
             let gate_up = Tensor::cat(&[self.gate_proj.weight(), self.up_proj.weight()], 0)?;
-            return ops::swiglu_mlp(x, &gate_up, self.down_proj.weight());
+            return nn::swiglu_mlp(x, &gate_up, self.down_proj.weight());
         }
-        let h = ops::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
+        let h = nn::silu_mul(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
         self.down_proj.forward(&h)
     }
 }
@@ -446,7 +404,7 @@ impl Decoder {
 
     /// Logits over the vocabulary for hidden states `(…, hidden)`.
     pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        ops::linear(h, &self.lm_head)
+        nn::linear(h, &self.lm_head)
     }
 
     /// Autoregressive sampling of `max_new` tokens after `prompt: (B, T)` ids, with a fresh cache.
@@ -481,4 +439,4 @@ impl Decoder {
 }
 
 /// Mean token cross-entropy of `logits: (N, V)` against `targets: (N,)` (differentiable).
-pub use super::ops::cross_entropy;
+pub use crate::nn::cross_entropy;

@@ -247,7 +247,7 @@ pub(crate) mod tests {
     pub(crate) fn tiny() -> Tiny {
         let dev = Device::Cpu;
         let varmap = VarMap::new();
-        let vb = crate::train::seeded_varbuilder(&varmap, 3, &dev);
+        let vb = crate::nn::params::seeded_varbuilder(&varmap, 3, &dev);
         let lcfg =
             LwmConfig { d_lwm: 16, agents: 4, queries: 2, mlp_blocks: 1, heads: 2, ..LwmConfig::default() };
         let mut decoder = crate::model::tests::tiny_decoder_cfg();
@@ -474,7 +474,7 @@ pub(crate) mod tests {
         let mse = (out.lwm_pred.unwrap() - &lwm).unwrap().sqr().unwrap().mean_all().unwrap();
         let loss = (ce + mse).unwrap();
         let grads = loss.backward().unwrap();
-        let params = crate::train::sorted_params(&t.varmap);
+        let params = crate::nn::params::sorted_params(&t.varmap);
         assert!(params.len() > 40, "{} params", params.len());
         let mut missing = Vec::new();
         for (name, v) in &params {

@@ -62,7 +62,7 @@ pub fn read_tensors(dir: &Path, dev: &Device) -> Result<HashMap<String, Tensor>>
 /// Overwrite every variable of `varmap` with the tensor of the same name (cast to the
 /// variable's dtype). Missing names and shape mismatches are errors naming `origin`.
 pub fn load_into_varmap(varmap: &VarMap, tensors: &HashMap<String, Tensor>, origin: &str) -> Result<()> {
-    for (name, var) in crate::train::sorted_params(varmap) {
+    for (name, var) in crate::nn::params::sorted_params(varmap) {
         let t = tensors.get(&name).with_context(|| format!("{origin}: tensor `{name}` is missing"))?;
         if t.shape() != var.shape() {
             bail!("{origin}: tensor `{name}` has shape {:?}, the config expects {:?}", t.dims(), var.dims());
@@ -74,7 +74,7 @@ pub fn load_into_varmap(varmap: &VarMap, tensors: &HashMap<String, Tensor>, orig
 
 /// Write `config` (plus `model_type`/`architectures`) and every variable of `varmap` to `dir`.
 pub fn save_dir(dir: &Path, config: serde_json::Value, varmap: &VarMap) -> Result<()> {
-    let vars = crate::train::sorted_params(varmap);
+    let vars = crate::nn::params::sorted_params(varmap);
     let tensors: Vec<(String, Tensor)> = vars.into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
     let bytes = safetensors::tensor::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None)
         .context("serialising safetensors")?;
@@ -96,7 +96,7 @@ pub fn load_decoder(dir: &Path, dev: &Device) -> Result<(Decoder, VarMap)> {
     let cfg: Qwen3Config = read_config(dir)?;
     cfg.validate().with_context(|| format!("{}", dir.join("config.json").display()))?;
     let varmap = VarMap::new();
-    let dec = Decoder::new(&cfg, crate::train::seeded_varbuilder(&varmap, 0, dev))?;
+    let dec = Decoder::new(&cfg, crate::nn::params::seeded_varbuilder(&varmap, 0, dev))?;
     load_into_varmap(&varmap, &read_tensors(dir, dev)?, &dir.display().to_string())?;
     Ok((dec, varmap))
 }
@@ -110,7 +110,7 @@ pub fn load_vit(dir: &Path, dev: &Device) -> Result<(Vit, VarMap)> {
     let cfg: Dinov2Config = read_config(dir)?;
     cfg.validate().with_context(|| format!("{}", dir.join("config.json").display()))?;
     let varmap = VarMap::new();
-    let vit = Vit::new(&cfg, crate::train::seeded_varbuilder(&varmap, 0, dev))?;
+    let vit = Vit::new(&cfg, crate::nn::params::seeded_varbuilder(&varmap, 0, dev))?;
     load_into_varmap(&varmap, &read_tensors(dir, dev)?, &dir.display().to_string())?;
     Ok((vit, varmap))
 }
@@ -135,7 +135,7 @@ pub fn load_any(dir: &Path, dev: &Device) -> Result<HfModel> {
 }
 
 fn count(varmap: &VarMap) -> usize {
-    crate::train::sorted_params(varmap).iter().map(|(_, v)| v.elem_count()).sum()
+    crate::nn::params::sorted_params(varmap).iter().map(|(_, v)| v.elem_count()).sum()
 }
 
 /// A readable summary of an HF directory: its model type, the config as parsed, parameters.
@@ -212,14 +212,14 @@ pub fn build_backbone(cfg: &crate::config::ModelConfig, seed: u64) -> Result<Bac
         Some(d) => load_vit(d, &dev)?,
         None => {
             let vm = VarMap::new();
-            (Vit::new(&cfg.vit, crate::train::seeded_varbuilder(&vm, seed, &dev))?, vm)
+            (Vit::new(&cfg.vit, crate::nn::params::seeded_varbuilder(&vm, seed, &dev))?, vm)
         }
     };
     let (decoder, decoder_vars) = match &cfg.decoder_hf_dir {
         Some(d) => load_decoder(d, &dev)?,
         None => {
             let vm = VarMap::new();
-            (Decoder::new(&cfg.decoder, crate::train::seeded_varbuilder(&vm, seed, &dev))?, vm)
+            (Decoder::new(&cfg.decoder, crate::nn::params::seeded_varbuilder(&vm, seed, &dev))?, vm)
         }
     };
     Ok(Backbone { vit, decoder, vit_vars, decoder_vars })

@@ -14,19 +14,18 @@
 //! - [`vit::Vit`]: `forward(pixel_values (B, 3, H, W))` → `(B, 1 + registers + patches, hidden)`
 //!   after the final LayerNorm (HF `last_hidden_state`).
 //! - [`inputs`]: camera batches and egomotion features for the VLA.
-//! - [`sequence`]: token layouts of the VLA (issue #7's piece).
+//! - [`sequence`]: token layouts of the VLA: which slot holds which token.
 //! - [`hf`]: `config.json` + `model.safetensors` in/out under HF names.
-//! - [`ops`]: the fused differentiable ops (RMSNorm, LayerNorm, RoPE, SwiGLU, attention).
 //!
-//! Build trainable models with `crate::train::seeded_varbuilder(&varmap, seed, &dev)`; the
-//! parameters are `crate::train::sorted_params(&varmap)`. Devices: the fused kernels run on CPU f32; other devices/dtypes (CUDA) take the
-//! same functions' composite path, so one code path serves both.
+//! Layers and fused ops come from [`crate::nn`]. Build trainable models with
+//! `nn::params::seeded_varbuilder(&varmap, seed, &dev)`; the parameters are
+//! `nn::params::sorted_params(&varmap)`. Devices: the fused kernels run on CPU f32; other
+//! devices/dtypes (CUDA) take the same functions' composite path, so one code path serves both.
 pub mod decoder;
 pub mod generate;
 pub mod hf;
 pub mod inputs;
 pub mod kv_cache;
-pub mod ops;
 pub mod sampling;
 pub mod sequence;
 pub mod vit;

@@ -143,7 +143,7 @@ fn save_and_reload_gives_identical_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = tiny_decoder_cfg();
     let vm = VarMap::new();
-    let dec = Decoder::new(&cfg, crate::train::seeded_varbuilder(&vm, 7, &Device::Cpu)).unwrap();
+    let dec = Decoder::new(&cfg, crate::nn::params::seeded_varbuilder(&vm, 7, &Device::Cpu)).unwrap();
     hf::save_decoder(dir.path(), &cfg, &vm).unwrap();
     let (dec2, _) = hf::load_decoder(dir.path(), &Device::Cpu).unwrap();
     let ids = Tensor::new(&[[1u32, 5, 7, 2]], &Device::Cpu).unwrap();
@@ -151,27 +151,27 @@ fn save_and_reload_gives_identical_outputs() {
     assert_eq!(max_diff(&a, &dec2.forward_ids(&ids, 0, None).unwrap()), 0.0);
     // Same seed ⇒ same initialisation, regardless of construction order.
     let vm3 = VarMap::new();
-    let dec3 = Decoder::new(&cfg, crate::train::seeded_varbuilder(&vm3, 7, &Device::Cpu)).unwrap();
+    let dec3 = Decoder::new(&cfg, crate::nn::params::seeded_varbuilder(&vm3, 7, &Device::Cpu)).unwrap();
     assert_eq!(max_diff(&a, &dec3.forward_ids(&ids, 0, None).unwrap()), 0.0);
     assert_eq!(cfg.num_parameters(), vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>());
     let vcfg = tiny_vit_cfg();
     let vm = VarMap::new();
-    Vit::new(&vcfg, crate::train::seeded_varbuilder(&vm, 1, &Device::Cpu)).unwrap();
+    Vit::new(&vcfg, crate::nn::params::seeded_varbuilder(&vm, 1, &Device::Cpu)).unwrap();
     assert_eq!(vcfg.num_parameters(), vm.all_vars().iter().map(|v| v.elem_count()).sum::<usize>());
 }
 
 /// A tiny VLA-like model: ViT tokens → linear adapter → decoder prefix, then token ids.
 struct Tiny {
     vit: Vit,
-    adapter: decoder::Linear,
+    adapter: crate::nn::Linear,
     dec: Decoder,
 }
 
 impl Tiny {
     fn new(vm: &VarMap, seed: u64) -> Self {
-        let vb = crate::train::seeded_varbuilder(vm, seed, &Device::Cpu);
+        let vb = crate::nn::params::seeded_varbuilder(vm, seed, &Device::Cpu);
         let vit = Vit::new(&tiny_vit_cfg(), vb.pp("vit")).unwrap();
-        let adapter = decoder::Linear::new(vb.pp("adapter"), 24, 32, true, 0.1).unwrap();
+        let adapter = crate::nn::Linear::new(vb.pp("adapter"), 24, 32, true, 0.1).unwrap();
         let dec = Decoder::new(&tiny_decoder_cfg(), vb.pp("decoder")).unwrap();
         Self { vit, adapter, dec }
     }
@@ -207,7 +207,7 @@ fn every_parameter_of_vit_and_decoder_gets_a_gradient() {
     let m = Tiny::new(&vm, 3);
     let (px, ids) = batch();
     let grads = m.loss(&px, &ids).backward().unwrap();
-    let vars = crate::train::sorted_params(&vm);
+    let vars = crate::nn::params::sorted_params(&vm);
     assert!(vars.len() > 40, "{} vars", vars.len());
     for (name, v) in vars {
         let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
@@ -221,7 +221,8 @@ fn tiny_vit_plus_decoder_overfits_a_batch() {
     let vm = VarMap::new();
     let m = Tiny::new(&vm, 5);
     let (px, ids) = batch();
-    let vars: Vec<candle_core::Var> = crate::train::sorted_params(&vm).into_iter().map(|(_, v)| v).collect();
+    let vars: Vec<candle_core::Var> =
+        crate::nn::params::sorted_params(&vm).into_iter().map(|(_, v)| v).collect();
     let mut opt = candle_nn::AdamW::new(
         vars,
         candle_nn::ParamsAdamW { lr: 1e-2, weight_decay: 0.0, ..Default::default() },
@@ -241,8 +242,8 @@ fn tiny_vit_plus_decoder_overfits_a_batch() {
 #[test]
 fn generation_is_seeded_and_greedy_matches_argmax() {
     let vm = VarMap::new();
-    let dec =
-        Decoder::new(&tiny_decoder_cfg(), crate::train::seeded_varbuilder(&vm, 11, &Device::Cpu)).unwrap();
+    let dec = Decoder::new(&tiny_decoder_cfg(), crate::nn::params::seeded_varbuilder(&vm, 11, &Device::Cpu))
+        .unwrap();
     let prompt = Tensor::new(&[[1u32, 2, 3], [4, 5, 6]], &Device::Cpu).unwrap();
     let (g, _) = dec.generate(&prompt, 5, &mut sampling::Sampler::greedy()).unwrap();
     // Greedy continuation equals repeated argmax over full forwards.

@@ -5,8 +5,8 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::decoder::Linear;
-use super::ops;
+use crate::nn;
+use crate::nn::Linear;
 
 /// Mirrors HF `Dinov2Config` (and `Dinov2WithRegistersConfig`'s `num_register_tokens`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -126,7 +126,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        ops::layer_norm(x, &self.weight, &self.bias, self.eps)
+        nn::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -172,7 +172,7 @@ impl Module for Block {
         let hd = d / self.heads;
         let h = self.norm1.forward(x)?;
         let split = |l: &Linear| l.forward(&h)?.reshape((b, t, self.heads, hd));
-        let a = ops::attention(
+        let a = nn::attention(
             &split(&self.query)?,
             &split(&self.key)?,
             &split(&self.value)?,
@@ -181,7 +181,7 @@ impl Module for Block {
         )?;
         let a = self.dense.forward(&a.reshape((b, t, d))?)?;
         let x = (x + a.broadcast_mul(&self.scale1)?)?;
-        let h = self.fc2.forward(&ops::gelu(&self.fc1.forward(&self.norm2.forward(&x)?)?)?)?;
+        let h = self.fc2.forward(&nn::gelu(&self.fc1.forward(&self.norm2.forward(&x)?)?)?)?;
         x + h.broadcast_mul(&self.scale2)?
     }
 }

@@ -16,9 +16,10 @@ use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::decoder::{Decoder, Linear, Qwen3Config};
+use super::decoder::{Decoder, Qwen3Config};
 use super::sequence::{Layout, LayoutSpec, LwmRef, Slot, Variant, Vocab};
 use super::vit::{Dinov2Config, Vit};
+use crate::nn::Linear;
 
 /// The VLA's own knobs (the backbone shapes come from `[model]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

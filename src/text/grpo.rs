@@ -279,7 +279,7 @@ mod tests {
             adv.iter().enumerate().map(|(i, a)| a + if i % 2 == 0 { 0.5 } else { -0.5 }).collect();
         let (loss, _) = obj.learn(&clips, &rs, &adv).unwrap();
         let grads = loss.backward().unwrap();
-        let missing: Vec<String> = crate::train::sorted_params(&t.varmap)
+        let missing: Vec<String> = crate::nn::params::sorted_params(&t.varmap)
             .into_iter()
             .filter(|(n, _)| !n.starts_with("vla.lwm_"))
             .filter(|(_, v)| {

@@ -35,7 +35,7 @@ pub(crate) struct Tiny {
 pub(crate) fn tiny() -> Tiny {
     let dev = Device::Cpu;
     let varmap = VarMap::new();
-    let vb = crate::train::seeded_varbuilder(&varmap, 5, &dev);
+    let vb = crate::nn::params::seeded_varbuilder(&varmap, 5, &dev);
     let mut decoder = crate::model::tests::tiny_decoder_cfg();
     decoder.max_position_embeddings = 256;
     let spec = VlaSpec {
@@ -83,7 +83,7 @@ fn text_sft_reaches_every_parameter() {
     let lp = target_logp(&t.vla, &f, &[&c0, &c1], 1.0).unwrap();
     let loss = (lp.codes.mean_all().unwrap() + lp.text.unwrap().mean_all().unwrap()).unwrap().neg().unwrap();
     let grads = loss.backward().unwrap();
-    let params: Vec<_> = crate::train::sorted_params(&t.varmap)
+    let params: Vec<_> = crate::nn::params::sorted_params(&t.varmap)
         .into_iter()
         .filter(|(n, _)| !n.starts_with("vla.lwm_"))
         .collect();

@@ -9,7 +9,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use super::Params;
+use crate::nn::params::Params;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AdamWConfig {
@@ -149,13 +149,16 @@ impl AdamW {
             ("step".to_string(), self.step.to_string()),
             ("optimizer".to_string(), "adamw".to_string()),
         ]);
-        crate::fsutil::atomic_write(path, &super::safetensors_bytes(&self.state_tensors(""), &meta)?)
+        crate::fsutil::atomic_write(
+            path,
+            &crate::nn::params::safetensors_bytes(&self.state_tensors(""), &meta)?,
+        )
     }
 
     /// Restore what [`AdamW::save`] wrote.
     pub fn load(&mut self, path: &Path) -> Result<()> {
         let dev = self.params.first().map(|p| p.1.device().clone()).unwrap_or(candle_core::Device::Cpu);
-        let (ts, meta) = super::read_safetensors(path, &dev)?;
+        let (ts, meta) = crate::nn::params::read_safetensors(path, &dev)?;
         let step = meta.get("step").and_then(|s| s.parse::<u64>().ok());
         let step = step.with_context(|| format!("{}: no `step` in the metadata", path.display()))?;
         self.load_state_tensors(&ts, "", step).with_context(|| format!("{}", path.display()))
@@ -318,9 +321,9 @@ mod tests {
             o2.step(&grads_for(&p2, if k % 2 == 0 { &g } else { &g2 }), 0.01, 1.0).unwrap();
         }
         o2.save(&d.path().join("opt.safetensors")).unwrap();
-        super::super::save_params(&d.path().join("p.safetensors"), &p2, &HashMap::new()).unwrap();
+        crate::nn::params::save_params(&d.path().join("p.safetensors"), &p2, &HashMap::new()).unwrap();
         let p3 = mk();
-        super::super::load_params(&d.path().join("p.safetensors"), &p3).unwrap();
+        crate::nn::params::load_params(&d.path().join("p.safetensors"), &p3).unwrap();
         let mut o3 = AdamW::new(p3.clone(), AdamWConfig::default()).unwrap();
         o3.load(&d.path().join("opt.safetensors")).unwrap();
         assert_eq!(o3.step_count(), 2);

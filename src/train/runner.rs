@@ -14,9 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use super::checkpoint::{self, TrainState};
 use super::optim::{AdamW, AdamWConfig, CosineSchedule};
-use super::Params;
 use crate::config::Config;
 use crate::data::loader::BatchSampler;
+use crate::nn::params::Params;
 use crate::rng::{Rng, RngState};
 
 /// Optimisation knobs of one stage.
@@ -382,7 +382,7 @@ mod tests {
         let vm = VarMap::new();
         let w = vm.get((4,), "w", candle_nn::Init::Const(0.0), DType::F32, &Device::Cpu).unwrap();
         let _ = w;
-        let params = crate::train::sorted_params(&vm);
+        let params = crate::nn::params::sorted_params(&vm);
         let w = params[0].1.clone();
         let x: Vec<f32> = (0..64 * 4).map(|i| ((i * 37 % 17) as f32 - 8.0) / 8.0).collect();
         let x = Tensor::from_vec(x, (64, 4), &Device::Cpu).unwrap();

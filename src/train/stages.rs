@@ -16,13 +16,13 @@ use super::bank::{self, BankMeta, Teacher};
 use super::grpo::{Grpo, ValSampling};
 use super::runner::Runner;
 use super::sft::{gt_codes, Sft, Stage1Opts};
-use super::Params;
 use crate::codebook::Codebook;
 use crate::config::Config;
 use crate::data::{Clip, Dataset};
 use crate::lwm::LatentWorldModel;
 use crate::model::sequence::{Layout, Variant};
 use crate::model::vla::{Vla, VlaSpec};
+use crate::nn::params::Params;
 
 /// What a run directory holds, written when the run starts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -95,7 +95,7 @@ pub fn spec(cfg: &Config, codes: usize, images_per_clip: usize, image_hw: (usize
 /// Build a fresh model (seeded init) on `dev`.
 pub fn build(cfg: &Config, spec: &VlaSpec, dev: &Device) -> Result<Model> {
     let varmap = VarMap::new();
-    let vb = crate::train::seeded_varbuilder(&varmap, cfg.seed, dev);
+    let vb = crate::nn::params::seeded_varbuilder(&varmap, cfg.seed, dev);
     let vla = Vla::new(spec, vb.clone())?;
     let lwm = LatentWorldModel::new(&cfg.lwm, vb.pp(crate::lwm::PREFIX))?;
     Ok(Model { varmap, vla, lwm })
@@ -105,7 +105,7 @@ pub fn build(cfg: &Config, spec: &VlaSpec, dev: &Device) -> Result<Model> {
 pub fn load_weights_from_run(varmap: &VarMap, run: &Path, dev: &Device) -> Result<u64> {
     let l = super::checkpoint::load_latest(run, dev)?
         .with_context(|| format!("{}: no checkpoint to load", run.display()))?;
-    for (name, var) in crate::train::sorted_params(varmap) {
+    for (name, var) in crate::nn::params::sorted_params(varmap) {
         let key = format!("model/{name}");
         let t = l.tensors.get(&key).with_context(|| {
             format!("{}: checkpoint has no `{key}` (trained with another model config?)", l.dir.display())
@@ -252,7 +252,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     };
     let lwm_prefix = format!("{}.", crate::lwm::PREFIX);
     let (params, frozen): (Params, Params) =
-        crate::train::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
+        crate::nn::params::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
             if text_tok.is_some() {
                 // The LWM and the VLA's LWM input/head have no part in the text layout.
                 !n.starts_with(&lwm_prefix) && !n.starts_with("vla.lwm_")
@@ -514,7 +514,7 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     // f_phi gets no gradient (LWM positions are fixed inputs); the text layout has no LWM at all.
     let frozen_vla = if variant == Variant::Text { "vla.lwm_" } else { "vla.lwm_head" };
     let (params, frozen): (Params, Params) =
-        crate::train::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
+        crate::nn::params::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
             !n.starts_with(&format!("{}.", crate::lwm::PREFIX)) && !n.starts_with(frozen_vla)
         });
     let stage = format!("2-{}", variant.name());

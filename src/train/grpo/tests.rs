@@ -2,8 +2,8 @@ use super::*;
 use crate::config::Config;
 use crate::model::generate::tests::{tiny, Tiny};
 use crate::model::generate::LwmSource;
+use crate::nn::params::Params;
 use crate::train::runner::{RunConfig, Runner};
-use crate::train::Params;
 use candle_core::DType;
 
 fn val_sampling() -> ValSampling {
@@ -20,7 +20,7 @@ fn grpo<'a>(t: &'a Tiny, variant: Variant, c: GrpoConfig) -> Grpo<'a> {
 
 /// The VLA's parameters (the tiny fixture's varmap also holds the frozen LWM).
 fn vla_params(t: &Tiny) -> Params {
-    crate::train::sorted_params(&t.varmap)
+    crate::nn::params::sorted_params(&t.varmap)
         .into_iter()
         .filter(|(n, _)| !n.starts_with(crate::lwm::PREFIX))
         .collect()
@@ -89,7 +89,7 @@ fn lwm_positions_are_masked_and_every_other_parameter_learns() {
         let lwm_pred = out.lwm_pred.as_ref().expect("latent layout has LWM heads");
         assert!(grads.get(lwm_pred).is_none(), "{source:?}: the loss used f_phi's outputs");
         let mut missing = Vec::new();
-        for (name, v) in crate::train::sorted_params(&t.varmap) {
+        for (name, v) in crate::nn::params::sorted_params(&t.varmap) {
             let got = grads.get(v.as_tensor()).is_some_and(nonzero);
             let frozen = name.starts_with(crate::lwm::PREFIX) || name.starts_with("vla.lwm_head");
             if got == frozen {
@@ -105,7 +105,7 @@ fn kl_is_zero_against_itself_and_positive_against_another_model() {
     let t = tiny();
     let other = tiny();
     // Perturb one matrix of the reference.
-    let (_, v) = crate::train::sorted_params(&other.varmap)
+    let (_, v) = crate::nn::params::sorted_params(&other.varmap)
         .into_iter()
         .find(|(n, _)| n.starts_with("decoder.lm_head"))
         .unwrap();

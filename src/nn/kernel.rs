@@ -1,0 +1,186 @@
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Shape, Storage, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+/// Work below this many elements runs on the calling thread (rayon's fork/join costs µs).
+pub(crate) const PAR_MIN: usize = 1 << 15;
+/// Query rows per attention block; causal blocks stop at their last visible key.
+pub(crate) const Q_BLOCK: usize = 64;
+
+pub(crate) fn fused(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == DType::F32
+}
+
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match s {
+        CpuStorage::F32(v) => Ok(&v[l.start_offset()..]),
+        _ => bail!("{what}: expected f32 storage"),
+    }
+}
+
+pub(crate) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    if !l.is_contiguous() {
+        bail!("{what}: expected a contiguous input");
+    }
+    Ok(&f32_slice(s, l, what)?[..l.shape().elem_count()])
+}
+
+/// Run `f` on the f32 data of a CPU tensor made contiguous.
+pub(crate) fn with_data<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(c) => f(contiguous_f32(c, l, "fused op")?),
+        _ => bail!("fused op: expected a CPU tensor"),
+    }
+}
+
+pub(crate) fn cpu_tensor(v: Vec<f32>, shape: impl Into<Shape>) -> Result<Tensor> {
+    Tensor::from_vec(v, shape, &candle_core::Device::Cpu)
+}
+
+/// An output buffer that the caller overwrites in full before anything reads it: left
+/// unwritten (as candle's own kernels do), since a memset of every buffer costs a pass over it.
+#[allow(clippy::uninit_vec)]
+pub(crate) fn alloc(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: f32 has no invalid bit patterns, and every caller writes all `n` values first.
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// Keep freed memory in the process instead of returning it to the kernel: a training step
+/// frees and reallocates hundreds of MB of activations and gradients, and glibc's defaults
+/// (large blocks via `mmap`, heap trimmed on free) made each reuse a fresh page fault — 7× the
+/// page faults and ~10 % of a decoder step. Call once at start-up (the CLI and benches do).
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        // The largest mmap threshold glibc accepts (32 MiB on 64-bit); never trim the heap.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+#[derive(Clone, Copy)]
+pub(crate) struct SyncPtr(pub(crate) *mut f32);
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+#[derive(Clone, Copy)]
+pub(crate) struct SyncConstPtr(pub(crate) *const f32);
+unsafe impl Send for SyncConstPtr {}
+unsafe impl Sync for SyncConstPtr {}
+
+/// Apply `f(row_in..., row_out)` over rows of length `d`, in parallel when large.
+pub(crate) fn rows_map(out: &mut [f32], d: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    if out.len() >= PAR_MIN {
+        out.par_chunks_mut(d).enumerate().for_each(|(i, o)| f(i, o));
+    } else {
+        out.chunks_mut(d).enumerate().for_each(|(i, o)| f(i, o));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Strided gemm calls shared by the linear, MLP and attention kernels.
+
+/// gemm's thread split for a whole-tensor product (the callers of [`mm`] parallelise themselves).
+pub(crate) fn gemm_par(m: usize, n: usize, k: usize) -> Parallelism {
+    let threads = rayon::current_num_threads();
+    if threads > 1 && m * n * k >= PAR_MIN * 64 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    }
+}
+
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_into(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    acc: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, 1.0, gemm_par(m, n, k))
+}
+
+/// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` (strided, row-major `dst`) through gemm.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_raw(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    acc: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+    beta: f32,
+    par: Parallelism,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // An empty product: the (unzeroed) output rows are zero.
+        if !acc {
+            for i in 0..m {
+                std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
+            }
+        }
+        return;
+    }
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        acc,
+        lhs,
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs,
+        rhs_cs as isize,
+        rhs_rs as isize,
+        1.0,
+        beta,
+        false,
+        false,
+        false,
+        par,
+    )
+}
+
+/// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)`, single-threaded (callers parallelise).
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn mm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    acc: bool,
+    lhs: *const f32,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const f32,
+    rhs_rs: usize,
+    rhs_cs: usize,
+    beta: f32,
+) {
+    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, beta, Parallelism::None)
+}

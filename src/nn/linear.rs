@@ -1,0 +1,193 @@
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+
+use candle_core::Module;
+use candle_nn::{Init, VarBuilder};
+
+use super::kernel::*;
+
+// ---------------------------------------------------------------------------------------------
+// Linear: y = x Wᵀ as one graph node
+
+struct LinearOp;
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "lcdrive-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "linear x")?;
+        let w = contiguous_f32(s2, l2, "linear weight")?;
+        let (n_out, n_in) = l2.shape().dims2()?;
+        let dims = l1.shape().dims();
+        if dims.last() != Some(&n_in) {
+            bail!("linear: input {:?} does not end in the weight's {n_in} inputs", l1.shape());
+        }
+        let rows = x.len() / n_in;
+        let mut y = alloc(rows * n_out);
+        // y (rows × out) = x (rows × in) · Wᵀ, Wᵀ read through strides: no transposed copy.
+        unsafe {
+            gemm_into(
+                rows,
+                n_out,
+                n_in,
+                y.as_mut_ptr(),
+                n_out,
+                false,
+                x.as_ptr(),
+                n_in,
+                1,
+                w.as_ptr(),
+                1,
+                n_in,
+            )
+        };
+        let mut out = dims.to_vec();
+        *out.last_mut().expect("rank ≥ 1") = n_out;
+        Ok((CpuStorage::F32(y), Shape::from(out)))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n_out, n_in) = w.dims2()?;
+        let rows = x.elem_count() / n_in;
+        let (dx, dw) = with_data(x, |x| {
+            with_data(w, |w| {
+                with_data(g, |g| {
+                    let mut dx = alloc(rows * n_in);
+                    let mut dw = alloc(n_out * n_in);
+                    unsafe {
+                        // dx = g W; dW = gᵀ x (gᵀ through strides).
+                        gemm_into(
+                            rows,
+                            n_in,
+                            n_out,
+                            dx.as_mut_ptr(),
+                            n_in,
+                            false,
+                            g.as_ptr(),
+                            n_out,
+                            1,
+                            w.as_ptr(),
+                            n_in,
+                            1,
+                        );
+                        gemm_into(
+                            n_out,
+                            n_in,
+                            rows,
+                            dw.as_mut_ptr(),
+                            n_in,
+                            false,
+                            g.as_ptr(),
+                            1,
+                            n_out,
+                            x.as_ptr(),
+                            n_in,
+                            1,
+                        );
+                    }
+                    Ok((dx, dw))
+                })
+            })
+        })?;
+        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dw, w.shape())?)))
+    }
+}
+
+/// `x Wᵀ` over the last dimension of `x: (…, in)` for `w: (out, in)`: one graph node (no reshape
+/// or transpose nodes, whose gradients candle would each accumulate into fresh buffers).
+pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if fused(x) && fused(w) {
+        x.contiguous()?.apply_op2(&w.contiguous()?, LinearOp)
+    } else {
+        linear_reference(x, w)
+    }
+}
+
+pub fn linear_reference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let n_in = dims[dims.len() - 1];
+    let y = x.reshape((x.elem_count() / n_in, n_in))?.matmul(&w.t()?)?;
+    let mut out = dims;
+    *out.last_mut().expect("rank ≥ 1") = w.dim(0)?;
+    y.reshape(out)
+}
+
+/// `y = x Wᵀ (+ b)` over the last dimension, for `(…, in)` inputs.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// Weights `N(0, std²)` and zero bias: the HF transformers initialisation of the backbones.
+    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool, std: f64) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        let bias = if bias { Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?) } else { None };
+        Ok(Self { weight, bias })
+    }
+
+    /// PyTorch's `nn.Linear` initialisation (candle's `linear`): Kaiming-normal weights and a
+    /// uniform bias in ±1/√in.
+    pub fn kaiming(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
+        let weight =
+            vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let bound = 1. / (in_dim as f64).sqrt();
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    /// Near-zero weights and zero bias: an output layer that starts as (almost) no correction,
+    /// yet passes gradient upstream from the first step.
+    pub fn small(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
+        Self::new(vb, in_dim, out_dim, true, 1e-3)
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Linear {
+    /// Several projections of the same input as one matmul: weights (and biases) stacked along
+    /// the outputs, so the result is `[a | b | …]` along the last dimension.
+    pub fn forward_stacked(parts: &[&Linear], x: &Tensor) -> Result<Tensor> {
+        let w = Tensor::cat(&parts.iter().map(|l| &l.weight).collect::<Vec<_>>(), 0)?;
+        let y = linear(x, &w)?;
+        match parts.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
+            Some(b) if !b.is_empty() => y.broadcast_add(&Tensor::cat(&b, 0)?),
+            _ => Ok(y),
+        }
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = linear(x, &self.weight)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}

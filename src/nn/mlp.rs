@@ -1,0 +1,333 @@
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
+
+use super::kernel::*;
+use super::linear::linear_reference;
+use super::simd::*;
+
+struct SiluMul;
+
+impl CustomOp2 for SiluMul {
+    fn name(&self) -> &'static str {
+        "lcdrive-silu-mul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s1, l1, "silu_mul gate")?;
+        let u = contiguous_f32(s2, l2, "silu_mul up")?;
+        if g.len() != u.len() {
+            bail!("silu_mul: gate and up differ in size");
+        }
+        let mut out = alloc(g.len());
+        let d = l1.shape().dims().last().copied().unwrap_or(1).max(1);
+        rows_map(&mut out, d, |i, o| silu_mul_row(&g[i * d..(i + 1) * d], &u[i * d..(i + 1) * d], o));
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        gate: &Tensor,
+        up: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dg, du) = with_data(gate, |gt| {
+            with_data(up, |u| {
+                with_data(g, |gr| {
+                    let n = gt.len();
+                    let mut dg = alloc(n);
+                    let mut du = alloc(n);
+                    const CH: usize = 4096;
+                    let body = |(c, (a, b)): (usize, (&mut [f32], &mut [f32]))| {
+                        let r = c * CH..(c * CH + a.len());
+                        silu_mul_bwd_row(&gt[r.clone()], &u[r.clone()], &gr[r], a, b);
+                    };
+                    if n >= PAR_MIN {
+                        dg.par_chunks_mut(CH).zip(du.par_chunks_mut(CH)).enumerate().for_each(body);
+                    } else {
+                        dg.chunks_mut(CH).zip(du.chunks_mut(CH)).enumerate().for_each(body);
+                    }
+                    Ok((dg, du))
+                })
+            })
+        })?;
+        Ok((Some(cpu_tensor(dg, gate.shape())?), Some(cpu_tensor(du, up.shape())?)))
+    }
+}
+
+/// `silu(gate) * up`, the SwiGLU MLP's gate.
+pub fn silu_mul(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if fused(gate) && fused(up) {
+        gate.contiguous()?.apply_op2(&up.contiguous()?, SiluMul)
+    } else {
+        silu_mul_reference(gate, up)
+    }
+}
+
+pub fn silu_mul_reference(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    gate.silu()? * up
+}
+
+// ---------------------------------------------------------------------------------------------
+// The whole SwiGLU MLP as one node: `down(silu(x Wgᵀ) · x Wuᵀ)` with `[gate | up]` stacked.
+// Its two intermediates (12 and 25 MB per layer at the training batch) stay inside the
+// op for backward, instead of being graph tensors whose gradients candle would each
+// accumulate into fresh zero-filled buffers.
+
+struct SwiGluMlp {
+    /// `(x [Wg | Wu]ᵀ, silu(gate) · up)` of the forward pass, read by backward.
+    saved: std::sync::Mutex<Option<(Vec<f32>, Vec<f32>)>>,
+}
+
+impl SwiGluMlp {
+    fn dims(lx: &Layout, lgu: &Layout, ld: &Layout) -> Result<(usize, usize, usize)> {
+        let (i2, d) = lgu.shape().dims2()?;
+        let (d2, i) = ld.shape().dims2()?;
+        if lx.shape().dims().last() != Some(&d) || d2 != d || i2 != 2 * i {
+            bail!(
+                "swiglu_mlp: x {:?}, gate_up {:?}, down {:?} do not match",
+                lx.shape(),
+                lgu.shape(),
+                ld.shape()
+            );
+        }
+        Ok((lx.shape().elem_count() / d.max(1), d, i))
+    }
+
+    fn hidden(x: &[f32], wgu: &[f32], rows: usize, d: usize, i: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut gu = alloc(rows * 2 * i);
+        unsafe {
+            gemm_into(rows, 2 * i, d, gu.as_mut_ptr(), 2 * i, false, x.as_ptr(), d, 1, wgu.as_ptr(), 1, d)
+        };
+        let mut h = alloc(rows * i);
+        rows_map(&mut h, i.max(1), |r, o| {
+            let (g, u) = gu[r * 2 * i..(r + 1) * 2 * i].split_at(i);
+            silu_mul_row(g, u, o);
+        });
+        (gu, h)
+    }
+}
+
+impl CustomOp3 for SwiGluMlp {
+    fn name(&self) -> &'static str {
+        "lcdrive-swiglu-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (rows, d, i) = Self::dims(l1, l2, l3)?;
+        let x = contiguous_f32(s1, l1, "swiglu_mlp x")?;
+        let wgu = contiguous_f32(s2, l2, "swiglu_mlp gate_up")?;
+        let wd = contiguous_f32(s3, l3, "swiglu_mlp down")?;
+        let (gu, h) = Self::hidden(x, wgu, rows, d, i);
+        let mut y = alloc(rows * d);
+        unsafe { gemm_into(rows, d, i, y.as_mut_ptr(), d, false, h.as_ptr(), i, 1, wd.as_ptr(), 1, i) };
+        *self.saved.lock().expect("swiglu_mlp state") = Some((gu, h));
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wgu: &Tensor,
+        wd: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (rows, d, i) = Self::dims(x.layout(), wgu.layout(), wd.layout())?;
+        let (dx, dwgu, dwd) = with_data(x, |x| {
+            with_data(wgu, |wgu| {
+                with_data(wd, |wd| {
+                    with_data(g, |g| {
+                        let mut saved = self.saved.lock().expect("swiglu_mlp state");
+                        let (gu, h) = saved.get_or_insert_with(|| Self::hidden(x, wgu, rows, d, i));
+                        let mut dwd = alloc(d * i);
+                        let mut dh = alloc(rows * i);
+                        let mut dgu = alloc(rows * 2 * i);
+                        let mut dwgu = alloc(2 * i * d);
+                        let mut dx = alloc(rows * d);
+                        unsafe {
+                            // dWd = gᵀ h, dh = g Wd
+                            gemm_into(
+                                d,
+                                i,
+                                rows,
+                                dwd.as_mut_ptr(),
+                                i,
+                                false,
+                                g.as_ptr(),
+                                1,
+                                d,
+                                h.as_ptr(),
+                                i,
+                                1,
+                            );
+                            gemm_into(
+                                rows,
+                                i,
+                                d,
+                                dh.as_mut_ptr(),
+                                i,
+                                false,
+                                g.as_ptr(),
+                                d,
+                                1,
+                                wd.as_ptr(),
+                                i,
+                                1,
+                            );
+                        }
+                        rows_map(&mut dgu, (2 * i).max(1), |r, o| {
+                            let (gt, up) = gu[r * 2 * i..(r + 1) * 2 * i].split_at(i);
+                            let (dg, du) = o.split_at_mut(i);
+                            silu_mul_bwd_row(gt, up, &dh[r * i..(r + 1) * i], dg, du);
+                        });
+                        drop(dh);
+                        unsafe {
+                            // d[Wg | Wu] = dguᵀ x, dx = dgu [Wg | Wu]
+                            gemm_into(
+                                2 * i,
+                                d,
+                                rows,
+                                dwgu.as_mut_ptr(),
+                                d,
+                                false,
+                                dgu.as_ptr(),
+                                1,
+                                2 * i,
+                                x.as_ptr(),
+                                d,
+                                1,
+                            );
+                            gemm_into(
+                                rows,
+                                d,
+                                2 * i,
+                                dx.as_mut_ptr(),
+                                d,
+                                false,
+                                dgu.as_ptr(),
+                                2 * i,
+                                1,
+                                wgu.as_ptr(),
+                                d,
+                                1,
+                            );
+                        }
+                        Ok((dx, dwgu, dwd))
+                    })
+                })
+            })
+        })?;
+        Ok((
+            Some(cpu_tensor(dx, x.shape())?),
+            Some(cpu_tensor(dwgu, wgu.shape())?),
+            Some(cpu_tensor(dwd, wd.shape())?),
+        ))
+    }
+}
+
+/// The SwiGLU MLP `down(silu(gate(x)) · up(x))` for `gate_up = [Wg | Wu]` stacked along the
+/// outputs (`(2I, D)`) and `down: (D, I)`, as one graph node.
+pub fn swiglu_mlp(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Result<Tensor> {
+    if fused(x) && fused(gate_up) && fused(down) {
+        let op = SwiGluMlp { saved: std::sync::Mutex::new(None) };
+        x.contiguous()?.apply_op3(&gate_up.contiguous()?, &down.contiguous()?, op)
+    } else {
+        swiglu_mlp_reference(x, gate_up, down)
+    }
+}
+
+pub fn swiglu_mlp_reference(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Result<Tensor> {
+    let gu = linear_reference(x, gate_up)?;
+    let i = gu.dim(D::Minus1)? / 2;
+    linear_reference(&silu_mul_reference(&gu.narrow(D::Minus1, 0, i)?, &gu.narrow(D::Minus1, i, i)?)?, down)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cross-entropy as one node (candle's log_softmax + gather + mean is ~8 nodes over the logits)
+
+// ---------------------------------------------------------------------------------------------
+// GELU (exact, erf form — HF "gelu")
+
+struct Gelu;
+
+/// erf with |error| < 1.2e-7 (Numerical Recipes' erfc Chebyshev fit); candle's CPU erf is
+/// several times slower per element.
+fn erf(x: f32) -> f32 {
+    let z = (x as f64).abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t
+        * (-z * z - 1.26551223
+            + t * (1.00002368
+                + t * (0.37409196
+                    + t * (0.09678418
+                        + t * (-0.18628806
+                            + t * (0.27886807
+                                + t * (-1.13520398
+                                    + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277)))))))))
+            .exp();
+    let v = 1.0 - r;
+    (if x >= 0.0 { v } else { -v }) as f32
+}
+
+impl candle_core::CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "lcdrive-gelu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "gelu x")?;
+        let mut out = alloc(x.len());
+        let f = |(o, &v): (&mut f32, &f32)| *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        if x.len() >= PAR_MIN {
+            out.par_iter_mut().zip(x.par_iter()).for_each(f);
+        } else {
+            out.iter_mut().zip(x.iter()).for_each(f);
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let dx = with_data(x, |x| {
+            with_data(g, |g| {
+                let mut dx = alloc(x.len());
+                let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+                let f = |(i, d): (usize, &mut f32)| {
+                    let v = x[i];
+                    let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+                    *d = g[i] * (cdf + v * inv_sqrt_2pi * (-0.5 * v * v).exp());
+                };
+                if x.len() >= PAR_MIN {
+                    dx.par_iter_mut().enumerate().for_each(f);
+                } else {
+                    dx.iter_mut().enumerate().for_each(f);
+                }
+                Ok(dx)
+            })
+        })?;
+        Ok(Some(cpu_tensor(dx, x.shape())?))
+    }
+}
+
+/// Exact (erf) GELU, as HF's `"gelu"`.
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        x.gelu_erf()
+    }
+}

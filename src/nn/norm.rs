@@ -1,0 +1,231 @@
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use rayon::prelude::*;
+
+use super::kernel::*;
+
+// ---------------------------------------------------------------------------------------------
+// RMSNorm
+
+struct RmsNorm {
+    eps: f32,
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "lcdrive-rms-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "rms_norm x")?;
+        let w = contiguous_f32(s2, l2, "rms_norm weight")?;
+        let d = w.len();
+        let mut out = alloc(x.len());
+        rows_map(&mut out, d, |i, o| {
+            let xr = &x[i * d..(i + 1) * d];
+            let ms = xr.iter().map(|v| v * v).sum::<f32>() / d as f32;
+            let r = 1.0 / (ms + self.eps).sqrt();
+            for ((o, &xv), &wv) in o.iter_mut().zip(xr).zip(w) {
+                *o = xv * r * wv;
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = w.elem_count();
+        let (dx, dw) = with_data(x, |x| {
+            with_data(w, |w| {
+                with_data(g, |g| {
+                    let rows = x.len() / d;
+                    let mut dx = alloc(x.len());
+                    // Per-row dw contributions are summed per chunk of rows to stay parallel.
+                    let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+                    let partial: Vec<Vec<f32>> = dx
+                        .par_chunks_mut(chunk * d)
+                        .enumerate()
+                        .map(|(c, dxc)| {
+                            let mut dw = vec![0f32; d];
+                            for (k, dxr) in dxc.chunks_mut(d).enumerate() {
+                                let i = c * chunk + k;
+                                let xr = &x[i * d..(i + 1) * d];
+                                let gr = &g[i * d..(i + 1) * d];
+                                let ms = xr.iter().map(|v| v * v).sum::<f32>() / d as f32;
+                                let r = 1.0 / (ms + self.eps).sqrt();
+                                let mut dot = 0f32;
+                                for j in 0..d {
+                                    let xh = xr[j] * r;
+                                    dw[j] += gr[j] * xh;
+                                    dot += gr[j] * w[j] * xh;
+                                }
+                                let mean = dot / d as f32;
+                                for j in 0..d {
+                                    dxr[j] = r * (gr[j] * w[j] - xr[j] * r * mean);
+                                }
+                            }
+                            dw
+                        })
+                        .collect();
+                    let mut dw = vec![0f32; d];
+                    for p in partial {
+                        for (a, b) in dw.iter_mut().zip(p) {
+                            *a += b;
+                        }
+                    }
+                    Ok((dx, dw))
+                })
+            })
+        })?;
+        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dw, w.shape())?)))
+    }
+}
+
+/// RMSNorm over the last dimension: `x / sqrt(mean(x²) + eps) * w`.
+pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused(x) && fused(w) {
+        x.contiguous()?.apply_op2(w, RmsNorm { eps: eps as f32 })
+    } else {
+        rms_norm_reference(x, w, eps)
+    }
+}
+
+pub fn rms_norm_reference(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    let r = (x.sqr()?.mean_keepdim(D::Minus1)? + eps)?.sqrt()?.recip()?;
+    x.broadcast_mul(&r)?.broadcast_mul(w)
+}
+
+// ---------------------------------------------------------------------------------------------
+// LayerNorm (the ViT's)
+
+struct LayerNorm {
+    eps: f32,
+}
+
+fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
+    let d = xr.len() as f32;
+    let mean = xr.iter().sum::<f32>() / d;
+    let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "lcdrive-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s1, l1, "layer_norm x")?;
+        let w = contiguous_f32(s2, l2, "layer_norm weight")?;
+        let b = contiguous_f32(s3, l3, "layer_norm bias")?;
+        let d = w.len();
+        let mut out = alloc(x.len());
+        rows_map(&mut out, d, |i, o| {
+            let xr = &x[i * d..(i + 1) * d];
+            let (mean, r) = ln_stats(xr, self.eps);
+            for j in 0..d {
+                o[j] = (xr[j] - mean) * r * w[j] + b[j];
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = w.elem_count();
+        let (dx, dw, db) = with_data(x, |x| {
+            with_data(w, |w| {
+                with_data(g, |g| {
+                    let rows = x.len() / d;
+                    let mut dx = alloc(x.len());
+                    let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
+                    let partial: Vec<(Vec<f32>, Vec<f32>)> = dx
+                        .par_chunks_mut(chunk * d)
+                        .enumerate()
+                        .map(|(c, dxc)| {
+                            let mut dw = vec![0f32; d];
+                            let mut db = vec![0f32; d];
+                            for (k, dxr) in dxc.chunks_mut(d).enumerate() {
+                                let i = c * chunk + k;
+                                let xr = &x[i * d..(i + 1) * d];
+                                let gr = &g[i * d..(i + 1) * d];
+                                let (mean, r) = ln_stats(xr, self.eps);
+                                let (mut s1, mut s2) = (0f32, 0f32);
+                                for j in 0..d {
+                                    let xh = (xr[j] - mean) * r;
+                                    let gw = gr[j] * w[j];
+                                    dw[j] += gr[j] * xh;
+                                    db[j] += gr[j];
+                                    s1 += gw;
+                                    s2 += gw * xh;
+                                }
+                                let (m1, m2) = (s1 / d as f32, s2 / d as f32);
+                                for j in 0..d {
+                                    let xh = (xr[j] - mean) * r;
+                                    dxr[j] = r * (gr[j] * w[j] - m1 - xh * m2);
+                                }
+                            }
+                            (dw, db)
+                        })
+                        .collect();
+                    let (mut dw, mut db) = (vec![0f32; d], vec![0f32; d]);
+                    for (pw, pb) in partial {
+                        for j in 0..d {
+                            dw[j] += pw[j];
+                            db[j] += pb[j];
+                        }
+                    }
+                    Ok((dx, dw, db))
+                })
+            })
+        })?;
+        Ok((
+            Some(cpu_tensor(dx, x.shape())?),
+            Some(cpu_tensor(dw, w.shape())?),
+            Some(cpu_tensor(db, b.shape())?),
+        ))
+    }
+}
+
+/// LayerNorm over the last dimension with weight and bias.
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    if fused(x) && fused(w) && fused(b) {
+        x.contiguous()?.apply_op3(w, b, LayerNorm { eps: eps as f32 })
+    } else {
+        layer_norm_reference(x, w, b, eps)
+    }
+}
+
+pub fn layer_norm_reference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let r = (xc.sqr()?.mean_keepdim(D::Minus1)? + eps)?.sqrt()?.recip()?;
+    xc.broadcast_mul(&r)?.broadcast_mul(w)?.broadcast_add(b)
+}
+
+// ---------------------------------------------------------------------------------------------
+// RoPE (rotate-half convention, as HF Llama/Qwen)

@@ -1,0 +1,177 @@
+use super::simd::*;
+use super::*;
+use candle_core::Tensor;
+use candle_core::{Device, Var};
+
+fn randn(shape: &[usize], seed: u64) -> Tensor {
+    use rand::Rng;
+    let mut r = crate::rng::rng_for(seed, "ops-test", 0);
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| r.random_range(-1.0f32..1.0)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+/// Compare the fused op and its reference in value and in the gradient of a random
+/// projection of the output w.r.t. every input.
+fn check(inputs: &[Tensor], f: impl Fn(&[Tensor]) -> Tensor, r: impl Fn(&[Tensor]) -> Tensor) {
+    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let yf = f(&ts);
+    let yr = r(&ts);
+    assert!(max_diff(&yf, &yr) < 1e-5, "forward differs by {}", max_diff(&yf, &yr));
+    let proj = randn(yf.dims(), 99);
+    let gf = (yf * &proj).unwrap().sum_all().unwrap().backward().unwrap();
+    let gr = (yr * &proj).unwrap().sum_all().unwrap().backward().unwrap();
+    for (i, t) in ts.iter().enumerate() {
+        let a = gf.get(t).expect("fused op gives a gradient");
+        let b = gr.get(t).expect("reference gives a gradient");
+        let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(scale > 0.0, "input {i}: zero reference gradient");
+        assert!(max_diff(a, b) < 1e-4 * scale.max(1.0), "input {i}: grad differs by {}", max_diff(a, b));
+    }
+}
+
+#[test]
+fn rms_norm_matches_reference() {
+    let x = randn(&[3, 5, 16], 1);
+    let w = (randn(&[16], 2) + 1.0).unwrap();
+    check(
+        &[x, w],
+        |t| rms_norm(&t[0], &t[1], 1e-6).unwrap(),
+        |t| rms_norm_reference(&t[0], &t[1], 1e-6).unwrap(),
+    );
+}
+
+#[test]
+fn layer_norm_matches_reference() {
+    let x = randn(&[4, 7, 24], 3);
+    let w = (randn(&[24], 4) + 1.0).unwrap();
+    let b = randn(&[24], 5);
+    check(
+        &[x, w, b],
+        |t| layer_norm(&t[0], &t[1], &t[2], 1e-6).unwrap(),
+        |t| layer_norm_reference(&t[0], &t[1], &t[2], 1e-6).unwrap(),
+    );
+}
+
+#[test]
+fn rope_matches_reference() {
+    let x = randn(&[2, 6, 3, 8], 6);
+    let ang = randn(&[6, 4], 7);
+    let (c, s) = (ang.cos().unwrap(), ang.sin().unwrap());
+    let (c2, s2) = (c.clone(), s.clone());
+    check(&[x], move |t| rope(&t[0], &c, &s).unwrap(), move |t| rope_reference(&t[0], &c2, &s2).unwrap());
+}
+
+#[test]
+fn gelu_matches_candle_erf_gelu() {
+    let x = (randn(&[6, 50], 12) * 4.0).unwrap();
+    check(&[x], |t| gelu(&t[0]).unwrap(), |t| t[0].gelu_erf().unwrap());
+}
+
+#[test]
+fn silu_mul_matches_reference() {
+    let g = (randn(&[5, 40], 8) * 3.0).unwrap();
+    let u = randn(&[5, 40], 9);
+    check(&[g, u], |t| silu_mul(&t[0], &t[1]).unwrap(), |t| silu_mul_reference(&t[0], &t[1]).unwrap());
+}
+
+#[test]
+fn attention_matches_reference_causal_gqa_and_blocks() {
+    // Tq > Q_BLOCK exercises the causal block split; 4 q heads over 2 kv heads.
+    for &(tq, tk, causal) in &[(70usize, 70usize, true), (3, 9, true), (5, 11, false), (1, 6, true)] {
+        let q = randn(&[2, tq, 4, 8], 10 + tq as u64);
+        let k = randn(&[2, tk, 2, 8], 20 + tk as u64);
+        let v = randn(&[2, tk, 2, 8], 30);
+        check(
+            &[q, k, v],
+            |t| attention(&t[0], &t[1], &t[2], causal, 0.3).unwrap(),
+            |t| attention_reference(&t[0], &t[1], &t[2], causal, 0.3).unwrap(),
+        );
+    }
+}
+
+#[test]
+fn fast_exp_and_softmax_match_std() {
+    let xs: Vec<f32> = (0..20001).map(|i| -86.0 + i as f32 * (174.0 / 20000.0)).collect();
+    for &x in &xs {
+        let (a, b) = (exp_cephes(x), x.exp());
+        assert!(((a - b) / b).abs() < 5e-7, "exp({x}) = {a}, std {b}");
+    }
+    assert!(exp_cephes(-1e4) < 1e-37 && exp_cephes(f32::NEG_INFINITY) < 1e-37);
+    // Lengths around the 16-lane split.
+    for n in [1usize, 15, 16, 17, 70] {
+        let mut row: Vec<f32> = (0..n).map(|i| ((i * 37) % 11) as f32 - 5.0).collect();
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let sum: f32 = row.iter().map(|v| (v - mx).exp()).sum();
+        let want: Vec<f32> = row.iter().map(|v| (v - mx).exp() / sum).collect();
+        softmax_inplace(&mut row);
+        for (a, b) in row.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-6, "softmax over {n}: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn cross_entropy_matches_reference() {
+    let x = (randn(&[37, 70], 56) * 4.0).unwrap();
+    let t =
+        Tensor::from_vec((0..37u32).map(|i| (i * 13) % 70).collect::<Vec<_>>(), 37, &Device::Cpu).unwrap();
+    let t2 = t.clone();
+    check(
+        &[x],
+        move |a| (cross_entropy(&a[0], &t).unwrap() * 3.0).unwrap(),
+        move |a| (cross_entropy_reference(&a[0], &t2).unwrap() * 3.0).unwrap(),
+    );
+}
+
+#[test]
+fn swiglu_mlp_matches_reference() {
+    let x = randn(&[2, 5, 16], 57);
+    let wgu = (randn(&[24, 16], 58) * 0.5).unwrap();
+    let wd = (randn(&[16, 12], 59) * 0.5).unwrap();
+    check(
+        &[x, wgu, wd],
+        |t| swiglu_mlp(&t[0], &t[1], &t[2]).unwrap(),
+        |t| swiglu_mlp_reference(&t[0], &t[1], &t[2]).unwrap(),
+    );
+}
+
+#[test]
+fn linear_matches_reference() {
+    let x = randn(&[3, 5, 16], 50);
+    let w = randn(&[7, 16], 51);
+    check(&[x, w], |t| linear(&t[0], &t[1]).unwrap(), |t| linear_reference(&t[0], &t[1]).unwrap());
+}
+
+#[test]
+fn qkv_attention_matches_reference() {
+    // T > Q_BLOCK (causal block split), 4 q heads over 2 kv heads of 8.
+    let (t, hq, hkv, d) = (70usize, 4usize, 2usize, 8usize);
+    let qkv = randn(&[2, t, (hq + 2 * hkv) * d], 53);
+    let nw = (randn(&[2 * d], 54) + 1.0).unwrap();
+    let ang = (randn(&[t, d / 2], 55) * 3.0).unwrap();
+    let tab = Tensor::cat(&[ang.cos().unwrap(), ang.sin().unwrap()], 1).unwrap();
+    let tab2 = tab.clone();
+    let wo = (randn(&[12, hq * d], 60) * 0.5).unwrap();
+    check(
+        &[qkv, nw, wo],
+        move |x| qkv_attention(&x[0], &x[1], &tab, &x[2], hq, hkv, 1e-6, 0.3).unwrap(),
+        move |x| qkv_attention_reference(&x[0], &x[1], &tab2, &x[2], hq, hkv, 1e-6, 0.3).unwrap(),
+    );
+}
+
+#[test]
+fn attention_reads_strided_cache_views() {
+    let q = randn(&[2, 2, 4, 8], 40);
+    let buf = randn(&[2, 10, 2, 8], 41);
+    let k = buf.narrow(1, 0, 7).unwrap();
+    let v = (buf.narrow(1, 0, 7).unwrap() * 0.5).unwrap();
+    let a = attention(&q, &k, &v, true, 0.35).unwrap();
+    let b = attention_reference(&q, &k.contiguous().unwrap(), &v, true, 0.35).unwrap();
+    assert!(max_diff(&a, &b) < 1e-5);
+}
