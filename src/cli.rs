@@ -361,7 +361,7 @@ pub fn run(cli: Cli) -> Result<()> {
                     bail!("`train --stage lwm` has no variants (got `--variant {v}`)");
                 }
                 let cfg = a.cfg.load()?;
-                let report = crate::lwm::pretrain::run(&cfg, &a.data, &a.out, a.resume)?;
+                let report = crate::train::lwm::run(&cfg, &a.data, &a.out, a.resume)?;
                 print!("{}", report.summary());
                 Ok(())
             }

@@ -34,6 +34,7 @@ pub mod nn;
 pub mod report;
 pub mod reproduce;
 pub mod rng;
+pub mod run;
 pub mod text;
 pub mod train;
 pub mod viz;

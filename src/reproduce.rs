@@ -39,7 +39,7 @@ impl Done {
         Ok(match self {
             Done::Files(fs) => fs.iter().all(|f| f.is_file()),
             Done::Checkpoint { run, steps } => {
-                crate::train::checkpoint::list(run).map(|l| l.last() == Some(steps)).unwrap_or(false)
+                crate::run::checkpoint::list(run).map(|l| l.last() == Some(steps)).unwrap_or(false)
             }
             Done::NewerThan { out, inputs, also } => {
                 let Some(t) = mtime(out) else { return Ok(false) };

@@ -10,7 +10,8 @@ use common::{dataset, losses};
 use lcdrive::codebook::{training_deltas, Codebook};
 use lcdrive::config::Config;
 use lcdrive::model::sequence::Variant;
-use lcdrive::train::stages::{load_run, run_grpo, run_sft, GrpoArgs, RunInfo, SftArgs};
+use lcdrive::run::{load_run, RunInfo};
+use lcdrive::train::stages::{run_grpo, run_sft, GrpoArgs, SftArgs};
 
 #[test]
 fn stages_0_1_2_train_and_reuse_the_bank() {
@@ -80,7 +81,7 @@ fn stages_0_1_2_train_and_reuse_the_bank() {
     assert_eq!(RunInfo::read(&s2).unwrap().stage, "2");
     let (m2, _, _) = load_run(&s2, &candle_core::Device::Cpu).unwrap();
     let (m1, _, _) = load_run(&s1, &candle_core::Device::Cpu).unwrap();
-    let get = |m: &lcdrive::train::stages::Model, prefix: &str| -> Vec<f32> {
+    let get = |m: &lcdrive::run::Model, prefix: &str| -> Vec<f32> {
         lcdrive::nn::params::sorted_params(&m.varmap)
             .into_iter()
             .filter(|(n, _)| n.starts_with(prefix))

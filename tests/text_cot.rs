@@ -10,7 +10,8 @@ use common::{dataset, losses};
 use lcdrive::codebook::{training_deltas, Codebook};
 use lcdrive::config::Config;
 use lcdrive::model::sequence::Variant;
-use lcdrive::train::stages::{load_run, run_grpo, run_sft, GrpoArgs, SftArgs};
+use lcdrive::run::load_run;
+use lcdrive::train::stages::{run_grpo, run_sft, GrpoArgs, SftArgs};
 
 #[test]
 fn text_cot_fit_train_reload() {

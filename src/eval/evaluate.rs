@@ -406,7 +406,7 @@ pub struct EvalArgs<'a> {
 pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     let model = match (a.planner, a.run) {
         ("model", Some(run)) => {
-            Some(ModelPlanner::load(run, a.lwm, &cfg.sampling, &crate::train::stages::device(cfg)?)?)
+            Some(ModelPlanner::load(run, a.lwm, &cfg.sampling, &crate::run::device(cfg)?)?)
         }
         ("model", None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
         (p, Some(_)) => bail!("--run is for --planner model (got --planner {p})"),

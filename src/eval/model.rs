@@ -30,7 +30,7 @@ use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{Layout, LayoutSpec, Variant, BLOCK, TRAJ_LEN};
 use crate::rng::Rng;
-use crate::train::stages::{load_run, Model, RunInfo};
+use crate::run::{load_run, Model, RunInfo};
 
 /// What a model row is, as written to eval.json (`model`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -101,7 +101,7 @@ impl ModelPlanner {
         }
         let (model, info, codebook) = load_run(run, dev)?;
         let run_cfg = info.config()?;
-        let step = crate::train::checkpoint::list(run)?.last().copied().unwrap_or(0);
+        let step = crate::run::checkpoint::list(run)?.last().copied().unwrap_or(0);
         let spec = model.vla.spec.clone();
         let layout = spec.layout_spec(info.variant, 0).build(&spec.vocab());
         let text = match info.variant {

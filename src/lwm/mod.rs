@@ -7,9 +7,8 @@
 pub mod compressor;
 pub mod encoder;
 pub mod features;
+pub mod forecast;
 pub mod layers;
-pub mod pretrain;
-pub mod probe;
 pub mod targets;
 
 use std::path::Path;
@@ -101,4 +100,4 @@ pub const WEIGHTS_FILE: &str = "lwm.safetensors";
 pub const CONFIG_FILE: &str = "lwm_config.json";
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

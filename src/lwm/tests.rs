@@ -324,15 +324,15 @@ fn save_and_load_round_trip() {
     assert_eq!(flat(&m.encode(&batch(&[&w])).unwrap()), flat(&m2.encode(&batch(&[&w])).unwrap()));
 }
 
-mod pretraining {
+pub(crate) mod pretraining {
     use super::*;
     use crate::config::Config;
     use crate::data::clip::{AgentClass, AgentTrack, DT, STEPS, T0};
     use crate::data::{Manifest, ShardWriter};
-    use crate::lwm::pretrain::{forecast_sample, ForecastBatch, Forecaster, DISP_SCALE};
+    use crate::lwm::forecast::{forecast_sample, ForecastBatch, Forecaster, DISP_SCALE};
 
     /// Toy clips with an extra agent that brakes, so a forecaster has something to beat CV on.
-    fn clips(n: usize, offset: usize) -> Vec<crate::data::Clip> {
+    pub(crate) fn clips(n: usize, offset: usize) -> Vec<crate::data::Clip> {
         (0..n)
             .map(|i| {
                 let k = (i + offset) as f32;
@@ -361,7 +361,7 @@ mod pretraining {
             .collect()
     }
 
-    fn dataset(dir: &std::path::Path) {
+    pub(crate) fn dataset(dir: &std::path::Path) {
         let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
         for (split, cl) in [("train", clips(12, 0)), ("val", clips(4, 100))] {
             let mut w = ShardWriter::new(dir, split);
@@ -372,7 +372,7 @@ mod pretraining {
         m.write(dir).unwrap();
     }
 
-    fn tiny_cfg() -> Config {
+    pub(crate) fn tiny_cfg() -> Config {
         let mut c = Config::default();
         c.lwm = LwmConfig {
             d_lwm: 16,
@@ -442,55 +442,5 @@ mod pretraining {
                 "{name}: zero gradient"
             );
         }
-    }
-
-    #[test]
-    fn pretrain_runs_saves_and_resumes_exactly() {
-        let d = tempfile::tempdir().unwrap();
-        let data = d.path().join("data");
-        dataset(&data);
-        let cfg = tiny_cfg();
-        let full = d.path().join("full");
-        let r = crate::lwm::pretrain::run(&cfg, &data, &full, false).unwrap();
-        let vals = |dir: &std::path::Path| {
-            let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-            text.lines().filter(|l| l.contains("val_ade")).count()
-        };
-        assert_eq!(vals(&full), 2);
-        assert_eq!(r.steps, 12);
-        assert!(r.val.pairs > 0 && r.val.ade.is_finite() && r.val.cv_ade > 0.0);
-        assert!(r.probe.val_present > 0 && r.probe.pos_err_m.is_finite());
-        assert!(r.parameters_lwm > 0 && r.parameters_head > 0);
-        for f in ["lwm.safetensors", "lwm_config.json", "probe.safetensors", "pretrain_report.json"] {
-            assert!(full.join(f).exists(), "{f}");
-        }
-        // The saved encoder loads for Stage 1.
-        let m = LatentWorldModel::load(&full, &VarMap::new(), &Device::Cpu).unwrap();
-        assert_eq!(m.cfg, cfg.lwm);
-        // Interrupted after step 6: only that checkpoint survives; resuming gives the same weights.
-        let part = d.path().join("part");
-        std::fs::create_dir_all(part.join("checkpoints")).unwrap();
-        let src = full.join("checkpoints/step_0000006");
-        let dst = part.join("checkpoints/step_0000006");
-        std::fs::create_dir_all(&dst).unwrap();
-        for e in std::fs::read_dir(&src).unwrap() {
-            let e = e.unwrap();
-            std::fs::copy(e.path(), dst.join(e.file_name())).unwrap();
-        }
-        let r2 = crate::lwm::pretrain::run(&cfg, &data, &part, true).unwrap();
-        assert_eq!(
-            std::fs::read(full.join("lwm.safetensors")).unwrap(),
-            std::fs::read(part.join("lwm.safetensors")).unwrap(),
-            "resume diverged from the uninterrupted run"
-        );
-        assert_eq!(r2.val, r.val);
-        assert_eq!(vals(&part), 1, "the resumed run validates once more, at step 12");
-        // Without --resume an existing run directory is refused.
-        assert!(crate::lwm::pretrain::run(&cfg, &data, &part, false).is_err());
-        // A different config is refused, naming the key.
-        let mut other = cfg.clone();
-        other.lwm.pretrain.lr *= 2.0;
-        let msg = format!("{:#}", crate::lwm::pretrain::run(&other, &data, &part, true).unwrap_err());
-        assert!(msg.contains("lwm.pretrain.lr"), "{msg}");
     }
 }

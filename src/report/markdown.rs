@@ -317,7 +317,7 @@ fn flatten(v: &serde_json::Value, prefix: &str, out: &mut BTreeMap<String, Strin
 
 /// The training config of a model row (its run.json) or else the evaluation's.
 fn row_config(m: &Member) -> serde_json::Value {
-    let from_run = m.model.as_ref().and_then(|mi| crate::train::stages::RunInfo::read(&mi.run).ok());
+    let from_run = m.model.as_ref().and_then(|mi| crate::run::RunInfo::read(&mi.run).ok());
     from_run
         .and_then(|info| info.config().ok())
         .and_then(|c| serde_json::to_value(c).ok())

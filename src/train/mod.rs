@@ -1,9 +1,10 @@
 //! Training: the stage runner, the optimiser ([`optim`]), run checkpoints ([`checkpoint`]),
 //! supervised Stage 0/1 ([`sft`]), the proposal bank ([`bank`]) and Stage 2 ([`grpo`]).
 pub mod bank;
-pub mod checkpoint;
 pub mod grpo;
+pub mod lwm;
 pub mod optim;
+pub mod probe;
 pub mod runner;
 pub mod sft;
 pub mod stages;

@@ -103,7 +103,7 @@ impl AdamW {
     }
 
     /// The moments as named tensors (`<prefix>m.<name>`, `<prefix>v.<name>`), for a run
-    /// checkpoint ([`super::checkpoint::save`]); the step count goes in its `TrainState`.
+    /// checkpoint ([`crate::run::checkpoint::save`]); the step count goes in its `TrainState`.
     pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut ts = Vec::with_capacity(2 * self.params.len());
         for (i, (n, _)) in self.params.iter().enumerate() {

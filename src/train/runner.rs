@@ -12,12 +12,12 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::checkpoint::{self, TrainState};
 use super::optim::{AdamW, AdamWConfig, CosineSchedule};
 use crate::config::Config;
 use crate::data::loader::BatchSampler;
 use crate::nn::params::Params;
 use crate::rng::{Rng, RngState};
+use crate::run::checkpoint::{self, TrainState};
 
 /// Optimisation knobs of one stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

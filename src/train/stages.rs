@@ -1,16 +1,10 @@
-//! Stage plumbing shared by Stage 0, 1 and 2 and by model evaluation: build the VLA (+ LWM) from a
-//! config, record in the run directory what the model is (`run.json`), and rebuild a trained model
-//! from a run directory.
-//!
-//! Run directory: `run.json`, `metrics.jsonl`, `checkpoints/step_*/`, and for a Stage-0 run used
-//! as a teacher `proposal_bank/*.safetensors`.
+//! The stage entry points: Stage 0/1 (supervised, [`run_sft`]) and Stage 2 (GRPO, [`run_grpo`])
+//! build or load the model ([`crate::run`]), write `run.json` and train through the runner.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
-use candle_nn::VarMap;
-use serde::{Deserialize, Serialize};
 
 use super::bank::{self, BankMeta, Teacher};
 use super::grpo::{Grpo, ValSampling};
@@ -21,125 +15,8 @@ use crate::config::Config;
 use crate::data::{Clip, Dataset};
 use crate::lwm::LatentWorldModel;
 use crate::model::sequence::{Layout, Variant};
-use crate::model::vla::{Vla, VlaSpec};
 use crate::nn::params::Params;
-
-/// What a run directory holds, written when the run starts.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunInfo {
-    /// `0`, `1` or `2`.
-    pub stage: String,
-    pub variant: Variant,
-    /// The codebook the model speaks (absolute path) and its data hash.
-    pub codebook: PathBuf,
-    pub codebook_hash: String,
-    /// Image geometry the model was built for.
-    pub images_per_clip: usize,
-    pub image_hw: (usize, usize),
-    /// The full config (TOML) the model was built from.
-    pub config: String,
-    /// The run this one was initialised from, if any.
-    pub init: Option<PathBuf>,
-}
-
-pub const RUN_INFO: &str = "run.json";
-
-impl RunInfo {
-    pub fn read(run: &Path) -> Result<Self> {
-        let p = run.join(RUN_INFO);
-        let text = std::fs::read_to_string(&p)
-            .with_context(|| format!("reading {} (is this a run directory?)", p.display()))?;
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))
-    }
-
-    pub fn config(&self) -> Result<Config> {
-        Config::from_toml_str(&self.config, "run.json")
-    }
-}
-
-/// A VLA and its LWM in one VarMap (Stage 1 trains both).
-pub struct Model {
-    pub varmap: VarMap,
-    pub vla: Vla,
-    pub lwm: LatentWorldModel,
-}
-
-pub fn device(cfg: &Config) -> Result<Device> {
-    crate::model::device_from_str(&cfg.model.device)
-}
-
-/// Cameras × frames and image size of a split (every clip must match the first).
-pub fn image_geometry(clips: &[Clip], what: &str) -> Result<(usize, (usize, usize))> {
-    let c = clips.first().with_context(|| format!("{what}: no clips"))?;
-    let cam = c.cameras.as_ref().with_context(|| {
-        format!("{what}: clip {}: field camera: missing (the VLA needs camera frames)", c.id)
-    })?;
-    Ok((cam.cameras * cam.frames, (cam.height, cam.width)))
-}
-
-pub fn spec(cfg: &Config, codes: usize, images_per_clip: usize, image_hw: (usize, usize)) -> VlaSpec {
-    VlaSpec {
-        vla: cfg.vla.clone(),
-        decoder: cfg.model.decoder.clone(),
-        vit: cfg.model.vit.clone(),
-        codes,
-        d_lwm: cfg.lwm.d_lwm,
-        m: cfg.lwm.queries,
-        images_per_clip,
-        image_hw,
-        text_vocab: 0,
-    }
-}
-
-/// Build a fresh model (seeded init) on `dev`.
-pub fn build(cfg: &Config, spec: &VlaSpec, dev: &Device) -> Result<Model> {
-    let varmap = VarMap::new();
-    let vb = crate::nn::params::seeded_varbuilder(&varmap, cfg.seed, dev);
-    let vla = Vla::new(spec, vb.clone())?;
-    let lwm = LatentWorldModel::new(&cfg.lwm, vb.pp(crate::lwm::PREFIX))?;
-    Ok(Model { varmap, vla, lwm })
-}
-
-/// Fill every variable of `varmap` from the newest checkpoint of `run` (names must match).
-pub fn load_weights_from_run(varmap: &VarMap, run: &Path, dev: &Device) -> Result<u64> {
-    let l = super::checkpoint::load_latest(run, dev)?
-        .with_context(|| format!("{}: no checkpoint to load", run.display()))?;
-    for (name, var) in crate::nn::params::sorted_params(varmap) {
-        let key = format!("model/{name}");
-        let t = l.tensors.get(&key).with_context(|| {
-            format!("{}: checkpoint has no `{key}` (trained with another model config?)", l.dir.display())
-        })?;
-        if t.dims() != var.dims() {
-            bail!(
-                "{}: `{key}` has shape {:?}, this model {:?} (another model config?)",
-                l.dir.display(),
-                t.dims(),
-                var.dims()
-            );
-        }
-        var.set(&t.to_device(dev)?)?;
-    }
-    Ok(l.state.step)
-}
-
-/// Rebuild a trained model from its run directory (the config it was trained with, not the
-/// current one) with the newest checkpoint's weights.
-pub fn load_run(run: &Path, dev: &Device) -> Result<(Model, RunInfo, Codebook)> {
-    let info = RunInfo::read(run)?;
-    let cfg = info.config()?;
-    let cb = Codebook::load(&info.codebook)?;
-    if cb.meta.data_hash != info.codebook_hash {
-        bail!("{}: codebook {} changed since the run was trained", run.display(), info.codebook.display());
-    }
-    let mut spec = spec(&cfg, cb.k(), info.images_per_clip, info.image_hw);
-    if info.variant == Variant::Text {
-        spec.text_vocab = crate::text::tokenizer::load_run_tokenizer(run)?.vocab_size();
-    }
-    let m = build(&cfg, &spec, dev)?;
-    load_weights_from_run(&m.varmap, run, dev)?;
-    Ok((m, info, cb))
-}
+use crate::run::{build, device, image_geometry, load_run, load_weights_from_run, spec, RunInfo, RUN_INFO};
 
 /// Everything `lcdrive train --stage 0|1` is given.
 pub struct SftArgs<'a> {
@@ -342,8 +219,8 @@ fn proposal_bank(
         );
     }
     let latest =
-        super::checkpoint::list(teacher_dir)?.last().copied().context("teacher has no checkpoint")?;
-    let wpath = super::checkpoint::checkpoints_dir(teacher_dir)
+        crate::run::checkpoint::list(teacher_dir)?.last().copied().context("teacher has no checkpoint")?;
+    let wpath = crate::run::checkpoint::checkpoints_dir(teacher_dir)
         .join(format!("step_{latest:07}"))
         .join("weights.safetensors");
     let teacher_hash = crate::data::shard::sha256_hex(&std::fs::read(&wpath)?);

@@ -247,7 +247,7 @@ fn resume_is_bit_identical() {
         r.stop_at = Some(3);
         r.run(&mut g).unwrap();
         // As if killed right after step 3, before its checkpoint.
-        std::fs::remove_dir_all(crate::train::checkpoint::checkpoints_dir(d.path()).join("step_0000003"))
+        std::fs::remove_dir_all(crate::run::checkpoint::checkpoints_dir(d.path()).join("step_0000003"))
             .unwrap();
     }
     let t = tiny();

@@ -1,34 +1,24 @@
-//! Encoder pretraining (`lcdrive train --stage lwm`). The paper initialises its agent encoder
-//! from an internal trajectory-prediction model trained end-to-end on forecasting (App. A.1);
-//! we pretrain ours the same way: a small head forecasts every encoded agent's (and the ego's)
-//! future positions from the agent tokens and the LWM tokens, as a correction to the
-//! constant-velocity extrapolation of each agent (the head starts from that prior and must learn
-//! from the encoding what it misses), and the val forecast ADE is compared with constant
-//! velocity alone on the same agents.
+//! The forecasting head that pretrains the agent encoder (App. A.1): from the agent tokens and
+//! the LWM tokens it forecasts every encoded agent's (and the ego's) future positions, as a
+//! correction to each agent's constant-velocity extrapolation. [`crate::train::lwm`] trains it.
 //!
 //! Samples are windows ending at t0 + 0, 1, 2, 3 s ([`ANCHORS`]): the first is exactly the LWM_0
 //! window (rig(t0)); the others re-centre each frame into the GT ego pose of that frame, as
 //! action-conditioned targets do with the GT actions, so the encoder sees both kinds of window.
 use std::collections::BTreeMap;
-use std::path::Path;
-use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::{Device, Module, Tensor, D};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarBuilder;
 
 use crate::nn::Linear;
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::features::{build_window, gt_ego_pose, recentre, Window, WindowBatch, WINDOW};
-use super::probe::{self, ProbeReport};
 use super::{LatentWorldModel, PREFIX};
-use crate::config::{Config, LwmConfig};
+use crate::config::LwmConfig;
 use crate::data::clip::{Clip, DT, T0};
 use crate::geometry::Pose2;
-use crate::nn::params::{seeded_varbuilder, sorted_params};
-use crate::train::runner::{self, Runner};
 
 /// Windows per clip: ending at t0, t0 + 1 s, t0 + 2 s, t0 + 3 s.
 pub const ANCHORS: usize = 4;
@@ -323,29 +313,8 @@ pub fn evaluate(
     Ok((all.finish(), first.finish()))
 }
 
-/// `RUN/pretrain_report.json` (the per-step curve is in `RUN/metrics.jsonl`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PretrainReport {
-    pub stage: String,
-    pub seed: u64,
-    pub config_hash: String,
-    pub steps: u64,
-    pub train_clips: usize,
-    pub val_clips: usize,
-    pub parameters_lwm: usize,
-    pub parameters_head: usize,
-    /// Val forecasts over all windows, and over LWM_0 (history) windows only.
-    pub val: ForecastMetrics,
-    pub val_lwm0: ForecastMetrics,
-    pub probe: ProbeReport,
-    /// Wall time of the training loop in this process (validation and checkpoints included) and
-    /// its throughput in windows per second; `benches/lwm.rs` measures the steps alone.
-    pub train_seconds: f64,
-    pub train_windows_per_s: f64,
-}
-
 impl ForecastMetrics {
-    fn to_map(&self) -> BTreeMap<String, f64> {
+    pub fn to_map(&self) -> BTreeMap<String, f64> {
         BTreeMap::from([
             ("ade".to_string(), self.ade),
             ("cv_ade".to_string(), self.cv_ade),
@@ -354,155 +323,5 @@ impl ForecastMetrics {
             ("ego_ade".to_string(), self.ego_ade),
             ("ego_cv_ade".to_string(), self.ego_cv_ade),
         ])
-    }
-}
-
-fn samples_for(clips: &[Clip], cfg: &LwmConfig) -> (Vec<ForecastSample>, Vec<usize>) {
-    let idx: Vec<(usize, usize)> = (0..clips.len()).flat_map(|c| (0..ANCHORS).map(move |a| (c, a))).collect();
-    let s = idx.par_iter().map(|&(c, a)| forecast_sample(&clips[c], a, cfg.agents, cfg.horizon)).collect();
-    (s, idx.iter().map(|p| p.1).collect())
-}
-
-/// The forecasting objective for [`Runner`]: batches index windows.
-struct Objective<'a> {
-    model: &'a Forecaster,
-    train: &'a [ForecastSample],
-    val: &'a [ForecastSample],
-    val_anchor: &'a [usize],
-    horizon: usize,
-    agents: usize,
-    dev: Device,
-    steps: u64,
-}
-
-impl runner::Objective for Objective<'_> {
-    fn loss(
-        &mut self,
-        batch: &[usize],
-        _rng: &mut crate::rng::Rng,
-    ) -> Result<(Tensor, BTreeMap<String, f64>)> {
-        let refs: Vec<&ForecastSample> = batch.iter().map(|&i| &self.train[i]).collect();
-        let loss = self.model.loss(&ForecastBatch::new(&refs, self.horizon, &self.dev)?)?;
-        self.steps += 1;
-        Ok((loss, BTreeMap::new()))
-    }
-
-    fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
-        Ok(evaluate(self.model, self.val, self.val_anchor, self.horizon, &self.dev)?.0.to_map())
-    }
-
-    fn tokens_per_clip(&self) -> usize {
-        self.agents * WINDOW
-    }
-}
-
-/// Pretrain the encoder on `data`'s train split, evaluate on val, fit the probe, and write
-/// `OUT/{lwm.safetensors, lwm_config.json, probe.safetensors, pretrain_report.json,
-/// metrics.jsonl}` plus resumable checkpoints under `OUT/checkpoints/`.
-pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<PretrainReport> {
-    let c = &cfg.lwm;
-    let dev = Device::cuda_if_available(0)?;
-    let ds = crate::data::Dataset::open(data)?;
-    let train = ds.load_split("train")?;
-    let val = ds.load_split("val")?;
-    if train.is_empty() || val.is_empty() {
-        bail!("{}: train --stage lwm needs clips in both `train` and `val`", data.display());
-    }
-    let (train_s, _) = samples_for(&train, c);
-    let (val_s, val_anchor) = samples_for(&val, c);
-    eprintln!("lwm pretrain: {} train windows, {} val windows, device {:?}", train_s.len(), val_s.len(), dev);
-
-    let varmap = VarMap::new();
-    let model = Forecaster::new(c, seeded_varbuilder(&varmap, cfg.seed, &dev))?;
-    let params = sorted_params(&varmap);
-    let count =
-        |pre: &str| params.iter().filter(|(n, _)| n.starts_with(pre)).map(|(_, v)| v.elem_count()).sum();
-    let (parameters_lwm, parameters_head) = (count("lwm."), count("head."));
-    let mut run_cfg = c.pretrain.clone();
-    run_cfg.batch = run_cfg.batch.min(train_s.len());
-    let mut runner = Runner::new(out, "lwm", &run_cfg, cfg, params, train_s.len(), resume)?;
-    let mut obj = Objective {
-        model: &model,
-        train: &train_s,
-        val: &val_s,
-        val_anchor: &val_anchor,
-        horizon: c.horizon,
-        agents: c.agents,
-        dev: dev.clone(),
-        steps: 0,
-    };
-    let t = Instant::now();
-    let last = runner.run(&mut obj)?;
-    let secs = t.elapsed().as_secs_f64();
-    if let (Some(a), Some(b)) = (last.get("ade"), last.get("cv_ade")) {
-        eprintln!("lwm pretrain: val ADE {a:.3} m vs constant velocity {b:.3} m");
-    }
-    let (val_m, val_lwm0) = evaluate(&model, &val_s, &val_anchor, c.horizon, &dev)?;
-    model.lwm.save(out, &varmap)?;
-    // The probe reads frozen LWM tokens of the final encoder.
-    let probe = probe::fit(&model.lwm, &train_s, &val_s, c, cfg.seed, out, &dev)?;
-    let report = PretrainReport {
-        stage: "lwm".into(),
-        seed: cfg.seed,
-        config_hash: cfg.hash(),
-        steps: runner.step,
-        train_clips: train.len(),
-        val_clips: val.len(),
-        parameters_lwm,
-        parameters_head,
-        val: val_m,
-        val_lwm0,
-        probe,
-        train_seconds: secs,
-        train_windows_per_s: (obj.steps as f64 * run_cfg.batch as f64) / secs.max(1e-9),
-    };
-    crate::fsutil::atomic_write(
-        &out.join("pretrain_report.json"),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
-    )?;
-    Ok(report)
-}
-
-impl PretrainReport {
-    /// A short human summary.
-    pub fn summary(&self) -> String {
-        let (v, p) = (&self.val, &self.probe);
-        let mut s = String::new();
-        use std::fmt::Write as _;
-        let _ = writeln!(
-            s,
-            "LWM pretraining: {} steps on {} train clips ({:.0} s, {:.0} windows/s)",
-            self.steps, self.train_clips, self.train_seconds, self.train_windows_per_s
-        );
-        let _ = writeln!(
-            s,
-            "val agent forecast ({} pairs): ADE {:.3} m vs constant velocity {:.3} m; FDE {:.3} vs {:.3}",
-            v.pairs, v.ade, v.cv_ade, v.fde, v.cv_fde
-        );
-        let _ = writeln!(
-            s,
-            "val LWM_0 windows only: ADE {:.3} m vs CV {:.3} m",
-            self.val_lwm0.ade, self.val_lwm0.cv_ade
-        );
-        let _ = writeln!(s, "val ego forecast: ADE {:.3} m vs CV {:.3} m", v.ego_ade, v.ego_cv_ade);
-        let _ = writeln!(
-            s,
-            "probe (LWM tokens → {} nearest boxes, {} val boxes): corner error {:.2} m (mean-box baseline {:.2} m; {:.2} m on its train windows), \
-             position {:.2} m ({:.2}), heading {:.1}° ({:.1}°), size {:.2} m ({:.2}), existence accuracy {:.3} ({:.3})",
-            p.agents,
-            p.val_present,
-            p.corner_err_m,
-            p.baseline_corner_err_m,
-            p.train_corner_err_m,
-            p.pos_err_m,
-            p.baseline_pos_err_m,
-            p.heading_err_deg,
-            p.baseline_heading_err_deg,
-            p.size_err_m,
-            p.baseline_size_err_m,
-            p.existence_acc,
-            p.baseline_existence_acc
-        );
-        s
     }
 }

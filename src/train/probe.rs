@@ -11,14 +11,14 @@ use candle_nn::{VarBuilder, VarMap};
 use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
-use super::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
-use super::pretrain::ForecastSample;
-use super::LatentWorldModel;
+use super::optim::{AdamW, AdamWConfig, CosineSchedule};
 use crate::config::LwmConfig;
 use crate::data::loader::BatchSampler;
 use crate::geometry::OrientedBox;
+use crate::lwm::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
+use crate::lwm::forecast::ForecastSample;
+use crate::lwm::LatentWorldModel;
 use crate::nn::params::{save_params, seeded_varbuilder, sorted_params};
-use crate::train::optim::{AdamW, AdamWConfig, CosineSchedule};
 
 /// Decoded per agent: x, y, sin ψ, cos ψ, length, width (the encoder's normalisation).
 pub const BOX: usize = 6;
