@@ -15,7 +15,7 @@ use lcdrive::model::sampling::Sampler;
 use lcdrive::model::sequence::Variant;
 use lcdrive::model::vla::{Vla, VlaConfig, VlaSpec};
 use lcdrive::nn::params::seeded_varbuilder;
-use lcdrive::train::grpo::{group_advantages, Grpo, ValSampling};
+use lcdrive::train::grpo::{group_advantages, Grpo, LatentPolicy, ValSampling};
 
 fn main() -> anyhow::Result<()> {
     let cfg = Config::load(Some(std::path::Path::new("configs/demo.toml")), &[])?;
@@ -57,7 +57,8 @@ fn main() -> anyhow::Result<()> {
     let g = cfg.grpo.group;
     println!("demo model, 1 clip × G = {g} completions per call, best of 3 reps");
     for variant in [Variant::None, Variant::Latent] {
-        let grpo = Grpo::new(&vla, variant, None, None, &deltas, &clips, &clips, cfg.grpo.clone(), val)?;
+        let policy = LatentPolicy::new(&vla, variant, None, None, &deltas, &cfg.grpo)?;
+        let grpo = Grpo::new(policy, &deltas, &clips, &clips, cfg.grpo.clone(), val);
         let (mut roll, mut fwd, mut bwd) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
         for rep in 0..3 {
             let one = [&clips[rep]];
@@ -67,7 +68,7 @@ fn main() -> anyhow::Result<()> {
             roll = roll.min(t.elapsed().as_secs_f64());
             let adv = group_advantages(&grpo.rewards(&one, &rs)?, g, false);
             let t = Instant::now();
-            let out = grpo.learn(&one, &rs, &adv)?;
+            let out = grpo.policy.learn(&grpo.cfg, &one, &rs, &adv)?;
             fwd = fwd.min(t.elapsed().as_secs_f64());
             let t = Instant::now();
             let _grads = out.loss.backward()?;
@@ -76,8 +77,8 @@ fn main() -> anyhow::Result<()> {
         println!(
             "{:>6}: {} tokens/seq, {} sampled/completion | rollout {:.3} s = {:.1} completions/s | learn fwd {:.3} s + bwd {:.3} s = {:.3} s per 8 completions",
             variant.name(),
-            grpo.layout.len(),
-            grpo.tokens_per_completion(),
+            grpo.policy.layout.len(),
+            grpo.policy.tokens_per_completion(),
             roll,
             g as f64 / roll,
             fwd,

@@ -92,6 +92,13 @@ pub fn integrate(start: &Pose2, deltas: &[Pose2]) -> Vec<Pose2> {
         .collect()
 }
 
+/// ADE (m): mean XY distance over corresponding steps (the shorter length; 0 for none). The one
+/// definition behind the metric, the GRPO reward, reasoning horizons and codebook reconstruction.
+pub fn ade(pred: &[Pose2], gt: &[Pose2]) -> f64 {
+    let n = pred.len().min(gt.len()).max(1);
+    pred.iter().zip(gt).map(|(p, g)| (p.x - g.x).hypot(p.y - g.y)).sum::<f64>() / n as f64
+}
+
 /// An oriented rectangle: centre, heading, length along heading, width across.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct OrientedBox {

@@ -68,6 +68,21 @@ fn hash_points(points: &[[f64; 3]]) -> String {
     crate::data::shard::sha256_hex(&bytes)
 }
 
+/// Integrate `codes` from `start` with a codebook's Δ-poses `deltas`. Errors on a code outside
+/// the vocabulary.
+pub fn decode_with(deltas: &[Pose2], start: &Pose2, codes: &[u32]) -> Result<Vec<Pose2>> {
+    let ds = codes
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| {
+            deltas.get(c as usize).copied().with_context(|| {
+                format!("decode: code {c} at step {i} is outside the codebook (k = {})", deltas.len())
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(geometry::integrate(start, &ds))
+}
+
 impl Codebook {
     /// Fit on unscaled Δ-poses `[Δx, Δy, Δψ]`.
     pub fn fit(deltas: &[[f64; 3]], cfg: &CodebookConfig, seed: u64) -> Result<Codebook> {
@@ -138,16 +153,7 @@ impl Codebook {
 
     /// Integrate codes from `start`. Errors on a code outside the vocabulary.
     pub fn decode(&self, start: &Pose2, codes: &[u32]) -> Result<Vec<Pose2>> {
-        let ds = codes
-            .iter()
-            .enumerate()
-            .map(|(i, &c)| {
-                self.deltas.get(c as usize).copied().with_context(|| {
-                    format!("decode: code {c} at step {i} is outside the codebook (k = {})", self.k())
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(geometry::integrate(start, &ds))
+        decode_with(&self.deltas, start, codes)
     }
 
     /// Safetensors: tensor `deltas` (F64, [k, 3]) and metadata entry `lcdrive` (JSON meta).

@@ -40,7 +40,7 @@ impl ReconReport {
                 let yaw: f64 =
                     rec.iter().zip(&gt).map(|(a, b)| crate::geometry::wrap_angle(a.yaw - b.yaw).abs()).sum();
                 let max = errs.iter().cloned().fold(0.0, f64::max);
-                (codes, errs.iter().sum::<f64>() / errs.len() as f64, errs[errs.len() - 1], max, yaw)
+                (codes, crate::geometry::ade(&rec, &gt), errs[errs.len() - 1], max, yaw)
             })
             .collect();
         let n = clips.len().max(1) as f64;

@@ -113,10 +113,9 @@ impl<'a> ClipTruth<'a> {
         debug_assert_eq!(pred.len(), FUT);
         let e = &self.ego;
         let fp = |p: &Pose2| OrientedBox::ego_footprint(p, e.length, e.width, e.rear_axle_to_center);
-        let mut ade = 0.0;
+        let ade = crate::geometry::ade(pred, &self.gt);
         let mut corner = 0.0;
-        for (i, (p, g)) in pred.iter().zip(&self.gt).enumerate() {
-            ade += (p.x - g.x).hypot(p.y - g.y);
+        for (i, p) in pred.iter().enumerate() {
             let pc = fp(p).corners();
             for (a, b) in pc.iter().zip(&self.gt_corners[i]) {
                 corner += (a.0 - b.0).hypot(a.1 - b.1);
@@ -143,7 +142,7 @@ impl<'a> ClipTruth<'a> {
                 coll_step = Some(i + 1);
             }
         }
-        SampleMetrics { ade: ade / n, fde, corner_dist: corner / (4.0 * n), offroad_step, coll_step }
+        SampleMetrics { ade, fde, corner_dist: corner / (4.0 * n), offroad_step, coll_step }
     }
 }
 

@@ -49,7 +49,7 @@ pub struct ReasoningSummary {
 
 /// ADE over the first `h` steps (XY only).
 pub fn ade_prefix(a: &[Pose2], b: &[Pose2], h: usize) -> f64 {
-    a[..h].iter().zip(&b[..h]).map(|(p, q)| (p.x - q.x).hypot(p.y - q.y)).sum::<f64>() / h as f64
+    crate::geometry::ade(&a[..h], &b[..h])
 }
 
 /// The metrics of one sample: `proposals[k]` is branch k's rollout (all the same length, 10·K),

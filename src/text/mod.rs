@@ -6,13 +6,11 @@
 //! - [`consistency`]: rule-based agreement of a rationale's decision words with a trajectory.
 //! - [`eval`]: the text row of `lcdrive eval` (plans, extras, token statistics, consistency).
 //! - [`generate`]: `generate_text` — sampled text then trajectory, KV cache, per-row phases.
-//! - [`grpo`]: Stage-2 GRPO with the sampled text and actions in the loss.
 //! - [`teacher`]: teacher forcing over rows whose texts differ in length (right-padded: the
 //!   decoder is causal, so padding after a row's end changes nothing before it).
 pub mod consistency;
 pub mod eval;
 pub mod generate;
-pub mod grpo;
 pub mod teacher;
 pub mod tokenizer;
 

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::Device;
 
 use super::bank::{self, BankMeta, Teacher};
-use super::grpo::{Grpo, ValSampling};
+use super::grpo::{Grpo, LatentPolicy, TextPolicy, ValSampling};
 use super::runner::Runner;
 use super::sft::{gt_codes, Sft, Stage1Opts};
 use crate::codebook::Codebook;
@@ -364,29 +364,35 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     };
     let mut obj: Box<dyn super::runner::Objective + '_> = match &text_tok {
         // Text CoT: the sampled text (up to text.max_len tokens) is part of the completion.
-        Some(tok) => Box::new(crate::text::grpo::TextGrpo {
-            vla: &model.vla,
-            tok,
-            reference: reference.as_ref().map(|m| &m.vla),
-            code_deltas: &deltas,
-            train: &train,
-            val: &val,
-            cfg: g.clone(),
-            val_sampling,
-            max_len: cfg.text.max_len,
-            mean_text: 0,
-        }),
-        None => Box::new(Grpo::new(
-            &model.vla,
-            variant,
-            Some(&model.lwm),
-            reference.as_ref().map(|m| &m.vla),
+        Some(tok) => Box::new(Grpo::new(
+            TextPolicy {
+                vla: &model.vla,
+                tok,
+                reference: reference.as_ref().map(|m| &m.vla),
+                max_len: cfg.text.max_len,
+                mean_text: 0,
+            },
             &deltas,
             &train,
             &val,
             g.clone(),
             val_sampling,
-        )?),
+        )),
+        None => Box::new(Grpo::new(
+            LatentPolicy::new(
+                &model.vla,
+                variant,
+                Some(&model.lwm),
+                reference.as_ref().map(|m| &m.vla),
+                &deltas,
+                g,
+            )?,
+            &deltas,
+            &train,
+            &val,
+            g.clone(),
+            val_sampling,
+        )),
     };
     // f_phi gets no gradient (LWM positions are fixed inputs); the text layout has no LWM at all.
     let frozen_vla = if variant == Variant::Text { "vla.lwm_" } else { "vla.lwm_head" };

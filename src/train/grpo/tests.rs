@@ -1,10 +1,15 @@
 use super::*;
+use crate::codebook::decode_with;
 use crate::config::Config;
+use crate::geometry::{ade, integrate, Pose2};
 use crate::model::generate::tests::{tiny, Tiny};
 use crate::model::generate::LwmSource;
+use crate::model::sampling::Sampler;
+use crate::model::sequence::{TokenRef, Variant};
 use crate::nn::params::Params;
 use crate::train::runner::{RunConfig, Runner};
 use candle_core::DType;
+use candle_core::{Device, Tensor};
 
 fn val_sampling() -> ValSampling {
     ValSampling { temperature: 1.0, top_p: 1.0, samples: 4, seed: 9, chunk: 2 }
@@ -14,8 +19,9 @@ fn cfg(group: usize) -> GrpoConfig {
     GrpoConfig { group, completions_per_update: group * 2, ..GrpoConfig::default() }
 }
 
-fn grpo<'a>(t: &'a Tiny, variant: Variant, c: GrpoConfig) -> Grpo<'a> {
-    Grpo::new(&t.vla, variant, Some(&t.lwm), None, &t.deltas, &t.clips, &t.clips, c, val_sampling()).unwrap()
+fn grpo<'a>(t: &'a Tiny, variant: Variant, c: GrpoConfig) -> Grpo<'a, LatentPolicy<'a>> {
+    let policy = LatentPolicy::new(&t.vla, variant, Some(&t.lwm), None, &t.deltas, &c).unwrap();
+    Grpo::new(policy, &t.deltas, &t.clips, &t.clips, c, val_sampling())
 }
 
 /// The VLA's parameters (the tiny fixture's varmap also holds the frozen LWM).
@@ -47,12 +53,12 @@ fn advantages_are_centred_per_group() {
 #[test]
 fn reward_is_minus_ade_of_the_decoded_codes() {
     let d = [Pose2::IDENTITY, Pose2::new(1.0, 0.0, 0.0)];
-    let pred = decode(&[1, 1, 0], &d).unwrap();
+    let pred = decode_with(&d, &Pose2::IDENTITY, &[1, 1, 0]).unwrap();
     assert_eq!(pred.iter().map(|p| p.x).collect::<Vec<_>>(), [1.0, 2.0, 2.0]);
     let gt = [Pose2::new(1.0, 0.0, 0.0), Pose2::new(2.0, 0.0, 0.0), Pose2::new(3.0, 4.0, 0.0)];
     // Errors 0, 0, √(1 + 16).
     assert!((ade(&pred, &gt) - 17f64.sqrt() / 3.0).abs() < 1e-12);
-    let msg = format!("{:#}", decode(&[2], &d).unwrap_err());
+    let msg = format!("{:#}", decode_with(&d, &Pose2::IDENTITY, &[2]).unwrap_err());
     assert!(msg.contains("code 2") && msg.contains("k = 2"), "{msg}");
 }
 
@@ -70,10 +76,13 @@ fn lwm_positions_are_masked_and_every_other_parameter_learns() {
         let adv = group_advantages(&rewards, 4, false);
         assert!(adv.iter().all(|a| *a != 0.0), "{adv:?}");
         let d = t.vla.d_model();
-        let probe =
-            candle_core::Var::zeros((rs.len(), g.tokens_per_completion(), d), DType::F32, &Device::Cpu)
-                .unwrap();
-        let out = g.learn_probed(&clips, &rs, &adv, Some(probe.as_tensor())).unwrap();
+        let probe = candle_core::Var::zeros(
+            (rs.len(), g.policy.tokens_per_completion(), d),
+            DType::F32,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let out = g.policy.learn_probed(&g.cfg, &clips, &rs, &adv, Some(probe.as_tensor())).unwrap();
         // Teacher forcing re-scores exactly what the rollout sampled.
         assert!(out.metrics["logp_mismatch"] < 1e-4, "{:?}", out.metrics);
         let grads = out.loss.backward().unwrap();
@@ -81,11 +90,11 @@ fn lwm_positions_are_masked_and_every_other_parameter_learns() {
         let gh = grads.get(probe.as_tensor()).expect("the probe is in the graph");
         let per_pos: Vec<Vec<f32>> = gh.abs().unwrap().sum(2).unwrap().to_vec2().unwrap();
         for (row, v) in per_pos.iter().enumerate() {
-            for (pi, (_, k)) in g.layout.predictions.iter().enumerate() {
+            for (pi, (_, k)) in g.policy.layout.predictions.iter().enumerate() {
                 assert!(v[pi] > 0.0, "{source:?} row {row}: no gradient at {k:?}");
             }
         }
-        assert!(g.layout.predictions.iter().any(|(_, k)| matches!(k, TokenRef::Proposal { .. })));
+        assert!(g.policy.layout.predictions.iter().any(|(_, k)| matches!(k, TokenRef::Proposal { .. })));
         let lwm_pred = out.lwm_pred.as_ref().expect("latent layout has LWM heads");
         assert!(grads.get(lwm_pred).is_none(), "{source:?}: the loss used f_phi's outputs");
         let mut missing = Vec::new();
@@ -114,28 +123,20 @@ fn kl_is_zero_against_itself_and_positive_against_another_model() {
     let c = GrpoConfig { kl_coef: 0.5, ..cfg(2) };
     let mk = |r: &'static str| {
         let reference = if r == "self" { &t.vla } else { &other.vla };
-        Grpo::new(
-            &t.vla,
-            Variant::None,
-            None,
-            Some(reference),
-            &t.deltas,
-            &t.clips,
-            &t.clips,
-            c.clone(),
-            val_sampling(),
-        )
-        .unwrap()
+        let policy = LatentPolicy::new(&t.vla, Variant::None, None, Some(reference), &t.deltas, &c).unwrap();
+        Grpo::new(policy, &t.deltas, &t.clips, &t.clips, c.clone(), val_sampling())
     };
     let g = mk("self");
     let rs = g.rollout(&clips, 2, &mut Sampler::new(1.0, 1.0, crate::rng::rng_for(2, "t", 0))).unwrap();
     let adv = [0.5, -0.5, 1.0, -1.0];
-    let plain = grpo(&t, Variant::None, cfg(2)).learn(&clips, &rs, &adv).unwrap();
-    let same = g.learn(&clips, &rs, &adv).unwrap();
+    let plain = grpo(&t, Variant::None, cfg(2));
+    let plain = plain.policy.learn(&plain.cfg, &clips, &rs, &adv).unwrap();
+    let same = g.policy.learn(&g.cfg, &clips, &rs, &adv).unwrap();
     assert!(same.metrics["kl"].abs() < 1e-6, "{:?}", same.metrics);
     let l = |x: &Learned| x.loss.to_scalar::<f32>().unwrap();
     assert!((l(&same) - l(&plain)).abs() < 1e-5);
-    let diff = mk("other").learn(&clips, &rs, &adv).unwrap();
+    let other = mk("other");
+    let diff = other.policy.learn(&other.cfg, &clips, &rs, &adv).unwrap();
     assert!(diff.metrics["kl"] > 1e-3, "{:?}", diff.metrics);
     assert!(l(&diff) > l(&plain));
 }
@@ -172,7 +173,7 @@ fn grpo_climbs_a_reward_with_a_known_optimum() {
     let dir = tempfile::tempdir().unwrap();
     let mut g = grpo(&t, Variant::None, cfg(8));
     let clips: Vec<&Clip> = t.clips.iter().collect();
-    let expected = |g: &Grpo| {
+    let expected = |g: &Grpo<LatentPolicy>| {
         let mut s = Sampler::new(1.0, 1.0, crate::rng::rng_for(77, "eval", 0));
         let rs = g.rollout(&clips, 32, &mut s).unwrap();
         let r = g.rewards(&clips, &rs).unwrap();

@@ -1,6 +1,6 @@
-//! Stage 2 (GRPO) on the Text-CoT baseline: the same objective as [`crate::train::grpo`] — G
-//! completions per clip, R = −ADE of the decoded trajectory, group-centred advantages, one update
-//! per rollout batch (ratio ≡ 1) — with the *sampled text* in the loss next to the action tokens:
+//! The Text-CoT policy for [`super::Grpo`]: the same objective as the latent one — G completions
+//! per clip, R = −ADE of the decoded trajectory, group-centred advantages, one update per rollout
+//! batch (ratio ≡ 1) — with the *sampled text* in the loss next to the action tokens:
 //!
 //! ```text
 //! L = −(1/N) Σ_j A_j [ Σ_i log π(w_i^{(j)}) + log π([/TXT]^{(j)}) + Σ_t log π(a_t^{(j)}) ]
@@ -13,53 +13,36 @@
 //! against the frozen init, per token, normalised the same way.
 
 use std::collections::BTreeMap;
-use std::time::Instant;
 
-use anyhow::{ensure, Context, Result};
+use anyhow::Result;
 use candle_core::{Tensor, D};
-use rand::Rng as _;
 
-use super::generate::{generate_text, TextGenInputs, TextRollout};
-use super::teacher::{target_logp, teacher_forward, TextSeq};
-use super::tokenizer::TextTokenizer;
+use super::Policy;
 use crate::config::{GrpoConfig, GrpoNorm};
 use crate::data::Clip;
-use crate::geometry::Pose2;
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
+use crate::model::sequence::TRAJ_LEN;
 use crate::model::vla::Vla;
-use crate::rng::Rng;
-use crate::train::grpo::{ade, decode, group_advantages, ValSampling};
-use crate::train::runner::Objective;
+use crate::text::generate::{generate_text, TextGenInputs, TextRollout};
+use crate::text::teacher::{target_logp, teacher_forward, TargetLogp, TextSeq};
+use crate::text::tokenizer::TextTokenizer;
 
-pub struct TextGrpo<'a> {
+pub struct TextPolicy<'a> {
     pub vla: &'a Vla,
     pub tok: &'a TextTokenizer,
     /// Frozen reference policy for the optional KL term.
     pub reference: Option<&'a Vla>,
-    pub code_deltas: &'a [Pose2],
-    pub train: &'a [Clip],
-    pub val: &'a [Clip],
-    pub cfg: GrpoConfig,
-    pub val_sampling: ValSampling,
     /// `text.max_len`.
     pub max_len: usize,
     /// Mean text length of the last rollout batch (for tokens/s).
     pub mean_text: usize,
 }
 
-fn stats(xs: &[f64]) -> (f64, f64, f64, f64) {
-    let n = xs.len().max(1) as f64;
-    let mean = xs.iter().sum::<f64>() / n;
-    let std = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let min = xs.iter().copied().fold(f64::INFINITY, f64::min);
-    let max = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    (mean, std, min, max)
-}
-
-impl<'a> TextGrpo<'a> {
+impl TextPolicy<'_> {
     pub fn rollout(
         &self,
+        _cfg: &GrpoConfig,
         clips: &[&Clip],
         samples: usize,
         sampler: &mut Sampler,
@@ -71,19 +54,9 @@ impl<'a> TextGrpo<'a> {
         generate_text(self.vla, &x, self.tok, sampler)
     }
 
-    pub fn rewards(&self, clips: &[&Clip], rs: &[TextRollout]) -> Result<Vec<f64>> {
-        rs.iter()
-            .map(|r| {
-                let clip = clips[r.clip];
-                let pred = decode(&r.codes, self.code_deltas).with_context(|| format!("clip {}", clip.id))?;
-                Ok(-ade(&pred, &clip.future_poses()))
-            })
-            .collect()
-    }
-
     /// Log-probs of every sampled token of `rs` under `vla` (temperature-scaled): text targets
     /// `(T,)` (in teacher order) and codes `(N, 64)`.
-    fn score(&self, vla: &Vla, clips: &[&Clip], rs: &[TextRollout]) -> Result<super::teacher::TargetLogp> {
+    fn score(&self, cfg: &GrpoConfig, vla: &Vla, clips: &[&Clip], rs: &[TextRollout]) -> Result<TargetLogp> {
         let dev = self.vla.device();
         let images = image_batch(clips, dev)?;
         let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
@@ -94,22 +67,23 @@ impl<'a> TextGrpo<'a> {
             rs.iter().map(|r| TextSeq { text: &r.text, ended: r.ended, codes: &r.codes }).collect();
         let f = teacher_forward(vla, &prefix, &seqs)?;
         let codes: Vec<&[u32]> = rs.iter().map(|r| r.codes.as_slice()).collect();
-        target_logp(vla, &f, &codes, self.cfg.temperature)
+        target_logp(vla, &f, &codes, cfg.temperature)
     }
 
     /// The learner pass: the GRPO loss of `rs` with advantages `adv` (one per rollout).
     pub fn learn(
         &self,
+        cfg: &GrpoConfig,
         clips: &[&Clip],
         rs: &[TextRollout],
         adv: &[f64],
     ) -> Result<(Tensor, BTreeMap<String, f64>)> {
         let dev = self.vla.device();
         let n = rs.len();
-        let s = self.score(self.vla, clips, rs)?;
+        let s = self.score(cfg, self.vla, clips, rs)?;
         let text_per_row: Vec<usize> = rs.iter().map(|r| r.text.len() + r.ended as usize).collect();
-        let total: usize = text_per_row.iter().sum::<usize>() + n * crate::model::sequence::TRAJ_LEN;
-        let norm = match self.cfg.normalize {
+        let total: usize = text_per_row.iter().sum::<usize>() + n * TRAJ_LEN;
+        let norm = match cfg.normalize {
             GrpoNorm::Sum => n as f64,
             GrpoNorm::Token => total as f64,
         };
@@ -119,11 +93,9 @@ impl<'a> TextGrpo<'a> {
             .zip(adv)
             .flat_map(|(&k, a)| std::iter::repeat_n((a / norm) as f32, k))
             .collect();
-        let wa: Vec<f32> = adv
-            .iter()
-            .flat_map(|a| std::iter::repeat_n((a / norm) as f32, crate::model::sequence::TRAJ_LEN))
-            .collect();
-        let wa = Tensor::from_vec(wa, (n, crate::model::sequence::TRAJ_LEN), dev)?;
+        let wa: Vec<f32> =
+            adv.iter().flat_map(|a| std::iter::repeat_n((a / norm) as f32, TRAJ_LEN)).collect();
+        let wa = Tensor::from_vec(wa, (n, TRAJ_LEN), dev)?;
         let mut weighted = (&s.codes * &wa)?.sum_all()?;
         let wt_t = Tensor::from_vec(wt, text_per_row.iter().sum::<usize>(), dev)?;
         if let Some(t) = &s.text {
@@ -131,8 +103,8 @@ impl<'a> TextGrpo<'a> {
         }
         let mut loss = weighted.neg()?;
         let mut m = BTreeMap::new();
-        if let (Some(reference), true) = (self.reference, self.cfg.kl_coef > 0.0) {
-            let r = self.score(reference, clips, rs)?;
+        if let (Some(reference), true) = (self.reference, cfg.kl_coef > 0.0) {
+            let r = self.score(cfg, reference, clips, rs)?;
             let k3 = |pol: &Tensor, refr: &Tensor| -> Result<Tensor> {
                 let d = (refr.detach() - pol)?;
                 Ok(((d.exp()? - &d)? - 1.0)?)
@@ -142,7 +114,7 @@ impl<'a> TextGrpo<'a> {
                 kl = (kl + k3(pt, rt)?.sum_all()?)?;
             }
             m.insert("kl".into(), kl.to_scalar::<f32>()? as f64 / total as f64);
-            loss = (loss + ((kl / norm)? * self.cfg.kl_coef)?)?;
+            loss = (loss + ((kl / norm)? * cfg.kl_coef)?)?;
         }
         // Diagnostics: mean log-prob per token kind and the rollout mismatch.
         let lp_codes: Vec<Vec<f32>> = s.codes.detach().to_vec2()?;
@@ -175,77 +147,56 @@ impl<'a> TextGrpo<'a> {
     }
 }
 
-impl Objective for TextGrpo<'_> {
-    fn loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
-        let g = self.cfg.group;
-        let clips: Vec<&Clip> = batch.iter().map(|&i| &self.train[i]).collect();
-        let seed: u64 = rng.random();
-        let mut sampler =
-            Sampler::new(self.cfg.temperature, self.cfg.top_p, crate::rng::rng_for(seed, "grpo/rollout", 0));
-        let t0 = Instant::now();
-        let rs = self.rollout(&clips, g, &mut sampler)?;
-        let rollout_s = t0.elapsed().as_secs_f64();
-        let rewards = self.rewards(&clips, &rs)?;
-        let adv = group_advantages(&rewards, g, self.cfg.std_advantage);
-        let (loss, mut m) = self.learn(&clips, &rs, &adv)?;
-        let (rm, rsd, rmin, rmax) = stats(&rewards);
-        m.insert("reward_mean".into(), rm);
-        m.insert("reward_std".into(), rsd);
-        m.insert("reward_min".into(), rmin);
-        m.insert("reward_max".into(), rmax);
-        m.insert("ade".into(), -rm);
-        let zero_var = rewards.chunks(g).filter(|grp| grp.iter().all(|r| *r == grp[0])).count();
-        m.insert("zero_var_groups".into(), zero_var as f64 / clips.len() as f64);
-        let (am, asd, amin, amax) = stats(&adv);
-        m.insert("adv_mean".into(), am);
-        m.insert("adv_std".into(), asd);
-        m.insert("adv_min".into(), amin);
-        m.insert("adv_max".into(), amax);
+impl Policy for TextPolicy<'_> {
+    type Rollout = TextRollout;
+
+    fn rollout(
+        &self,
+        cfg: &GrpoConfig,
+        clips: &[&Clip],
+        samples: usize,
+        sampler: &mut Sampler,
+    ) -> Result<Vec<TextRollout>> {
+        TextPolicy::rollout(self, cfg, clips, samples, sampler)
+    }
+
+    fn clip_and_codes(r: &TextRollout) -> (usize, &[u32]) {
+        (r.clip, &r.codes)
+    }
+
+    fn policy_loss(
+        &self,
+        cfg: &GrpoConfig,
+        clips: &[&Clip],
+        rs: &[TextRollout],
+        adv: &[f64],
+    ) -> Result<(Tensor, BTreeMap<String, f64>)> {
+        self.learn(cfg, clips, rs, adv)
+    }
+
+    fn observe(&mut self, rs: &[TextRollout], m: &mut BTreeMap<String, f64>) {
         let lens: Vec<f64> = rs.iter().map(|r| r.text.len() as f64).collect();
-        let (tm, _, _, tmax) = stats(&lens);
+        let (tm, _, _, tmax) = super::stats(&lens);
         m.insert("text_tokens".into(), tm);
         m.insert("text_tokens_max".into(), tmax);
         m.insert("text_ended".into(), rs.iter().filter(|r| r.ended).count() as f64 / rs.len() as f64);
-        m.insert("rollout_s".into(), rollout_s);
-        m.insert("completions_per_s".into(), rs.len() as f64 / rollout_s.max(1e-9));
         self.mean_text = tm.round() as usize;
-        Ok((loss, m))
     }
 
-    /// Val ADE (mean over samples and clips), minADE and text length under the evaluation
-    /// sampling protocol.
-    fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
-        let v = self.val_sampling;
-        let mut sampler = Sampler::new(v.temperature, v.top_p, crate::rng::rng_for(v.seed, "grpo/val", 0));
-        let (mut sum, mut min_sum, mut n, mut text, mut rows) = (0f64, 0f64, 0usize, 0usize, 0usize);
-        for chunk in self.val.chunks(v.chunk.max(1)) {
-            let clips: Vec<&Clip> = chunk.iter().collect();
-            let rs = self.rollout(&clips, v.samples, &mut sampler)?;
-            text += rs.iter().map(|r| r.text.len()).sum::<usize>();
-            rows += rs.len();
-            let r = self.rewards(&clips, &rs)?;
-            for grp in r.chunks(v.samples.max(1)) {
-                sum += grp.iter().map(|x| -x).sum::<f64>() / grp.len() as f64;
-                min_sum += grp.iter().map(|x| -x).fold(f64::INFINITY, f64::min);
-                n += 1;
-            }
-        }
-        ensure!(n > 0, "stage 2: no validation clips");
-        Ok(BTreeMap::from([
-            ("ade".to_string(), sum / n as f64),
-            ("min_ade".to_string(), min_sum / n as f64),
-            ("text_tokens".to_string(), text as f64 / rows.max(1) as f64),
-        ]))
+    fn val_sums(&self, rs: &[TextRollout]) -> Vec<(&'static str, f64)> {
+        vec![("text_tokens", rs.iter().map(|r| r.text.len()).sum::<usize>() as f64)]
     }
 
-    fn tokens_per_clip(&self) -> usize {
-        self.cfg.group * super::teacher::layout(self.vla, self.mean_text).len()
+    fn sequence_len(&self) -> usize {
+        crate::text::teacher::layout(self.vla, self.mean_text).len()
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::group_advantages;
     use super::*;
+    use crate::geometry::Pose2;
     use crate::text::tests::{tiny, word_tokenizer};
 
     /// The text GRPO loss reaches every trained parameter, and its gradient on the text tokens
@@ -255,18 +206,14 @@ mod tests {
         let t = tiny();
         let tok = word_tokenizer();
         let deltas: Vec<Pose2> = (0..16).map(|i| Pose2::new(0.1 * i as f64, 0.0, 0.0)).collect();
-        let obj = TextGrpo {
-            vla: &t.vla,
-            tok: &tok,
-            reference: None,
-            code_deltas: &deltas,
-            train: &t.clips,
-            val: &t.clips,
-            cfg: GrpoConfig { group: 3, normalize: GrpoNorm::Token, ..GrpoConfig::default() },
-            val_sampling: ValSampling { temperature: 0.6, top_p: 0.98, samples: 2, seed: 0, chunk: 2 },
-            max_len: 4,
-            mean_text: 0,
-        };
+        let obj = super::super::Grpo::new(
+            TextPolicy { vla: &t.vla, tok: &tok, reference: None, max_len: 4, mean_text: 0 },
+            &deltas,
+            &t.clips,
+            &t.clips,
+            GrpoConfig { group: 3, normalize: GrpoNorm::Token, ..GrpoConfig::default() },
+            super::super::ValSampling { temperature: 0.6, top_p: 0.98, samples: 2, seed: 0, chunk: 2 },
+        );
         let clips: Vec<&Clip> = t.clips.iter().collect();
         let rs = obj.rollout(&clips, 3, &mut Sampler::new(1.0, 1.0, crate::rng::rng_for(4, "t", 0))).unwrap();
         let rewards = obj.rewards(&clips, &rs).unwrap();
