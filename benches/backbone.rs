@@ -9,7 +9,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use lcdrive::model::decoder::{cross_entropy, Decoder, Qwen3Config};
+use lcdrive::config::Qwen3Config;
+use lcdrive::model::decoder::{cross_entropy, Decoder};
 use lcdrive::model::sampling::Sampler;
 use lcdrive::nn::params::{seeded_varbuilder, sorted_params};
 use lcdrive::train::optim::{AdamW, AdamWConfig};

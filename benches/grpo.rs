@@ -9,11 +9,12 @@ use std::time::Instant;
 use candle_core::Device;
 use candle_nn::VarMap;
 use lcdrive::config::Config;
+use lcdrive::config::VlaConfig;
 use lcdrive::data::fixtures::toy_clip;
 use lcdrive::geometry::Pose2;
 use lcdrive::model::sampling::Sampler;
 use lcdrive::model::sequence::Variant;
-use lcdrive::model::vla::{Vla, VlaConfig, VlaSpec};
+use lcdrive::model::vla::{Vla, VlaSpec};
 use lcdrive::nn::params::seeded_varbuilder;
 use lcdrive::train::grpo::{group_advantages, Grpo, LatentPolicy, ValSampling};
 

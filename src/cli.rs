@@ -258,7 +258,7 @@ pub enum WeightsCommand {
         out: Option<PathBuf>,
         /// cpu, cuda:N or auto.
         #[arg(long, default_value = "cpu")]
-        device: String,
+        device: crate::config::DeviceSpec,
     },
     /// Build the config's `[model]` backbone: parameter counts, optionally one forward
     /// (`--forward`) and HF directories of the initial weights (`--out DIR`).
@@ -412,7 +412,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 planner: &planner,
                 codebook: codebook.as_deref(),
                 run: run.as_deref(),
-                lwm: crate::model::generate::LwmSource::parse(&lwm)
+                lwm: crate::config::LwmSource::parse(&lwm)
                     .ok_or_else(|| anyhow::anyhow!("--lwm `{lwm}`: expected pred or gt"))?,
                 shard: shard.as_deref().map(crate::eval::evaluate::ShardSpec::parse).transpose()?,
                 latency,
@@ -462,7 +462,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {
-            let dev = crate::model::device_from_str(&device)?;
+            let dev = device.open()?;
             print!("{}", crate::model::hf::inspect(&dir, &dev)?);
             if let (Some(i), Some(o)) = (inputs, out) {
                 for (name, shape) in crate::model::hf::run_inputs(&dir, &i, &o, &dev)? {

@@ -38,3 +38,8 @@ mod tests {
         assert_eq!(leftovers.len(), 1);
     }
 }
+
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    let d = <sha2::Sha256 as sha2::Digest>::digest(bytes);
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}

@@ -3,8 +3,8 @@
 use std::path::{Path, PathBuf};
 
 use lcdrive::config::Config;
+use lcdrive::config::LwmSource;
 use lcdrive::eval::evaluate::{merge, run, EvalArgs, EvalFile, ShardSpec};
-use lcdrive::model::generate::LwmSource;
 use lcdrive::model::sequence::Variant;
 use lcdrive::train::stages::{run_sft, SftArgs};
 

@@ -99,7 +99,7 @@ fn text_cot_fit_train_reload() {
                 planner: "model",
                 codebook: None,
                 run: Some(run_dir),
-                lwm: lcdrive::model::generate::LwmSource::Pred,
+                lwm: lcdrive::config::LwmSource::Pred,
                 shard: None,
                 latency,
                 out: &eval_out,

@@ -65,7 +65,7 @@ pub fn training_deltas(clips: &[Clip]) -> Vec<[f64; 3]> {
 
 fn hash_points(points: &[[f64; 3]]) -> String {
     let bytes: Vec<u8> = points.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
-    crate::data::shard::sha256_hex(&bytes)
+    crate::fsutil::sha256_hex(&bytes)
 }
 
 /// Integrate `codes` from `start` with a codebook's Δ-poses `deltas`. Errors on a code outside

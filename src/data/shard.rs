@@ -12,17 +12,12 @@ use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
-use sha2::{Digest, Sha256};
 
 use super::clip::*;
+use crate::fsutil::sha256_hex;
 use crate::geometry::{DrivableArea, Polygon};
 
 pub const FORMAT_VERSION: u32 = 1;
-
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    let d = Sha256::digest(bytes);
-    d.iter().map(|b| format!("{b:02x}")).collect()
-}
 
 /// What `manifest.json` says about one shard.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

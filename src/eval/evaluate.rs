@@ -19,9 +19,9 @@ use super::metrics::{ClipTruth, SampleMetrics, WINDOW_2_5, WINDOW_5_0};
 use super::model::{Cost, ModelPlanner, ModelRow};
 use super::planner::{Plan, Planner};
 use super::reasoning::{self, Reasoning, ReasoningSummary};
+use crate::config::LwmSource;
 use crate::config::{Config, EgoConfig, EvalConfig};
 use crate::data::clip::{Clip, Scenario, FUT};
-use crate::model::generate::LwmSource;
 
 /// One clip's row in eval.json. Rows are self-contained (a sharded evaluation's files merge by
 /// concatenating rows, see [`merge`]).

@@ -22,10 +22,11 @@ use serde_json::json;
 
 use super::planner::{Plan, Planner};
 use crate::codebook::Codebook;
+use crate::config::LwmSource;
 use crate::config::SamplingConfig;
 use crate::data::Clip;
 use crate::geometry::Pose2;
-use crate::model::generate::{generate, GenInputs, LwmSource, Rollout};
+use crate::model::generate::{generate, GenInputs, Rollout};
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{Layout, LayoutSpec, Variant, BLOCK, TRAJ_LEN};

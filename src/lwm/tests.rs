@@ -381,7 +381,7 @@ pub(crate) mod pretraining {
             mlp_blocks: 1,
             ffn_mult: 2,
             horizon: 10,
-            pretrain: crate::train::runner::RunConfig {
+            pretrain: crate::config::RunConfig {
                 steps: 12,
                 batch: 8,
                 warmup: 2,

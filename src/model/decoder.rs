@@ -4,105 +4,11 @@
 //! `Qwen3ForCausalLM` names, so released checkpoints load and saved ones open in transformers.
 use candle_core::{bail, DType, Device, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use serde::{Deserialize, Serialize};
 
 use super::kv_cache::KvCache;
 use super::sampling::Sampler;
+use crate::config::Qwen3Config;
 use crate::nn::{self, Linear};
-
-/// Mirrors the fields of HF `Qwen3Config` (`config.json`) that shape the model. Unknown keys in
-/// `config.json` are ignored (HF files carry many).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct Qwen3Config {
-    pub vocab_size: usize,
-    pub hidden_size: usize,
-    pub intermediate_size: usize,
-    pub num_hidden_layers: usize,
-    pub num_attention_heads: usize,
-    pub num_key_value_heads: usize,
-    #[serde(default)]
-    pub head_dim: Option<usize>,
-    #[serde(default = "default_max_pos")]
-    pub max_position_embeddings: usize,
-    #[serde(default = "default_rms_eps")]
-    pub rms_norm_eps: f64,
-    /// transformers < 5 writes `rope_theta` at the top level …
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub rope_theta: Option<f64>,
-    /// … transformers ≥ 5 inside `rope_parameters`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub rope_parameters: Option<RopeParameters>,
-    #[serde(default)]
-    pub tie_word_embeddings: bool,
-    #[serde(default)]
-    pub attention_bias: bool,
-    #[serde(default = "default_act")]
-    pub hidden_act: String,
-    #[serde(default = "default_init_range")]
-    pub initializer_range: f64,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-pub struct RopeParameters {
-    pub rope_theta: f64,
-    #[serde(default = "default_rope_type")]
-    pub rope_type: String,
-}
-
-fn default_max_pos() -> usize {
-    4096
-}
-fn default_rms_eps() -> f64 {
-    1e-6
-}
-fn default_act() -> String {
-    "silu".into()
-}
-fn default_init_range() -> f64 {
-    0.02
-}
-fn default_rope_type() -> String {
-    "default".into()
-}
-
-impl Qwen3Config {
-    pub fn head_dim(&self) -> usize {
-        self.head_dim.unwrap_or(self.hidden_size / self.num_attention_heads)
-    }
-
-    pub fn rope_theta(&self) -> f64 {
-        self.rope_parameters.as_ref().map(|p| p.rope_theta).or(self.rope_theta).unwrap_or(10_000.0)
-    }
-
-    /// Shape checks, each naming the field.
-    pub fn validate(&self) -> anyhow::Result<()> {
-        let c =
-            |ok: bool, what: &str| if ok { Ok(()) } else { Err(anyhow::anyhow!("decoder config: {what}")) };
-        c(self.vocab_size > 0, "`vocab_size` must be > 0")?;
-        c(self.num_hidden_layers > 0, "`num_hidden_layers` must be > 0")?;
-        c(self.num_attention_heads > 0 && self.num_key_value_heads > 0, "heads must be > 0")?;
-        c(
-            self.num_attention_heads % self.num_key_value_heads == 0,
-            "`num_attention_heads` must be a multiple of `num_key_value_heads`",
-        )?;
-        c(self.head_dim() % 2 == 0, "`head_dim` must be even (RoPE)")?;
-        c(self.hidden_act == "silu", "only `hidden_act = \"silu\"` is supported")?;
-        if let Some(p) = &self.rope_parameters {
-            c(p.rope_type == "default", "only `rope_parameters.rope_type = \"default\"` is supported")?;
-        }
-        Ok(())
-    }
-
-    /// Trainable parameters (tied embeddings counted once).
-    pub fn num_parameters(&self) -> usize {
-        let (d, hd) = (self.hidden_size, self.head_dim());
-        let (q, kv) = (self.num_attention_heads * hd, self.num_key_value_heads * hd);
-        let bias = if self.attention_bias { q + 2 * kv + d } else { 0 };
-        let layer = d * (q + 2 * kv) + q * d + bias + 2 * hd + 3 * d * self.intermediate_size + 2 * d;
-        let head = if self.tie_word_embeddings { 0 } else { self.vocab_size * d };
-        self.vocab_size * d + self.num_hidden_layers * layer + d + head
-    }
-}
 
 /// RMSNorm with a learned scale (differentiable fused op).
 #[derive(Debug, Clone)]

@@ -7,36 +7,16 @@
 
 use anyhow::{bail, Result};
 use candle_core::Tensor;
-use serde::{Deserialize, Serialize};
 
 use super::sampling::Sampler;
 use super::sequence::{Layout, Variant, BLOCK, TRAJ_LEN};
 use super::vla::Vla;
+use crate::config::LwmSource;
 use crate::data::Clip;
 use crate::geometry::Pose2;
 use crate::lwm::features::{history_window, Window, WindowBatch};
 use crate::lwm::targets::{block_windows, BlockRequest};
 use crate::lwm::LatentWorldModel;
-
-/// Where LWM tokens come from during generation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum LwmSource {
-    /// f_phi's predictions (the deployable model).
-    Pred,
-    /// The encoder over GT boxes, re-centred along the model's own proposals (oracle rows, *).
-    Gt,
-}
-
-impl LwmSource {
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "pred" => Some(LwmSource::Pred),
-            "gt" => Some(LwmSource::Gt),
-            _ => None,
-        }
-    }
-}
 
 /// One sampled completion.
 #[derive(Debug, Clone, PartialEq)]
@@ -229,10 +209,11 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
 pub(crate) mod tests {
     use super::*;
     use crate::config::LwmConfig;
+    use crate::config::VlaConfig;
     use crate::data::fixtures::toy_clip;
     use crate::model::inputs::{ego_batch, image_batch};
     use crate::model::sequence::{LwmRef, TokenRef};
-    use crate::model::vla::{TeacherInputs, VlaConfig, VlaSpec};
+    use crate::model::vla::{TeacherInputs, VlaSpec};
     use candle_core::{Device, D};
     use candle_nn::VarMap;
 

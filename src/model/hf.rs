@@ -9,8 +9,10 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::de::DeserializeOwned;
 
-use super::decoder::{Decoder, Qwen3Config};
-use super::vit::{Dinov2Config, Vit};
+use super::decoder::Decoder;
+use super::vit::Vit;
+use crate::config::Dinov2Config;
+use crate::config::Qwen3Config;
 
 /// Parse `dir/config.json` into `T`; errors name the file and the key.
 pub fn read_config<T: DeserializeOwned>(dir: &Path) -> Result<T> {
@@ -207,7 +209,7 @@ pub struct Backbone {
 }
 
 pub fn build_backbone(cfg: &crate::config::ModelConfig, seed: u64) -> Result<Backbone> {
-    let dev = super::device_from_str(&cfg.device)?;
+    let dev = cfg.device.open()?;
     let (vit, vit_vars) = match &cfg.vit_hf_dir {
         Some(d) => load_vit(d, &dev)?,
         None => {

@@ -31,21 +31,5 @@ pub mod sequence;
 pub mod vit;
 pub mod vla;
 
-use candle_core::Device;
-
-/// `cuda:N` / `cpu` / `auto` (CUDA if available, else CPU).
-pub fn device_from_str(s: &str) -> anyhow::Result<Device> {
-    match s {
-        "cpu" => Ok(Device::Cpu),
-        "auto" => Ok(Device::cuda_if_available(0)?),
-        s if s.starts_with("cuda") => {
-            let i = s.strip_prefix("cuda").and_then(|r| r.strip_prefix(':')).unwrap_or("0");
-            let i: usize = i.parse().map_err(|_| anyhow::anyhow!("device `{s}`: expected cuda:N"))?;
-            Ok(Device::new_cuda(i)?)
-        }
-        other => anyhow::bail!("device `{other}`: expected cpu, cuda:N or auto"),
-    }
-}
-
 #[cfg(test)]
 pub(crate) mod tests;

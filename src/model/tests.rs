@@ -5,9 +5,11 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Optimizer, VarMap};
 
-use super::decoder::{cross_entropy, Decoder, Qwen3Config};
-use super::vit::{Dinov2Config, Vit};
+use super::decoder::{cross_entropy, Decoder};
+use super::vit::Vit;
 use super::*;
+use crate::config::Dinov2Config;
+use crate::config::Qwen3Config;
 
 fn fixtures() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hf")

@@ -14,35 +14,14 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
-use serde::{Deserialize, Serialize};
 
-use super::decoder::{Decoder, Qwen3Config};
+use super::decoder::Decoder;
 use super::sequence::{Layout, LayoutSpec, LwmRef, Slot, Variant, Vocab};
-use super::vit::{Dinov2Config, Vit};
+use super::vit::Vit;
+use crate::config::Dinov2Config;
+use crate::config::Qwen3Config;
+use crate::config::VlaConfig;
 use crate::nn::Linear;
-
-/// The VLA's own knobs (the backbone shapes come from `[model]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct VlaConfig {
-    /// Merge r×r neighbouring ViT patch tokens into one decoder token (fewer image tokens).
-    pub image_merge: usize,
-    /// Egomotion tokens (the 16 history samples are grouped evenly).
-    pub ego_tokens: usize,
-    /// Reasoning depth K (proposal blocks per branch) and branches B (paper 5 and 2).
-    pub k: usize,
-    pub b: usize,
-    /// Hidden width of the LWM head f_phi.
-    pub lwm_head_hidden: usize,
-    /// Largest B any checkpoint of this config may use ([BR_i] tokens reserved).
-    pub max_branches: usize,
-}
-
-impl Default for VlaConfig {
-    fn default() -> Self {
-        Self { image_merge: 2, ego_tokens: 4, k: 5, b: 2, lwm_head_hidden: 256, max_branches: 4 }
-    }
-}
 
 /// Everything a [`Vla`] is built from.
 #[derive(Debug, Clone, PartialEq)]

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::Deserialize;
 
+use crate::config::LwmSource;
 use crate::eval::evaluate::{ClipMetrics, Evaluation};
-use crate::model::generate::LwmSource;
 use crate::model::sequence::Variant;
 
 /// The `model` block of a model planner's eval.json.

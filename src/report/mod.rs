@@ -21,7 +21,7 @@ use anyhow::{bail, Context, Result};
 
 pub use input::{EvalInput, Member};
 
-use crate::model::generate::LwmSource;
+use crate::config::LwmSource;
 use crate::model::sequence::Variant;
 
 /// Which row of the report an evaluation belongs to.

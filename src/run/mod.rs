@@ -63,7 +63,7 @@ pub struct Model {
 }
 
 pub fn device(cfg: &Config) -> Result<Device> {
-    crate::model::device_from_str(&cfg.model.device)
+    Ok(cfg.model.device.open()?)
 }
 
 /// Cameras × frames and image size of a split (every clip must match the first).

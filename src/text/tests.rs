@@ -5,11 +5,12 @@ use candle_nn::VarMap;
 
 use super::generate::{generate_text, TextGenInputs, TextRollout};
 use super::teacher::{target_logp, teacher_forward, TextSeq};
+use crate::config::VlaConfig;
 use crate::data::fixtures::toy_clip;
 use crate::data::Clip;
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
-use crate::model::vla::{Vla, VlaConfig, VlaSpec};
+use crate::model::vla::{Vla, VlaSpec};
 
 pub(crate) const TEXT_VOCAB: usize = 7;
 

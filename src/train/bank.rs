@@ -10,10 +10,11 @@ use anyhow::{bail, Context, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
+use crate::config::LwmSource;
 use crate::data::Clip;
 use crate::geometry::Pose2;
 use crate::lwm::LatentWorldModel;
-use crate::model::generate::{generate, GenInputs, LwmSource};
+use crate::model::generate::{generate, GenInputs};
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{Layout, BLOCK};
@@ -40,7 +41,7 @@ pub struct BankMeta {
 
 pub fn clip_ids_hash(clips: &[Clip]) -> String {
     let s: String = clips.iter().map(|c| format!("{}\n", c.id)).collect();
-    crate::data::shard::sha256_hex(s.as_bytes())
+    crate::fsutil::sha256_hex(s.as_bytes())
 }
 
 fn read(path: &Path) -> Result<(BankMeta, Vec<Vec<Vec<u32>>>)> {

@@ -10,79 +10,14 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
-use serde::{Deserialize, Serialize};
 
 use super::optim::{AdamW, AdamWConfig, CosineSchedule};
 use crate::config::Config;
+use crate::config::RunConfig;
 use crate::data::loader::BatchSampler;
 use crate::nn::params::Params;
 use crate::rng::{Rng, RngState};
 use crate::run::checkpoint::{self, TrainState};
-
-/// Optimisation knobs of one stage.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RunConfig {
-    /// Optimiser steps.
-    pub steps: usize,
-    /// Clips per micro-batch; `accum` micro-batches make one optimiser step.
-    pub batch: usize,
-    pub accum: usize,
-    /// Peak learning rate, linear warmup steps, floor as a fraction of the peak.
-    pub lr: f64,
-    pub warmup: usize,
-    pub min_lr_ratio: f64,
-    pub weight_decay: f64,
-    /// Global gradient-norm clip (≤ 0 disables).
-    pub grad_clip: f64,
-    pub log_every: usize,
-    /// Validation every this many steps (0: only at the end).
-    pub val_every: usize,
-    /// Checkpoint every this many steps (and always at the end).
-    pub checkpoint_every: usize,
-    pub keep_checkpoints: usize,
-}
-
-impl Default for RunConfig {
-    fn default() -> Self {
-        Self {
-            steps: 200,
-            batch: 8,
-            accum: 1,
-            lr: 1e-3,
-            warmup: 20,
-            min_lr_ratio: 0.1,
-            weight_decay: 0.01,
-            grad_clip: 1.0,
-            log_every: 10,
-            val_every: 100,
-            checkpoint_every: 100,
-            keep_checkpoints: 2,
-        }
-    }
-}
-
-impl RunConfig {
-    pub fn validate(&self, key: &str) -> Result<()> {
-        let bad = |f: &str, m: &str| anyhow::anyhow!("key `{key}.{f}`: {m}");
-        if self.batch == 0 {
-            return Err(bad("batch", "must be > 0"));
-        }
-        if self.accum == 0 {
-            return Err(bad("accum", "must be > 0"));
-        }
-        if !(self.lr > 0.0 && self.lr.is_finite()) {
-            return Err(bad("lr", "must be a positive number"));
-        }
-        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
-            return Err(bad("min_lr_ratio", "must be in [0, 1]"));
-        }
-        if self.log_every == 0 || self.checkpoint_every == 0 {
-            return Err(bad("log_every", "log_every and checkpoint_every must be > 0"));
-        }
-        Ok(())
-    }
-}
 
 /// What a stage computes per micro-batch.
 pub trait Objective {

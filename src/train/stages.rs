@@ -223,7 +223,7 @@ fn proposal_bank(
     let wpath = crate::run::checkpoint::checkpoints_dir(teacher_dir)
         .join(format!("step_{latest:07}"))
         .join("weights.safetensors");
-    let teacher_hash = crate::data::shard::sha256_hex(&std::fs::read(&wpath)?);
+    let teacher_hash = crate::fsutil::sha256_hex(&std::fs::read(&wpath)?);
     let meta = BankMeta {
         teacher_hash,
         teacher_variant: tinfo.variant.name().into(),
@@ -234,7 +234,7 @@ fn proposal_bank(
         seed: cfg.seed,
         data_hash: bank::clip_ids_hash(train),
     };
-    let key = crate::data::shard::sha256_hex(serde_json::to_string(&meta)?.as_bytes());
+    let key = crate::fsutil::sha256_hex(serde_json::to_string(&meta)?.as_bytes());
     let path = teacher_dir.join("proposal_bank").join(format!("{}.safetensors", &key[..16]));
     let tspec = tm.vla.spec.clone();
     let tlayout: Layout = tspec.layout_spec(tinfo.variant, 0).build(&tspec.vocab());
@@ -406,8 +406,8 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     let v = runner.run(obj.as_mut())?;
     let note = match (variant, g.lwm) {
         (Variant::Text, _) => "  GRPO rollouts with sampled text\n",
-        (_, crate::model::generate::LwmSource::Pred) => "  GRPO rollouts with predicted LWM tokens\n",
-        (_, crate::model::generate::LwmSource::Gt) => "  GRPO rollouts with GT LWM tokens\n",
+        (_, crate::config::LwmSource::Pred) => "  GRPO rollouts with predicted LWM tokens\n",
+        (_, crate::config::LwmSource::Gt) => "  GRPO rollouts with GT LWM tokens\n",
     };
     Ok(summary(&stage, &runner, train.len(), a.out, note, &v))
 }

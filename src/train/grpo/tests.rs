@@ -1,13 +1,14 @@
 use super::*;
 use crate::codebook::decode_with;
 use crate::config::Config;
+use crate::config::LwmSource;
+use crate::config::RunConfig;
 use crate::geometry::{ade, integrate, Pose2};
 use crate::model::generate::tests::{tiny, Tiny};
-use crate::model::generate::LwmSource;
 use crate::model::sampling::Sampler;
 use crate::model::sequence::{TokenRef, Variant};
 use crate::nn::params::Params;
-use crate::train::runner::{RunConfig, Runner};
+use crate::train::runner::Runner;
 use candle_core::DType;
 use candle_core::{Device, Tensor};
 

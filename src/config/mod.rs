@@ -1,10 +1,18 @@
 //! Typed configuration. One TOML file per run (`configs/*.toml`), overridden by repeated
 //! `--set a.b=value`. Unknown keys are errors that name the key; `validate` checks ranges once so
-//! nothing downstream re-checks.
+//! nothing downstream re-checks. This module is the schema every other module reads: it imports
+//! nothing from the crate but the file helpers, so any layer may take the section it needs.
+//!
+//! [`backbone`] mirrors the HF `config.json` of the decoder and the ViT.
+
+pub mod backbone;
+
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+
+pub use backbone::{Dinov2Config, Qwen3Config, RopeParameters};
 
 /// The whole run configuration. Sections that a pipeline stage does not use keep their defaults.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -26,7 +34,7 @@ pub struct Config {
     #[serde(default)]
     pub model: ModelConfig,
     #[serde(default)]
-    pub vla: crate::model::vla::VlaConfig,
+    pub vla: VlaConfig,
     #[serde(default)]
     pub train: TrainConfig,
     #[serde(default)]
@@ -43,13 +51,182 @@ pub struct Config {
     pub reproduce: ReproduceConfig,
 }
 
+/// The VLA's own knobs (the backbone shapes come from `[model]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VlaConfig {
+    /// Merge r×r neighbouring ViT patch tokens into one decoder token (fewer image tokens).
+    pub image_merge: usize,
+    /// Egomotion tokens (the 16 history samples are grouped evenly).
+    pub ego_tokens: usize,
+    /// Reasoning depth K (proposal blocks per branch) and branches B (paper 5 and 2).
+    pub k: usize,
+    pub b: usize,
+    /// Hidden width of the LWM head f_phi.
+    pub lwm_head_hidden: usize,
+    /// Largest B any checkpoint of this config may use ([BR_i] tokens reserved).
+    pub max_branches: usize,
+}
+
+impl Default for VlaConfig {
+    fn default() -> Self {
+        Self { image_merge: 2, ego_tokens: 4, k: 5, b: 2, lwm_head_hidden: 256, max_branches: 4 }
+    }
+}
+
+/// Optimisation knobs of one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Clips per micro-batch; `accum` micro-batches make one optimiser step.
+    pub batch: usize,
+    pub accum: usize,
+    /// Peak learning rate, linear warmup steps, floor as a fraction of the peak.
+    pub lr: f64,
+    pub warmup: usize,
+    pub min_lr_ratio: f64,
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (≤ 0 disables).
+    pub grad_clip: f64,
+    pub log_every: usize,
+    /// Validation every this many steps (0: only at the end).
+    pub val_every: usize,
+    /// Checkpoint every this many steps (and always at the end).
+    pub checkpoint_every: usize,
+    pub keep_checkpoints: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            steps: 200,
+            batch: 8,
+            accum: 1,
+            lr: 1e-3,
+            warmup: 20,
+            min_lr_ratio: 0.1,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            log_every: 10,
+            val_every: 100,
+            checkpoint_every: 100,
+            keep_checkpoints: 2,
+        }
+    }
+}
+
+impl RunConfig {
+    pub fn validate(&self, key: &str) -> Result<()> {
+        let bad = |f: &str, m: &str| anyhow::anyhow!("key `{key}.{f}`: {m}");
+        if self.batch == 0 {
+            return Err(bad("batch", "must be > 0"));
+        }
+        if self.accum == 0 {
+            return Err(bad("accum", "must be > 0"));
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return Err(bad("lr", "must be a positive number"));
+        }
+        if !(0.0..=1.0).contains(&self.min_lr_ratio) {
+            return Err(bad("min_lr_ratio", "must be in [0, 1]"));
+        }
+        if self.log_every == 0 || self.checkpoint_every == 0 {
+            return Err(bad("log_every", "log_every and checkpoint_every must be > 0"));
+        }
+        Ok(())
+    }
+}
+
+/// Where the model runs: `cpu`, `cuda:N` (`cuda` is `cuda:0`) or `auto` (CUDA if available,
+/// else CPU). Parsed once, from the config or the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum DeviceSpec {
+    Cpu,
+    Cuda(usize),
+    Auto,
+}
+
+impl std::str::FromStr for DeviceSpec {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("device `{s}`: expected cpu, cuda:N or auto");
+        match s {
+            "cpu" => Ok(DeviceSpec::Cpu),
+            "auto" => Ok(DeviceSpec::Auto),
+            "cuda" => Ok(DeviceSpec::Cuda(0)),
+            s => match s.strip_prefix("cuda:") {
+                Some(i) => i.parse().map(DeviceSpec::Cuda).map_err(|_| bad()),
+                None => Err(bad()),
+            },
+        }
+    }
+}
+
+impl TryFrom<String> for DeviceSpec {
+    type Error = String;
+
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSpec::Cpu => write!(f, "cpu"),
+            DeviceSpec::Cuda(i) => write!(f, "cuda:{i}"),
+            DeviceSpec::Auto => write!(f, "auto"),
+        }
+    }
+}
+
+impl From<DeviceSpec> for String {
+    fn from(d: DeviceSpec) -> String {
+        d.to_string()
+    }
+}
+
+impl DeviceSpec {
+    pub fn open(self) -> candle_core::Result<candle_core::Device> {
+        match self {
+            DeviceSpec::Cpu => Ok(candle_core::Device::Cpu),
+            DeviceSpec::Cuda(i) => candle_core::Device::new_cuda(i),
+            DeviceSpec::Auto => candle_core::Device::cuda_if_available(0),
+        }
+    }
+}
+
+/// Where LWM tokens come from during generation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LwmSource {
+    /// f_phi's predictions (the deployable model).
+    Pred,
+    /// The encoder over GT boxes, re-centred along the model's own proposals (oracle rows, *).
+    Gt,
+}
+
+impl LwmSource {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "pred" => Some(LwmSource::Pred),
+            "gt" => Some(LwmSource::Gt),
+            _ => None,
+        }
+    }
+}
+
 /// Stage 0 / 1 / 2 optimisation and the Stage-1 objective (paper §3.3, §4.1 "Implementation").
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
-    pub stage0: crate::train::runner::RunConfig,
-    pub stage1: crate::train::runner::RunConfig,
-    pub stage2: crate::train::runner::RunConfig,
+    pub stage0: RunConfig,
+    pub stage1: RunConfig,
+    pub stage2: RunConfig,
     /// λ of the Stage-1 loss L_token + λ·L_lwm (paper 0.1).
     pub lambda_lwm: f64,
     /// Detach the LWM targets inside the MSE (the encoder still trains through the LWM inputs).
@@ -64,10 +241,10 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
-            stage0: crate::train::runner::RunConfig::default(),
-            stage1: crate::train::runner::RunConfig::default(),
+            stage0: RunConfig::default(),
+            stage1: RunConfig::default(),
             // Paper: lr 1e-6; 4 clips × G 8 = the 32 completions per update of `[grpo]`.
-            stage2: crate::train::runner::RunConfig { lr: 1e-6, batch: 4, ..Default::default() },
+            stage2: RunConfig { lr: 1e-6, batch: 4, ..Default::default() },
             lambda_lwm: 0.1,
             stop_grad_targets: true,
             train_lwm: true,
@@ -198,7 +375,7 @@ pub struct LwmConfig {
     /// Pretraining forecast horizon in 0.1 s steps (from the window's last frame).
     pub horizon: usize,
     /// Pretraining optimisation (`[lwm.pretrain]`; its batch counts windows, 4 per clip).
-    pub pretrain: crate::train::runner::RunConfig,
+    pub pretrain: RunConfig,
     /// Probe (LWM → nearest agents' boxes): agents decoded, optimiser steps, lr.
     pub probe_agents: usize,
     pub probe_steps: usize,
@@ -216,7 +393,7 @@ impl Default for LwmConfig {
             heads: 8,
             ffn_mult: 4,
             horizon: 30,
-            pretrain: crate::train::runner::RunConfig {
+            pretrain: RunConfig {
                 steps: 2000,
                 batch: 32,
                 lr: 1e-3,
@@ -242,11 +419,11 @@ impl Default for LwmConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// `cpu`, `cuda:N`, or `auto` (CUDA when built with `--features cuda` and available).
-    pub device: String,
+    pub device: DeviceSpec,
     pub decoder_hf_dir: Option<std::path::PathBuf>,
     pub vit_hf_dir: Option<std::path::PathBuf>,
-    pub decoder: crate::model::decoder::Qwen3Config,
-    pub vit: crate::model::vit::Dinov2Config,
+    pub decoder: Qwen3Config,
+    pub vit: Dinov2Config,
 }
 
 /// How the GRPO loss is normalised (see `train::grpo`).
@@ -274,7 +451,7 @@ pub struct GrpoConfig {
     /// β of a k3 KL term against the frozen Stage-1 init (paper: none).
     pub kl_coef: f64,
     /// Where rollout LWM tokens come from: `pred` (f_phi) or `gt` (the encoder over GT boxes).
-    pub lwm: crate::model::generate::LwmSource,
+    pub lwm: LwmSource,
     /// Rollout sampling. 1.0 / 1.0 samples π itself (the on-policy case the loss assumes).
     pub temperature: f64,
     pub top_p: f64,
@@ -288,7 +465,7 @@ impl Default for GrpoConfig {
             normalize: GrpoNorm::Sum,
             std_advantage: false,
             kl_coef: 0.0,
-            lwm: crate::model::generate::LwmSource::Pred,
+            lwm: LwmSource::Pred,
             temperature: 1.0,
             top_p: 1.0,
         }
@@ -309,7 +486,7 @@ impl Default for ModelConfig {
             "image_size": 64, "patch_size": 8
         }))
         .expect("default vit config");
-        Self { device: "cpu".into(), decoder_hf_dir: None, vit_hf_dir: None, decoder, vit }
+        Self { device: DeviceSpec::Cpu, decoder_hf_dir: None, vit_hf_dir: None, decoder, vit }
     }
 }
 
@@ -522,11 +699,6 @@ impl Config {
         )?;
         check(l.agents > 0, "lwm.agents", "must be > 0")?;
         let m = &self.model;
-        check(
-            m.device == "cpu" || m.device == "auto" || m.device.starts_with("cuda"),
-            "model.device",
-            "must be cpu, cuda:N or auto",
-        )?;
         m.decoder.validate().context("key `model.decoder`")?;
         m.vit.validate().context("key `model.vit`")?;
         check(l.queries > 0, "lwm.queries", "must be > 0")?;
@@ -577,7 +749,7 @@ impl Config {
 
     /// Stable hash of the whole config (checkpoints and artefacts record it).
     pub fn hash(&self) -> String {
-        crate::data::shard::sha256_hex(toml::to_string(self).expect("config serialises").as_bytes())
+        crate::fsutil::sha256_hex(toml::to_string(self).expect("config serialises").as_bytes())
     }
 }
 
@@ -663,7 +835,7 @@ mod tests {
         let d = Config::default();
         assert_eq!(c.train.stage2.batch, 2);
         assert_eq!(c.train.stage2.lr, d.train.stage2.lr, "Stage 2's own lr, not RunConfig's");
-        assert_ne!(d.train.stage2.lr, crate::train::runner::RunConfig::default().lr);
+        assert_ne!(d.train.stage2.lr, RunConfig::default().lr);
         assert_eq!(c.model.decoder.num_hidden_layers, 1);
         assert_eq!(c.model.decoder.hidden_size, d.model.decoder.hidden_size);
         let c = Config::from_toml_str("[train.stage2]\nsteps = 5\n", "y").unwrap();
