@@ -15,9 +15,10 @@ use std::process::Command;
 use std::time::{Instant, SystemTime};
 
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
+use crate::report::input::StepTime;
+use crate::report::input::Timings;
 
 /// How a step knows it is finished.
 #[derive(Debug, Clone, PartialEq)]
@@ -44,7 +45,7 @@ impl Done {
             Done::NewerThan { out, inputs, also } => {
                 let Some(t) = mtime(out) else { return Ok(false) };
                 let evals = if inputs.exists() {
-                    crate::report::find_eval_files(std::slice::from_ref(inputs))?
+                    crate::eval::find_eval_files(std::slice::from_ref(inputs))?
                 } else {
                     vec![]
                 };
@@ -71,41 +72,6 @@ pub struct Step {
     /// Run again whenever an earlier step ran in this invocation (the pictures and the report,
     /// which read every row and the timings).
     pub refresh: bool,
-}
-
-/// What the job records per step.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StepTime {
-    pub name: String,
-    pub group: String,
-    /// Wall seconds of the run that produced the artefact (kept across reruns that skip it).
-    pub seconds: f64,
-    /// `ran`, `done earlier`, `unavailable: …`, `skipped: needs …`.
-    pub status: String,
-}
-
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-pub struct Timings {
-    pub steps: Vec<StepTime>,
-    /// Wall seconds of the invocations that did the work (the steps run side by side, so this is
-    /// less than the sum of the steps' times). 0 in files written before it was recorded.
-    #[serde(default)]
-    pub wall_seconds: f64,
-}
-
-impl Timings {
-    pub fn read(p: &Path) -> Result<Self> {
-        let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-        serde_json::from_str(&t).with_context(|| format!("parsing {}", p.display()))
-    }
-    fn write(&self, p: &Path) -> Result<()> {
-        let text = serde_json::to_string_pretty(self)?;
-        // Unchanged timings keep their mtime, so a rerun that skips everything also skips the report.
-        if std::fs::read_to_string(p).ok().as_deref() == Some(text.as_str()) {
-            return Ok(());
-        }
-        crate::fsutil::atomic_write(p, text.as_bytes())
-    }
 }
 
 /// The inputs of a job: the config file, the user's overrides, where everything goes.

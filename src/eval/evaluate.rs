@@ -307,7 +307,7 @@ pub struct EvalFile {
     pub cost: Option<Cost>,
     /// Text-CoT rows: text token statistics (App. C) and text–trajectory consistency.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub text: Option<crate::text::eval::TextEval>,
+    pub text: Option<crate::eval::text::TextEval>,
     #[serde(flatten)]
     pub eval: Evaluation,
 }
@@ -379,7 +379,7 @@ pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
         }
     }
     let f0 = files.swap_remove(0);
-    let text = crate::text::eval::TextEval::of(&rows)?;
+    let text = crate::eval::text::TextEval::of(&rows)?;
     let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, rows)?;
     Ok(EvalFile { shard: None, cost, text, eval, ..f0 })
 }
@@ -481,7 +481,7 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
         }
         None => None,
     };
-    let text = crate::text::eval::TextEval::of(&ev.clips)?;
+    let text = crate::eval::text::TextEval::of(&ev.clips)?;
     if let Some(t) = &text {
         out.push_str(&t.describe());
     }

@@ -1,6 +1,6 @@
 //! Open-loop evaluation (paper §4.1): per-sample metrics, the sampling evaluator with its
 //! `Planner` interface, reference baselines and model planners, the reasoning–action analysis
-//! (App. B), the cross-check export, and the tables.
+//! (App. B), the Text-CoT row ([`text`]), the cross-check export, and the tables.
 pub mod evaluate;
 pub mod export;
 pub mod metrics;
@@ -8,7 +8,41 @@ pub mod model;
 pub mod planner;
 pub mod reasoning;
 pub mod report;
+pub mod text;
 
 pub use evaluate::{evaluate, evaluate_at, ClipMetrics, Evaluation, Summary};
 pub use metrics::{ClipTruth, SampleMetrics};
 pub use planner::{Plan, Planner};
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+/// Every `eval.json` under `paths` (files are taken as given, directories searched recursively),
+/// sorted.
+pub fn find_eval_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+        for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+            let p = e?.path();
+            if p.is_dir() {
+                walk(&p, out)?;
+            } else if p.file_name().is_some_and(|n| n == "eval.json") {
+                out.push(p);
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            walk(p, &mut out)?;
+        } else if p.is_file() {
+            out.push(p.clone());
+        } else {
+            bail!("{}: no such file or directory", p.display());
+        }
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}

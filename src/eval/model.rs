@@ -80,7 +80,7 @@ pub struct ModelPlanner {
     pub sampling: SamplingConfig,
     pub row: ModelRow,
     /// Text-CoT runs: the run's tokenizer and text length limit.
-    pub text: Option<crate::text::eval::TextPlanning>,
+    pub text: Option<crate::eval::text::TextPlanning>,
 }
 
 impl ModelPlanner {
@@ -106,7 +106,7 @@ impl ModelPlanner {
         let spec = model.vla.spec.clone();
         let layout = spec.layout_spec(info.variant, 0).build(&spec.vocab());
         let text = match info.variant {
-            Variant::Text => Some(crate::text::eval::TextPlanning {
+            Variant::Text => Some(crate::eval::text::TextPlanning {
                 tok: crate::text::tokenizer::load_run_tokenizer(run)?,
                 max_len: run_cfg.text.max_len,
             }),
@@ -221,7 +221,7 @@ impl Planner for ModelPlanner {
         if let Some(t) = &self.text {
             let streams = Self::streams(rngs, samples);
             let (vla, cb) = (&self.model.vla, &self.codebook);
-            return crate::text::eval::plan_batch(vla, cb, t, &self.sampling, clips, samples, streams);
+            return crate::eval::text::plan_batch(vla, cb, t, &self.sampling, clips, samples, streams);
         }
         let rolls = self.rollouts(clips, samples, rngs)?;
         ensure!(rolls.len() == clips.len() * samples, "generate returned {} rollouts", rolls.len());
@@ -370,7 +370,7 @@ impl Cost {
     /// means (rounded) over the completions, and the decoder calls the largest per clip (each
     /// clip's own longest completion).
     fn text(rows: &[super::ClipMetrics], eval_seconds: f64, cfg: &crate::config::EvalConfig) -> Result<Self> {
-        let t = crate::text::eval::TextEval::of(rows)?.context("text rows carry no text_tokens")?;
+        let t = crate::eval::text::TextEval::of(rows)?.context("text rows carry no text_tokens")?;
         let calls = rows.iter().filter_map(|r| r.extras.get("decoder_calls").and_then(|v| v.as_u64())).max();
         Ok(Cost {
             reasoning_tokens: (t.tokens.mean + 2.0).round() as usize,

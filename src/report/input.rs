@@ -3,7 +3,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::LwmSource;
 use crate::eval::evaluate::{ClipMetrics, Evaluation};
@@ -80,7 +80,7 @@ pub struct EvalInput {
     pub index: Vec<usize>,
 }
 
-/// The per-clip extras [`crate::text::eval::TextEval::of`] reads.
+/// The per-clip extras [`crate::eval::text::TextEval::of`] reads.
 const TEXT_EXTRAS: [&str; 5] =
     ["text_tokens", "text_ended", "consistency", "gt_text_tokens", "gt_consistency"];
 
@@ -148,7 +148,7 @@ pub struct Member {
     /// Summaries recomputed from the per-clip rows (App.-B analysis included).
     pub eval: Evaluation,
     /// Text-CoT rows: token statistics and consistency, recomputed from the rows.
-    pub text: Option<crate::text::eval::TextEval>,
+    pub text: Option<crate::eval::text::TextEval>,
 }
 
 impl Member {
@@ -212,7 +212,7 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             model: first.model.clone(),
             cost,
             config: first.config.clone(),
-            text: crate::text::eval::TextEval::of(&rows).with_context(|| names(&g))?,
+            text: crate::eval::text::TextEval::of(&rows).with_context(|| names(&g))?,
             eval: Evaluation::from_rows(first.planner.clone(), first.samples, first.seed, first.ego, rows)
                 .with_context(|| names(&g))?,
         });
@@ -235,4 +235,39 @@ fn merge_costs(cs: Vec<CostInfo>) -> Option<CostInfo> {
         }
     }
     Some(c)
+}
+
+/// What the job records per step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepTime {
+    pub name: String,
+    pub group: String,
+    /// Wall seconds of the run that produced the artefact (kept across reruns that skip it).
+    pub seconds: f64,
+    /// `ran`, `done earlier`, `unavailable: …`, `skipped: needs …`.
+    pub status: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct Timings {
+    pub steps: Vec<StepTime>,
+    /// Wall seconds of the invocations that did the work (the steps run side by side, so this is
+    /// less than the sum of the steps' times). 0 in files written before it was recorded.
+    #[serde(default)]
+    pub wall_seconds: f64,
+}
+
+impl Timings {
+    pub fn read(p: &Path) -> Result<Self> {
+        let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        serde_json::from_str(&t).with_context(|| format!("parsing {}", p.display()))
+    }
+    pub fn write(&self, p: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)?;
+        // Unchanged timings keep their mtime, so a rerun that skips everything also skips the report.
+        if std::fs::read_to_string(p).ok().as_deref() == Some(text.as_str()) {
+            return Ok(());
+        }
+        crate::fsutil::atomic_write(p, text.as_bytes())
+    }
 }

@@ -11,7 +11,7 @@ use super::{reasoning_tokens, ReportArgs, Results, Row, RowKind, Stat, Table1Row
 use crate::data::clip::Scenario;
 use crate::eval::reasoning::Reasoning;
 use crate::eval::Summary;
-use crate::reproduce::Timings;
+use crate::report::input::Timings;
 
 fn cell(s: Option<Stat>, bold: bool) -> String {
     match s {

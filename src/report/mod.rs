@@ -22,6 +22,7 @@ use anyhow::{bail, Context, Result};
 pub use input::{EvalInput, Member};
 
 use crate::config::LwmSource;
+use crate::eval::find_eval_files;
 use crate::model::sequence::Variant;
 
 /// Which row of the report an evaluation belongs to.
@@ -298,35 +299,6 @@ pub fn reasoning_tokens(r: &Row) -> usize {
     }
 }
 
-/// Every `eval.json` under `paths` (files are taken as given, directories searched recursively),
-/// sorted.
-pub fn find_eval_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
-        for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-            let p = e?.path();
-            if p.is_dir() {
-                walk(&p, out)?;
-            } else if p.file_name().is_some_and(|n| n == "eval.json") {
-                out.push(p);
-            }
-        }
-        Ok(())
-    }
-    let mut out = Vec::new();
-    for p in paths {
-        if p.is_dir() {
-            walk(p, &mut out)?;
-        } else if p.is_file() {
-            out.push(p.clone());
-        } else {
-            bail!("{}: no such file or directory", p.display());
-        }
-    }
-    out.sort();
-    out.dedup();
-    Ok(out)
-}
-
 /// What `lcdrive report` is given.
 pub struct ReportArgs<'a> {
     /// eval.json files or directories holding them.
@@ -359,7 +331,7 @@ pub fn run(a: &ReportArgs) -> Result<String> {
         png.write_png(&p)?;
         figures.push(("efficiency", p));
     }
-    let timings = a.timings.filter(|p| p.exists()).map(crate::reproduce::Timings::read).transpose()?;
+    let timings = a.timings.filter(|p| p.exists()).map(crate::report::input::Timings::read).transpose()?;
     let md = markdown::results_md(&res, a, &figures, timings.as_ref())?;
     crate::fsutil::atomic_write(a.out, md.as_bytes())?;
     let claims = claims::check(&res);

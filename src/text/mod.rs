@@ -4,12 +4,10 @@
 //! - [`tokenizer`]: the text tokenizer (BPE fitted on the training rationales, or any local
 //!   `tokenizer.json`), rationale → tokens, token statistics.
 //! - [`consistency`]: rule-based agreement of a rationale's decision words with a trajectory.
-//! - [`eval`]: the text row of `lcdrive eval` (plans, extras, token statistics, consistency).
 //! - [`generate`]: `generate_text` — sampled text then trajectory, KV cache, per-row phases.
 //! - [`teacher`]: teacher forcing over rows whose texts differ in length (right-padded: the
 //!   decoder is causal, so padding after a row's end changes nothing before it).
 pub mod consistency;
-pub mod eval;
 pub mod generate;
 pub mod teacher;
 pub mod tokenizer;

@@ -117,7 +117,7 @@ fn slug(s: &str) -> String {
 /// the evaluation at `eval` (an eval.json, or a directory of shard eval.json files), with the
 /// clips read from `data`. Writes `out/NN-<scenario>-<clip>.png` and `out/index.md`.
 pub fn viz_run(eval: &Path, data: &Path, split: &str, out: &Path, per_scenario: usize) -> Result<String> {
-    let files = crate::report::find_eval_files(&[eval.to_path_buf()])?;
+    let files = crate::eval::find_eval_files(&[eval.to_path_buf()])?;
     if files.is_empty() {
         bail!("{}: no eval.json", eval.display());
     }

@@ -2,26 +2,26 @@
 //! per-clip extras (the sampled texts, their token counts, the consistency verdicts, and the same
 //! for the clip's own rationale against the expert trajectory), and the eval.json `text` summary:
 //! token statistics as in the paper's App. C (mean / 75th percentile / max text tokens per
-//! completion) and the rule-based consistency score ([`super::consistency`]).
+//! completion) and the rule-based consistency score ([`crate::text::consistency`]).
 
 use anyhow::{ensure, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use super::consistency::{check, t0_speed, ConsistencySummary, Verdict};
-use super::generate::{generate_text, TextGenInputs};
-use super::tokenizer::{TextTokenizer, TokenStats};
+use super::planner::Plan;
+use super::ClipMetrics;
 use crate::codebook::Codebook;
 use crate::config::SamplingConfig;
 use crate::data::Clip;
-use crate::eval::planner::Plan;
-use crate::eval::ClipMetrics;
 use crate::geometry::Pose2;
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
 use crate::model::sequence::TRAJ_LEN;
 use crate::model::vla::Vla;
 use crate::rng::Rng;
+use crate::text::consistency::{check, t0_speed, ConsistencySummary, Verdict};
+use crate::text::generate::{generate_text, TextGenInputs};
+use crate::text::tokenizer::{TextTokenizer, TokenStats};
 
 /// What a text run needs beyond the VLA to plan.
 pub struct TextPlanning {
@@ -61,7 +61,7 @@ pub fn plan_batch(
             plan.trajectories.push(traj);
         }
         let e = &mut plan.extras;
-        let mean = |f: &dyn Fn(&super::TextRollout) -> usize| {
+        let mean = |f: &dyn Fn(&crate::text::TextRollout) -> usize| {
             rs.iter().map(f).sum::<usize>() as f64 / rs.len().max(1) as f64
         };
         e.insert("reasoning_tokens".into(), json!(mean(&|r| r.reasoning_tokens())));
