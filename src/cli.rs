@@ -1,11 +1,16 @@
-//! Command-line definitions and dispatch. No logic lives here: each arm loads the typed config
-//! and calls one library function.
-use std::path::PathBuf;
+//! Command-line definitions and dispatch. Raw arguments become typed values here (clap value
+//! enums, parsed specs), every check that involves several flags is in [`eval_planner`] and the
+//! train arms, and each arm loads the typed config and calls one library function.
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::{Args, Parser, Subcommand};
 
-use crate::config::Config;
+use crate::config::{Config, DeviceSpec, LwmSource};
+use crate::data::Split;
+use crate::eval::evaluate::{EvalPlanner, ShardSpec};
+use crate::eval::planner::PlannerKind;
+use crate::model::sequence::Variant;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -62,11 +67,11 @@ pub enum Command {
         /// Dataset directory.
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, default_value = "val")]
-        split: String,
-        /// gt | codebook-gt | constant-velocity | model (a trained run: `--run`).
-        #[arg(long)]
-        planner: String,
+        #[arg(long, value_enum, default_value_t = Split::Val)]
+        split: Split,
+        /// A reference planner, or `model` (a trained run: `--run`).
+        #[arg(long, value_enum)]
+        planner: PlannerKind,
         /// Codebook file (for codebook-gt; a model run names its own).
         #[arg(long)]
         codebook: Option<PathBuf>,
@@ -75,11 +80,11 @@ pub enum Command {
         run: Option<PathBuf>,
         /// LWM tokens during generation: `pred` (f_phi, the deployable model) or `gt` (oracle
         /// rows, *: encoded from GT boxes along the model's own proposals).
-        #[arg(long, default_value = "pred")]
-        lwm: String,
+        #[arg(long, value_enum, default_value_t = LwmSource::Pred)]
+        lwm: LwmSource,
         /// Evaluate only clips INDEX, INDEX + COUNT, … of the split (`lcdrive report` merges shards).
         #[arg(long, value_name = "INDEX/COUNT")]
-        shard: Option<String>,
+        shard: Option<ShardSpec>,
         /// Model planners: time this many clips at batch 1, one sample, after the evaluation.
         #[arg(long, default_value_t = 20)]
         latency: usize,
@@ -151,9 +156,10 @@ pub enum Stage {
 pub struct TrainArgs {
     #[arg(long, value_enum)]
     pub stage: Stage,
-    /// Model variant where a stage has several (e.g. `none`, `lwm0`, `latent`, `text`).
-    #[arg(long)]
-    pub variant: Option<String>,
+    /// Model variant where a stage has several (stage 0: none (default), lwm0, text; stage 1:
+    /// latent; stage 2: that of `--init`).
+    #[arg(long, value_enum)]
+    pub variant: Option<Variant>,
     #[command(flatten)]
     pub cfg: ConfigArgs,
     /// Dataset directory (holds manifest.json).
@@ -180,13 +186,7 @@ pub struct TrainArgs {
 }
 
 impl TrainArgs {
-    fn variant(&self, default: &str) -> Result<crate::model::sequence::Variant> {
-        let v = self.variant.as_deref().unwrap_or(default);
-        crate::model::sequence::Variant::parse(v)
-            .ok_or_else(|| anyhow::anyhow!("--variant `{v}`: expected none, lwm0, latent or text"))
-    }
-
-    fn sft(&self, stage: u8, default_variant: &str) -> Result<()> {
+    fn sft(&self, stage: u8, default_variant: Variant) -> Result<()> {
         let cfg = self.cfg.load()?;
         let codebook =
             self.codebook.as_deref().ok_or_else(|| anyhow::anyhow!("--codebook FILE is required"))?;
@@ -194,7 +194,7 @@ impl TrainArgs {
             &cfg,
             &crate::train::stages::SftArgs {
                 stage,
-                variant: self.variant(default_variant)?,
+                variant: self.variant.unwrap_or(default_variant),
                 data: &self.data,
                 out: &self.out,
                 codebook,
@@ -258,7 +258,7 @@ pub enum WeightsCommand {
         out: Option<PathBuf>,
         /// cpu, cuda:N or auto.
         #[arg(long, default_value = "cpu")]
-        device: crate::config::DeviceSpec,
+        device: DeviceSpec,
     },
     /// Build the config's `[model]` backbone: parameter counts, optionally one forward
     /// (`--forward`) and HF directories of the initial weights (`--out DIR`).
@@ -300,8 +300,8 @@ pub enum VizCommand {
         #[arg(long)]
         id: String,
         /// Split to look in.
-        #[arg(long, default_value = "val")]
-        split: String,
+        #[arg(long, value_enum, default_value_t = Split::Val)]
+        split: Split,
         /// Output PNG.
         #[arg(long)]
         out: PathBuf,
@@ -317,8 +317,8 @@ pub enum VizCommand {
         /// Dataset directory the row was evaluated on.
         #[arg(long)]
         data: PathBuf,
-        #[arg(long, default_value = "val")]
-        split: String,
+        #[arg(long, value_enum, default_value_t = Split::Val)]
+        split: Split,
         /// Output directory (PNGs and index.md).
         #[arg(long)]
         out: PathBuf,
@@ -326,6 +326,24 @@ pub enum VizCommand {
         #[arg(long, default_value_t = 2)]
         per_scenario: usize,
     },
+}
+
+/// `--planner`, `--run`, `--lwm` and `--codebook` of `lcdrive eval` as one typed choice.
+fn eval_planner<'a>(
+    planner: PlannerKind,
+    run: Option<&'a Path>,
+    lwm: LwmSource,
+    codebook: Option<&Path>,
+) -> Result<EvalPlanner<'a>> {
+    match (planner, run) {
+        (PlannerKind::Model, Some(run)) => Ok(EvalPlanner::Model { run, lwm }),
+        (PlannerKind::Model, None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
+        (p, Some(_)) => bail!("--run is for --planner model (got --planner {})", p.name()),
+        (PlannerKind::CodebookGt, None) if codebook.is_none() => {
+            bail!("planner `codebook-gt` needs --codebook FILE (from `lcdrive codebook fit`)")
+        }
+        (p, None) => Ok(EvalPlanner::Reference(p)),
+    }
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -344,10 +362,10 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Viz(VizCommand::Clip { dir, id, split, out, all_frames }) => {
-            crate::viz::viz_clip(&dir, &split, &id, &out, all_frames)
+            crate::viz::viz_clip(&dir, split, &id, &out, all_frames)
         }
         Command::Viz(VizCommand::Run { eval, data, split, out, per_scenario }) => {
-            print!("{}", crate::viz::viz_run(&eval, &data, &split, &out, per_scenario)?);
+            print!("{}", crate::viz::viz_run(&eval, &data, split, &out, per_scenario)?);
             Ok(())
         }
         Command::Codebook(CodebookCommand::Fit { cfg, data, out, export_points }) => {
@@ -357,16 +375,16 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Train(a) => match a.stage {
             Stage::Lwm => {
-                if let Some(v) = &a.variant {
-                    bail!("`train --stage lwm` has no variants (got `--variant {v}`)");
+                if let Some(v) = a.variant {
+                    bail!("`train --stage lwm` has no variants (got `--variant {}`)", v.name());
                 }
                 let cfg = a.cfg.load()?;
                 let report = crate::train::lwm::run(&cfg, &a.data, &a.out, a.resume)?;
                 print!("{}", report.summary());
                 Ok(())
             }
-            Stage::S0 => a.sft(0, "none"),
-            Stage::S1 => a.sft(1, "latent"),
+            Stage::S0 => a.sft(0, Variant::None),
+            Stage::S1 => a.sft(1, Variant::Latent),
             Stage::S2 => {
                 let cfg = a.cfg.load()?;
                 let init = a.init.as_deref().ok_or_else(|| {
@@ -375,12 +393,11 @@ pub fn run(cli: Cli) -> Result<()> {
                 if a.lwm_dir.is_some() || a.teacher.is_some() {
                     bail!("stage 2 takes its LWM and model from --init (no --lwm-dir / --teacher)");
                 }
-                let variant = a.variant.as_ref().map(|_| a.variant("latent")).transpose()?;
                 let summary = crate::train::stages::run_grpo(
                     &cfg,
                     &crate::train::stages::GrpoArgs {
                         init,
-                        variant,
+                        variant: a.variant,
                         data: &a.data,
                         out: &a.out,
                         codebook: a.codebook.as_deref(),
@@ -408,13 +425,10 @@ pub fn run(cli: Cli) -> Result<()> {
             let cfg = cfg.load()?;
             let args = crate::eval::evaluate::EvalArgs {
                 data: &data,
-                split: &split,
-                planner: &planner,
+                split,
+                planner: eval_planner(planner, run.as_deref(), lwm, codebook.as_deref())?,
                 codebook: codebook.as_deref(),
-                run: run.as_deref(),
-                lwm: crate::config::LwmSource::parse(&lwm)
-                    .ok_or_else(|| anyhow::anyhow!("--lwm `{lwm}`: expected pred or gt"))?,
-                shard: shard.as_deref().map(crate::eval::evaluate::ShardSpec::parse).transpose()?,
+                shard,
                 latency,
                 out: &out,
                 export: export.as_deref(),

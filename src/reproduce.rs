@@ -17,6 +17,10 @@ use std::time::{Instant, SystemTime};
 use anyhow::{bail, Context, Result};
 
 use crate::config::Config;
+use crate::config::LwmSource;
+use crate::data::Split;
+use crate::eval::planner::PlannerKind;
+use crate::model::sequence::Variant;
 use crate::report::input::StepTime;
 use crate::report::input::Timings;
 
@@ -140,15 +144,20 @@ impl Planner<'_> {
         &mut self,
         name: &str,
         stage: u8,
-        variant: &str,
+        variant: Variant,
         seed: u64,
         init: Option<&str>,
         extra: &[String],
         needs: &[&str],
     ) -> Result<()> {
         let run = self.out(name);
-        let mut c =
-            vec!["train".into(), "--stage".into(), stage.to_string(), "--variant".into(), variant.into()];
+        let mut c = vec![
+            "train".into(),
+            "--stage".into(),
+            stage.to_string(),
+            "--variant".into(),
+            variant.name().into(),
+        ];
         c.extend(self.cfg_args(Some(seed), extra));
         c.extend([
             "--data".into(),
@@ -172,7 +181,7 @@ impl Planner<'_> {
     }
 
     /// A model evaluation of run `run` with `lwm` (pred | gt) into `eval/<name>/`.
-    fn eval_model(&mut self, name: &str, run: &str, lwm: &str, seed: u64, extra: &[String]) {
+    fn eval_model(&mut self, name: &str, run: &str, lwm: LwmSource, seed: u64, extra: &[String]) {
         let r = &self.cfg.reproduce;
         let n = r.eval_shards;
         let dir = self.out(&format!("eval/{name}"));
@@ -186,13 +195,13 @@ impl Planner<'_> {
                 "--data".into(),
                 s(self.out("data")),
                 "--split".into(),
-                "val".into(),
+                Split::Val.name().into(),
                 "--planner".into(),
-                "model".into(),
+                PlannerKind::Model.name(),
                 "--run".into(),
                 s(self.out(run)),
                 "--lwm".into(),
-                lwm.into(),
+                lwm.name(),
                 "--out".into(),
                 s(&out),
                 // Latency is timed once per row (the first shard), at batch 1.
@@ -228,15 +237,16 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
     c.extend(p.cfg_args(None, &[]));
     c.extend(["--data".into(), s(&data), "--out".into(), s(&lwm), "--resume".into()]);
     p.push("lwm", "lwm pretrain", vec![c], Done::Files(vec![lwm.join("pretrain_report.json")]), &["synth"]);
-    for (planner, extra) in [
-        ("gt", vec![]),
-        ("codebook-gt", vec!["--codebook".to_string(), s(&cb)]),
-        ("constant-velocity", vec![]),
-    ] {
+    for kind in PlannerKind::REFERENCES {
+        let planner = kind.name();
+        let extra = match kind {
+            PlannerKind::CodebookGt => vec!["--codebook".to_string(), s(&cb)],
+            _ => vec![],
+        };
         let out = p.out(&format!("eval/ref/{planner}"));
         let mut c = vec!["eval".into()];
         c.extend(p.cfg_args(None, &[]));
-        c.extend(["--data".into(), s(&data), "--planner".into(), planner.into(), "--out".into(), s(&out)]);
+        c.extend(["--data".into(), s(&data), "--planner".into(), planner.clone(), "--out".into(), s(&out)]);
         c.extend(extra);
         p.push(
             &format!("eval/ref/{planner}"),
@@ -253,23 +263,23 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         let d = format!("seed{seed}");
         let r = |x: &str| format!("{d}/{x}");
         let pre: &[&str] = &["codebook", "lwm"];
-        p.train(&r("s0-none"), 0, "none", seed, None, &[], pre)?;
-        p.train(&r("s0-lwm0"), 0, "lwm0", seed, None, &[], pre)?;
-        p.train(&r("s1-latent"), 1, "latent", seed, Some(&r("s0-lwm0")), &[], &[&r("s0-lwm0")])?;
-        p.train(&r("s2-latent"), 2, "latent", seed, Some(&r("s1-latent")), &[], &[&r("s1-latent")])?;
-        p.eval_model(&r("none"), &r("s0-none"), "pred", seed, &[]);
-        p.eval_model(&r("latent-pred"), &r("s1-latent"), "pred", seed, &[]);
-        p.eval_model(&r("lcdrive-pred"), &r("s2-latent"), "pred", seed, &[]);
+        p.train(&r("s0-none"), 0, Variant::None, seed, None, &[], pre)?;
+        p.train(&r("s0-lwm0"), 0, Variant::Lwm0, seed, None, &[], pre)?;
+        p.train(&r("s1-latent"), 1, Variant::Latent, seed, Some(&r("s0-lwm0")), &[], &[&r("s0-lwm0")])?;
+        p.train(&r("s2-latent"), 2, Variant::Latent, seed, Some(&r("s1-latent")), &[], &[&r("s1-latent")])?;
+        p.eval_model(&r("none"), &r("s0-none"), LwmSource::Pred, seed, &[]);
+        p.eval_model(&r("latent-pred"), &r("s1-latent"), LwmSource::Pred, seed, &[]);
+        p.eval_model(&r("lcdrive-pred"), &r("s2-latent"), LwmSource::Pred, seed, &[]);
         if !first {
             continue;
         }
         // The oracle rows and the rest of Table 1 (the first seed only, to fit the budget).
         let gt_rl = ["grpo.lwm=gt".to_string()];
-        p.train(&r("s2-lwm0"), 2, "lwm0", seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
-        p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), "gt", seed, &[]);
-        p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), "gt", seed, &[]);
-        p.eval_model(&r("latent-gt"), &r("s1-latent"), "gt", seed, &[]);
-        p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), "gt", seed, &[]);
+        p.train(&r("s2-lwm0"), 2, Variant::Lwm0, seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
+        p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), LwmSource::Gt, seed, &[]);
+        p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), LwmSource::Gt, seed, &[]);
+        p.eval_model(&r("latent-gt"), &r("s1-latent"), LwmSource::Gt, seed, &[]);
+        p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), LwmSource::Gt, seed, &[]);
         // Text CoT: a BPE on the train rationales, Stage 0 on text + actions (same backbone).
         let tok = p.out("text-tokenizer.json");
         let mut c = vec!["text-tokenizer".into(), "fit".into()];
@@ -277,8 +287,8 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         c.extend(["--data".into(), s(&data), "--out".into(), s(&tok)]);
         p.push("text-tokenizer", "text", vec![c], Done::Files(vec![tok.clone()]), &["synth"]);
         let text = [format!("text.tokenizer={}", s(&tok))];
-        p.train(&r("s0-text"), 0, "text", seed, None, &text, &["codebook", "lwm", "text-tokenizer"])?;
-        p.eval_model(&r("text"), &r("s0-text"), "pred", seed, &text);
+        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &["codebook", "lwm", "text-tokenizer"])?;
+        p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
         // App. C: Stage 1 at other (K, B), from the same Stage-0 model (the proposal bank holds
         // B samples per clip; K only slices it), evaluated with GT LWM, no RL.
         for &[kk, bb] in &cfg.reproduce.kb_sweep {
@@ -290,8 +300,8 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             // With the main B the bank of `s1-latent` is reused: wait for it rather than build it twice.
             let main = r("s1-latent");
             let needs: &[&str] = if bb == b { &[&r("s0-lwm0"), &main] } else { &[&r("s0-lwm0")] };
-            p.train(&name, 1, "latent", seed, Some(&r("s0-lwm0")), &extra, needs)?;
-            p.eval_model(&r(&format!("latent-k{kk}b{bb}-gt")), &name, "gt", seed, &extra);
+            p.train(&name, 1, Variant::Latent, seed, Some(&r("s0-lwm0")), &extra, needs)?;
+            p.eval_model(&r(&format!("latent-k{kk}b{bb}-gt")), &name, LwmSource::Gt, seed, &extra);
         }
     }
     let figures = p.out("results");

@@ -109,7 +109,16 @@ fn fit_then_eval_every_baseline() {
     let o = lcdrive(&["eval", "--data", d, "--planner", "codebook-gt", "--out", "/tmp/x"]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("needs --codebook"));
     let o = lcdrive(&["eval", "--data", d, "--planner", "oracle", "--out", "/tmp/x"]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown planner `oracle`"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("'oracle'"), "{err}");
+    assert!(err.contains("gt, codebook-gt, constant-velocity, model"), "the choices are listed: {err}");
     let o = lcdrive(&["eval", "--data", d, "--split", "test", "--planner", "gt", "--out", "/tmp/x"]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no split `test`"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("'test'") && err.contains("train, val"), "{err}");
+    let o = lcdrive(&["eval", "--data", d, "--planner", "gt", "--run", d, "--out", "/tmp/x"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--run is for --planner model (got --planner gt)"), "{err}");
+    let o = lcdrive(&["eval", "--data", d, "--planner", "model", "--out", "/tmp/x"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("--planner model needs --run"), "{err}");
 }

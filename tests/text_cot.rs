@@ -95,11 +95,12 @@ fn text_cot_fit_train_reload() {
             &cfg,
             &lcdrive::eval::evaluate::EvalArgs {
                 data: &data,
-                split: "val",
-                planner: "model",
+                split: lcdrive::data::Split::Val,
+                planner: lcdrive::eval::evaluate::EvalPlanner::Model {
+                    run: run_dir,
+                    lwm: lcdrive::config::LwmSource::Pred,
+                },
                 codebook: None,
-                run: Some(run_dir),
-                lwm: lcdrive::config::LwmSource::Pred,
                 shard: None,
                 latency,
                 out: &eval_out,

@@ -201,7 +201,7 @@ impl DeviceSpec {
 }
 
 /// Where LWM tokens come from during generation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum LwmSource {
     /// f_phi's predictions (the deployable model).
@@ -211,12 +211,9 @@ pub enum LwmSource {
 }
 
 impl LwmSource {
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "pred" => Some(LwmSource::Pred),
-            "gt" => Some(LwmSource::Gt),
-            _ => None,
-        }
+    /// The name in configs and on the command line.
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).expect("every source has a name").get_name().to_string()
     }
 }
 

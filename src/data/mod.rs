@@ -7,3 +7,26 @@ pub mod shard;
 
 pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, EgoDims, Scenario};
 pub use shard::{Dataset, Manifest, ShardWriter};
+
+/// The dataset splits a command reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Split {
+    Train,
+    Val,
+}
+
+impl Split {
+    /// The split's name in `manifest.json` and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+        }
+    }
+}
+
+impl std::fmt::Display for Split {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}

@@ -22,6 +22,8 @@ use super::reasoning::{self, Reasoning, ReasoningSummary};
 use crate::config::LwmSource;
 use crate::config::{Config, EgoConfig, EvalConfig};
 use crate::data::clip::{Clip, Scenario, FUT};
+use crate::data::Split;
+use crate::eval::planner::PlannerKind;
 
 /// One clip's row in eval.json. Rows are self-contained (a sharded evaluation's files merge by
 /// concatenating rows, see [`merge`]).
@@ -322,10 +324,12 @@ pub struct ShardSpec {
     pub split_clips: usize,
 }
 
-impl ShardSpec {
+impl std::str::FromStr for ShardSpec {
+    type Err = anyhow::Error;
+
     /// Parse `i/n` (0 ≤ i < n).
-    pub fn parse(s: &str) -> Result<Self> {
-        let bad = || anyhow::anyhow!("--shard `{s}`: expected INDEX/COUNT with 0 ≤ INDEX < COUNT, e.g. 0/4");
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = || anyhow::anyhow!("`{s}`: expected INDEX/COUNT with 0 ≤ INDEX < COUNT, e.g. 0/4");
         let (i, n) = s.split_once('/').ok_or_else(bad)?;
         let (index, count): (usize, usize) =
             (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
@@ -387,13 +391,10 @@ pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
 /// Options of `lcdrive eval`.
 pub struct EvalArgs<'a> {
     pub data: &'a Path,
-    pub split: &'a str,
-    /// `gt`, `codebook-gt`, `constant-velocity` or `model` (with `run`).
-    pub planner: &'a str,
+    pub split: Split,
+    pub planner: EvalPlanner<'a>,
+    /// The codebook of `codebook-gt` (recorded in eval.json for the other references too).
     pub codebook: Option<&'a Path>,
-    /// Model planners: the run directory and where LWM tokens come from.
-    pub run: Option<&'a Path>,
-    pub lwm: LwmSource,
     pub shard: Option<ShardSpec>,
     /// Model planners: clips timed at batch 1 after the evaluation (0: none).
     pub latency: usize,
@@ -402,21 +403,24 @@ pub struct EvalArgs<'a> {
     pub limit: Option<usize>,
 }
 
+/// What `lcdrive eval` evaluates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EvalPlanner<'a> {
+    /// A planner that needs no model (`PlannerKind::Model` is refused).
+    Reference(PlannerKind),
+    /// A trained run, with LWM tokens from f_phi (`pred`) or the GT encoder (`gt`, oracle rows).
+    Model { run: &'a Path, lwm: LwmSource },
+}
+
 /// `lcdrive eval`: evaluate a planner, write OUT/eval.json, return the Markdown tables.
 pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
-    let model = match (a.planner, a.run) {
-        ("model", Some(run)) => {
-            Some(ModelPlanner::load(run, a.lwm, &cfg.sampling, &crate::run::device(cfg)?)?)
+    let (model, baseline) = match a.planner {
+        EvalPlanner::Model { run, lwm } => {
+            (Some(ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?), None)
         }
-        ("model", None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
-        (p, Some(_)) => bail!("--run is for --planner model (got --planner {p})"),
-        _ => None,
-    };
-    let baseline = match model {
-        Some(_) => None,
-        None => {
+        EvalPlanner::Reference(kind) => {
             let codebook = a.codebook.map(crate::codebook::Codebook::load).transpose()?;
-            Some(super::planner::baseline(a.planner, codebook)?)
+            (None, Some(super::planner::reference(kind, codebook)?))
         }
     };
     let planner: &dyn Planner = match (&model, &baseline) {
@@ -425,7 +429,7 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
         (None, None) => unreachable!("one planner is built"),
     };
     let ds = crate::data::Dataset::open(a.data)?;
-    let mut clips = ds.load_split(a.split)?;
+    let mut clips = ds.load_split(a.split.name())?;
     if let Some(n) = a.limit {
         clips.truncate(n);
     }
@@ -487,7 +491,7 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
     }
     let file = EvalFile {
         data: a.data.to_path_buf(),
-        split: a.split.to_string(),
+        split: a.split.name().to_string(),
         codebook: match &model {
             Some(m) => Some(m.info.codebook.clone()),
             None => a.codebook.map(Path::to_path_buf),

@@ -36,12 +36,37 @@ fn repeat(traj: Vec<Pose2>, samples: usize) -> Vec<Vec<Pose2>> {
     vec![traj; samples]
 }
 
+/// The planners `lcdrive eval --planner` names: three references that need no model, and a
+/// trained run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlannerKind {
+    /// The expert trajectory itself.
+    Gt,
+    /// The expert trajectory through the codebook (needs `--codebook`).
+    CodebookGt,
+    /// Straight ahead at the t0 speed.
+    ConstantVelocity,
+    /// A trained run (needs `--run`).
+    Model,
+}
+
+impl PlannerKind {
+    /// The reference planners, in the order the main job evaluates them.
+    pub const REFERENCES: [PlannerKind; 3] =
+        [PlannerKind::Gt, PlannerKind::CodebookGt, PlannerKind::ConstantVelocity];
+
+    /// The name on the command line (and in eval.json).
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).expect("every planner has a name").get_name().to_string()
+    }
+}
+
 /// The expert trajectory itself: ADE 0 and the dataset's own Coll/OffRoad rates.
 pub struct GroundTruth;
 
 impl Planner for GroundTruth {
     fn name(&self) -> String {
-        "gt".into()
+        PlannerKind::Gt.name()
     }
     fn plan(&self, clip: &Clip, samples: usize, _: &mut Rng) -> Result<Plan> {
         Ok(Plan { trajectories: repeat(clip.future_poses(), samples), ..Default::default() })
@@ -53,7 +78,7 @@ pub struct CodebookGt(pub Codebook);
 
 impl Planner for CodebookGt {
     fn name(&self) -> String {
-        format!("codebook-gt (k={})", self.0.k())
+        format!("{} (k={})", PlannerKind::CodebookGt.name(), self.0.k())
     }
     fn plan(&self, clip: &Clip, samples: usize, _: &mut Rng) -> Result<Plan> {
         let codes = self.0.encode(&Pose2::IDENTITY, &clip.future_poses());
@@ -69,7 +94,7 @@ pub struct ConstantVelocity;
 
 impl Planner for ConstantVelocity {
     fn name(&self) -> String {
-        "constant-velocity".into()
+        PlannerKind::ConstantVelocity.name()
     }
     fn plan(&self, clip: &Clip, samples: usize, _: &mut Rng) -> Result<Plan> {
         let v = clip.ego_hist[T0][3] as f64;
@@ -78,15 +103,13 @@ impl Planner for ConstantVelocity {
     }
 }
 
-/// The planner named on the command line.
-pub fn baseline(name: &str, codebook: Option<Codebook>) -> Result<Box<dyn Planner>> {
-    Ok(match name {
-        "gt" => Box::new(GroundTruth),
-        "constant-velocity" => Box::new(ConstantVelocity),
-        "codebook-gt" => match codebook {
-            Some(cb) => Box::new(CodebookGt(cb)),
-            None => bail!("planner `codebook-gt` needs --codebook FILE (from `lcdrive codebook fit`)"),
-        },
-        other => bail!("unknown planner `{other}` (choose gt, codebook-gt or constant-velocity)"),
+/// A reference planner (every kind but `Model`, which [`super::model::ModelPlanner`] loads).
+pub fn reference(kind: PlannerKind, codebook: Option<Codebook>) -> Result<Box<dyn Planner>> {
+    Ok(match (kind, codebook) {
+        (PlannerKind::Gt, _) => Box::new(GroundTruth),
+        (PlannerKind::ConstantVelocity, _) => Box::new(ConstantVelocity),
+        (PlannerKind::CodebookGt, Some(cb)) => Box::new(CodebookGt(cb)),
+        (PlannerKind::CodebookGt, None) => bail!("planner `codebook-gt` needs a codebook"),
+        (PlannerKind::Model, _) => bail!("planner `model` is a trained run, not a reference planner"),
     })
 }

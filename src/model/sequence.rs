@@ -25,8 +25,9 @@ pub const BLOCK: usize = 10;
 pub const TRAJ_LEN: usize = 64;
 
 /// What the REASON part holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
+#[value(rename_all = "lower")]
 pub enum Variant {
     None,
     Lwm0,
@@ -42,10 +43,6 @@ impl Variant {
             Variant::Latent => "latent",
             Variant::Text => "text",
         }
-    }
-
-    pub fn parse(s: &str) -> Option<Variant> {
-        [Variant::None, Variant::Lwm0, Variant::Latent, Variant::Text].into_iter().find(|v| v.name() == s)
     }
 
     pub fn uses_lwm(self) -> bool {

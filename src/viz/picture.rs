@@ -68,9 +68,9 @@ pub fn clip_picture(
 }
 
 /// `lcdrive viz clip`: find clip `id` in `split` of the dataset at `dir` and write its picture.
-pub fn viz_clip(dir: &Path, split: &str, id: &str, out: &Path, all_frames: bool) -> Result<()> {
+pub fn viz_clip(dir: &Path, split: crate::data::Split, id: &str, out: &Path, all_frames: bool) -> Result<()> {
     let ds = Dataset::open(dir)?;
-    let info = ds.split_info(split)?;
+    let info = ds.split_info(split.name())?;
     for shard in &info.shards {
         // Read shard by shard and stop at the clip: large splits never sit in memory at once.
         if let Some(clip) = ds.read_shard(shard)?.into_iter().find(|c| c.id == id) {
@@ -103,7 +103,7 @@ mod tests {
         m.splits.insert(name, info);
         m.write(d.path()).unwrap();
         let out = d.path().join("pic.png");
-        viz_clip(d.path(), "val", "c2", &out, true).unwrap();
+        viz_clip(d.path(), crate::data::Split::Val, "c2", &out, true).unwrap();
         let (w, h, px) = decode_png(&std::fs::read(&out).unwrap()).unwrap();
         let pic = clip_picture(&clips[2], &["wide".into(), "tele".into()], &[], true);
         assert_eq!((w, h), (pic.width, pic.height));
@@ -116,8 +116,9 @@ mod tests {
             let o = (3 * 32 + 5) * 3;
             [f[o], f[o + 1], f[o + 2]]
         });
-        let err = format!("{:#}", viz_clip(d.path(), "val", "nope", &out, false).unwrap_err());
+        let err =
+            format!("{:#}", viz_clip(d.path(), crate::data::Split::Val, "nope", &out, false).unwrap_err());
         assert!(err.contains("nope") && err.contains("val"), "{err}");
-        assert!(viz_clip(d.path(), "train", "c0", &out, false).is_err());
+        assert!(viz_clip(d.path(), crate::data::Split::Train, "c0", &out, false).is_err());
     }
 }

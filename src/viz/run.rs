@@ -116,7 +116,13 @@ fn slug(s: &str) -> String {
 /// `lcdrive viz run`: pictures of the first `per_scenario` clips of every scenario category in
 /// the evaluation at `eval` (an eval.json, or a directory of shard eval.json files), with the
 /// clips read from `data`. Writes `out/NN-<scenario>-<clip>.png` and `out/index.md`.
-pub fn viz_run(eval: &Path, data: &Path, split: &str, out: &Path, per_scenario: usize) -> Result<String> {
+pub fn viz_run(
+    eval: &Path,
+    data: &Path,
+    split: crate::data::Split,
+    out: &Path,
+    per_scenario: usize,
+) -> Result<String> {
     let files = crate::eval::find_eval_files(&[eval.to_path_buf()])?;
     if files.is_empty() {
         bail!("{}: no eval.json", eval.display());
@@ -134,7 +140,7 @@ pub fn viz_run(eval: &Path, data: &Path, split: &str, out: &Path, per_scenario: 
     }
     let ds = Dataset::open(data)?;
     let clips: HashMap<String, crate::data::Clip> =
-        ds.load_split(split)?.into_iter().map(|c| (c.id.clone(), c)).collect();
+        ds.load_split(split.name())?.into_iter().map(|c| (c.id.clone(), c)).collect();
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut index = format!("# {planner}: {} clips ({per_scenario} per scenario)\n\n", picked.len());
     let mut written = 0;
