@@ -28,7 +28,7 @@ use crate::geometry::Pose2;
 use crate::model::generate::{generate, GenInputs, LwmSource, Rollout};
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sampling::Sampler;
-use crate::model::sequence::{Layout, LayoutSpec, Variant, BLOCK, TRAJ_LEN};
+use crate::model::sequence::{reasoning_tokens, Layout, LayoutSpec, Variant, TRAJ_LEN};
 use crate::rng::Rng;
 use crate::train::stages::{load_run, Model, RunInfo};
 
@@ -331,30 +331,17 @@ impl Cost {
             return Self::text(rows, eval_seconds, cfg);
         }
         let n = s.reasoning_tokens();
-        let formula = match s.variant {
-            Variant::Latent => {
-                format!("(10 + {})·{}·{} + (1 + {} + {}) = {n}", s.m, s.k, s.b, s.m, s.b)
-            }
-            Variant::Lwm0 => format!("1 + {} = {n}", s.m),
-            _ => format!("{n}"),
-        };
-        if s.variant == Variant::Latent {
-            ensure!(
-                n == (BLOCK + s.m) * s.k * s.b + 1 + s.m + s.b,
-                "layout disagrees with (10 + M)·K·B + specials"
-            );
-        }
         let calls = |r: &super::ClipMetrics| r.extras.get("decoder_calls").and_then(|v| v.as_u64());
         let decoder_calls = rows.first().and_then(calls).context("rows carry no decoder_calls")? as usize;
         ensure!(
             rows.iter().all(|r| calls(r) == Some(decoder_calls as u64)),
             "decoder calls differ between clips"
         );
-        let sampled = if s.variant == Variant::Latent { s.b * s.k * BLOCK } else { 0 } + TRAJ_LEN;
         Ok(Cost {
             reasoning_tokens: n,
-            reasoning_formula: formula,
-            sampled_tokens: sampled,
+            reasoning_formula: s.reasoning_formula(),
+            // Every discrete token of the layout is sampled.
+            sampled_tokens: p.layout.predictions.len(),
             decoder_calls,
             eval_seconds,
             clips_per_s: rows.len() as f64 / eval_seconds.max(1e-9),
@@ -371,8 +358,10 @@ impl Cost {
     fn text(rows: &[super::ClipMetrics], eval_seconds: f64, cfg: &crate::config::EvalConfig) -> Result<Self> {
         let t = crate::text::eval::TextEval::of(rows)?.context("text rows carry no text_tokens")?;
         let calls = rows.iter().filter_map(|r| r.extras.get("decoder_calls").and_then(|v| v.as_u64())).max();
+        // The reasoning positions around the text: [TXT] and [/TXT].
+        let markers = reasoning_tokens(Variant::Text, 0, 0, 0, 0) as f64;
         Ok(Cost {
-            reasoning_tokens: (t.tokens.mean + 2.0).round() as usize,
+            reasoning_tokens: (t.tokens.mean + markers).round() as usize,
             reasoning_formula: format!(
                 "[TXT] + text (mean {:.1}, p75 {:.1}, max {}) + [/TXT]",
                 t.tokens.mean, t.tokens.p75, t.tokens.max

@@ -207,12 +207,38 @@ impl LayoutSpec {
 
     /// Reasoning positions per clip: everything between the prefix and [TRAJ].
     pub fn reasoning_tokens(&self) -> usize {
+        reasoning_tokens(self.variant, self.k, self.b, self.m, self.text_len)
+    }
+
+    /// [`Self::reasoning_tokens`] as a formula with this spec's numbers, e.g.
+    /// `(10 + 2)·5·2 + (1 + 2 + 2) = 125` for latent CoT.
+    pub fn reasoning_formula(&self) -> String {
+        let n = self.reasoning_tokens();
         match self.variant {
-            Variant::None => 0,
-            Variant::Lwm0 => 1 + self.m,
-            Variant::Latent => 1 + self.m + self.b * (1 + self.k * (BLOCK + self.m)),
-            Variant::Text => 2 + self.text_len,
+            Variant::Latent => {
+                format!("({BLOCK} + {})·{}·{} + (1 + {} + {}) = {n}", self.m, self.k, self.b, self.m, self.b)
+            }
+            Variant::Lwm0 => format!("1 + {} = {n}", self.m),
+            _ => format!("{n}"),
         }
+    }
+}
+
+/// Reasoning positions per clip of a `variant` layout with depth `k`, `b` branches, `m` LWM
+/// tokens per state and `text_len` text tokens: everything between the prefix and [TRAJ] that
+/// [`LayoutSpec::build`] lays out. The sizes a variant does not use are ignored.
+///
+/// - `none`: 0;
+/// - `lwm0`: [LWM0] and LWM_0, 1 + M;
+/// - `latent`: that, then per branch [BR_i] and K blocks of 10 codes and M LWM tokens,
+///   (10 + M)·K·B + 1 + M + B;
+/// - `text`: [TXT], the text and [/TXT], n + 2.
+pub fn reasoning_tokens(variant: Variant, k: usize, b: usize, m: usize, text_len: usize) -> usize {
+    match variant {
+        Variant::None => 0,
+        Variant::Lwm0 => 1 + m,
+        Variant::Latent => 1 + m + b * (1 + k * (BLOCK + m)),
+        Variant::Text => 2 + text_len,
     }
 }
 
@@ -353,6 +379,9 @@ mod tests {
             text_len: 0,
         };
         assert_eq!(s.reasoning_tokens(), 12 * 5 * 2 + 1 + 2 + 2);
+        assert_eq!(s.reasoning_formula(), "(10 + 2)·5·2 + (1 + 2 + 2) = 125");
+        let lwm0 = LayoutSpec { variant: Variant::Lwm0, ..s };
+        assert_eq!((lwm0.reasoning_tokens(), lwm0.reasoning_formula()), (3, "1 + 2 = 3".to_string()));
     }
 
     #[test]

@@ -283,19 +283,19 @@ impl Results {
 }
 
 /// Reasoning tokens per completion of a row: the evaluator's count when it wrote one, else the
-/// layout's formula ((10 + M)·K·B + 1 + M + B for latent CoT).
+/// layout's ([`crate::model::sequence::reasoning_tokens`]) for latent and LWM0-only rows, 0 for
+/// the others.
 pub fn reasoning_tokens(r: &Row) -> usize {
     let m = &r.members[0];
     if let Some(t) = m.cost.as_ref().and_then(|c| c.reasoning_tokens) {
         return t;
     }
-    match (&r.kind, &m.model) {
-        (RowKind::Model { variant: VariantKey::Latent, k, b, .. }, Some(mi)) => {
-            1 + mi.m + b * (1 + k * (crate::model::sequence::BLOCK + mi.m))
-        }
-        (RowKind::Model { variant: VariantKey::Lwm0, .. }, Some(mi)) => 1 + mi.m,
-        _ => 0,
-    }
+    let (variant, k, b) = match r.kind {
+        RowKind::Model { variant: VariantKey::Latent, k, b, .. } => (Variant::Latent, k, b),
+        RowKind::Model { variant: VariantKey::Lwm0, k, b, .. } => (Variant::Lwm0, k, b),
+        _ => return 0,
+    };
+    m.model.as_ref().map_or(0, |mi| crate::model::sequence::reasoning_tokens(variant, k, b, mi.m, 0))
 }
 
 /// Every `eval.json` under `paths` (files are taken as given, directories searched recursively),

@@ -15,7 +15,7 @@ use candle_core::{Tensor, D};
 use super::tokenizer::TextTokenizer;
 use crate::data::Clip;
 use crate::model::sampling::Sampler;
-use crate::model::sequence::TRAJ_LEN;
+use crate::model::sequence::{reasoning_tokens, Variant, TRAJ_LEN};
 use crate::model::vla::Vla;
 
 /// What a text generation call needs besides the model.
@@ -53,7 +53,7 @@ pub struct TextRollout {
 impl TextRollout {
     /// Reasoning positions between the prefix and [TRAJ]: [TXT], the text, [/TXT].
     pub fn reasoning_tokens(&self) -> usize {
-        self.text.len() + 2
+        reasoning_tokens(Variant::Text, 0, 0, 0, self.text.len())
     }
 }
 
