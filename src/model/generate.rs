@@ -1,16 +1,18 @@
-//! Latent-CoT generation with the KV cache (paper §3.2): the shared prefix (images, ego, [LWM0],
-//! LWM_0) is computed once per clip and the cache is forked into the samples; then for each
-//! branch, K blocks of 10 sampled proposal tokens, each followed by M LWM tokens (predicted by
-//! f_phi, or — `--lwm gt` — encoded from GT boxes re-centred along the sampled block); then
-//! [TRAJ] and the 64 final tokens. All rows of a call advance in lockstep, one decoder step per
-//! token.
+//! Latent-CoT generation with the KV cache (paper §3.2), walking the token layout of
+//! [`super::sequence`]: the shared prefix (images, ego, [LWM0], LWM_0) is computed once per clip
+//! and the cache is forked into the samples; then, in layout order, each branch's K blocks of 10
+//! sampled proposal tokens, each followed by M LWM tokens (predicted by f_phi, or — `--lwm gt` —
+//! encoded from GT boxes re-centred along the sampled block); then [TRAJ] and the 64 final
+//! tokens. All rows of a call advance in lockstep, one decoder step per token.
 
-use anyhow::{bail, Result};
+use std::ops::Range;
+
+use anyhow::{bail, ensure, Context, Result};
 use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use super::sampling::Sampler;
-use super::sequence::{Layout, Variant, BLOCK, TRAJ_LEN};
+use super::sequence::{Layout, LwmRef, Slot, TokenRef, Variant, BLOCK, TRAJ_LEN};
 use super::vla::Vla;
 use crate::data::Clip;
 use crate::geometry::Pose2;
@@ -77,66 +79,199 @@ fn rows_of(t: &Tensor) -> Result<Vec<Vec<f32>>> {
     Ok(t.reshape((n, t.elem_count() / n))?.to_vec2::<f32>()?)
 }
 
+/// The decoder calls of a generation, as ranges of `layout`'s slots in order. The slots after
+/// the last range (the final code) are sampled but never fed: no prediction reads their hidden
+/// state.
+///
+/// The shared part ([`Layout::shared_len`]) is fed once per clip: its slots go in one call up to
+/// each position f_phi reads, an LWM state's M vectors in a call of their own, and its last slot,
+/// which predicts the first sampled token, alone; then the cache is forked into the samples.
+/// After the fork every input depends on the previous call's output, so each token and each LWM
+/// state is a call of its own.
+fn decoder_calls(layout: &Layout) -> Vec<Range<usize>> {
+    let slots = &layout.slots;
+    let fork = layout.shared_len().saturating_sub(1);
+    let is_lwm = |p: usize| matches!(slots[p], Slot::Lwm(..));
+    let is_head = |p: usize| layout.lwm_heads.iter().any(|(q, _)| *q == p);
+    let mut calls: Vec<Range<usize>> = Vec::new();
+    let mut p = 0;
+    while p + 1 < slots.len() {
+        let end = match slots[p] {
+            Slot::Image(_) | Slot::Ego(_) => layout.prefix_len,
+            Slot::Lwm(..) => p + layout.spec.m,
+            Slot::Special(_) | Slot::Token(_) => p + 1,
+        };
+        let joins = end <= fork
+            && !is_lwm(p)
+            && calls.last().is_some_and(|c| !is_lwm(c.start) && !is_head(c.end - 1));
+        match calls.last_mut() {
+            Some(c) if joins => c.end = end,
+            _ => calls.push(p..end),
+        }
+        p = end;
+    }
+    calls
+}
+
+/// `v[b][t]`, growing `v` as the walk reaches a new branch or block.
+fn at<T: Default>(v: &mut Vec<Vec<T>>, b: usize, t: usize) -> &mut T {
+    if v.len() <= b {
+        v.resize_with(b + 1, Vec::new);
+    }
+    if v[b].len() <= t {
+        v[b].resize_with(t + 1, T::default);
+    }
+    &mut v[b][t]
+}
+
+/// What a slot (or the M slots of an LWM state, or the image/ego prefix) holds once taken.
+enum Input {
+    Prefix,
+    Ids(Vec<u32>),
+    /// `(rows, M, d_lwm)`.
+    Lwm(Tensor),
+}
+
+/// The state of one generation call as it walks the layout.
+struct Walk<'a, 'g> {
+    vla: &'a Vla,
+    x: &'a GenInputs<'g>,
+    sampler: &'a mut Sampler,
+    samples: usize,
+    /// Before the cache is forked a batch row is a clip; after it row `r` is completion `r`
+    /// (sample `r % samples` of clip `r / samples`).
+    forked: bool,
+    out: Vec<Rollout>,
+}
+
+impl Walk<'_, '_> {
+    fn rows(&self) -> usize {
+        if self.forked {
+            self.out.len()
+        } else {
+            self.x.clips.len()
+        }
+    }
+
+    /// The batch row holding completion `r`'s inputs.
+    fn row_of(&self, r: usize) -> usize {
+        if self.forked {
+            r
+        } else {
+            r / self.samples
+        }
+    }
+
+    /// Takes the slot at `p`: samples a token from `last` (the hidden state before it), computes
+    /// an LWM state, or reads a fixed input, and records it in the rollouts. Returns the input and
+    /// the next slot.
+    fn take(&mut self, p: usize, last: Option<&Tensor>) -> Result<(Input, usize)> {
+        let layout = self.x.layout;
+        match layout.slots[p] {
+            Slot::Image(_) | Slot::Ego(_) => {
+                ensure!(p == 0 && !self.forked, "generate: the image/ego prefix must open the layout");
+                Ok((Input::Prefix, layout.prefix_len))
+            }
+            Slot::Special(id) => Ok((Input::Ids(vec![id; self.rows()]), p + 1)),
+            Slot::Lwm(state, _) => {
+                let last = last.context("generate: an LWM state with no hidden state before it")?;
+                let v = self.lwm_state(state, last)?;
+                let rows = rows_of(&v)?;
+                for r in 0..self.out.len() {
+                    let row = rows[self.row_of(r)].clone();
+                    match state {
+                        LwmRef::Zero => self.out[r].lwm0 = row,
+                        LwmRef::Branch { b, t } => *at(&mut self.out[r].lwm, b, t) = row,
+                    }
+                }
+                Ok((Input::Lwm(v), p + layout.spec.m))
+            }
+            Slot::Token(token) => {
+                ensure!(self.forked, "generate: a sampled token inside the shared prefix");
+                let last = last.context("generate: a token with no hidden state before it")?;
+                let (ids, lps) = self.sampler.sample(&self.vla.action_logits(last)?)?;
+                for (r, o) in self.out.iter_mut().enumerate() {
+                    match token {
+                        TokenRef::Proposal { b, t, j } => {
+                            at(&mut o.proposals, b, t)[j] = ids[r];
+                            at(&mut o.proposal_logp, b, t)[j] = lps[r];
+                        }
+                        TokenRef::Final { .. } => {
+                            o.codes.push(ids[r]);
+                            o.logp.push(lps[r]);
+                        }
+                        TokenRef::Text { .. } => {
+                            bail!("generate: text tokens are generated by the text-CoT path")
+                        }
+                    }
+                }
+                Ok((Input::Ids(ids), p + 1))
+            }
+        }
+    }
+
+    /// The M vectors of `state`, `(rows, M, d_lwm)`: f_phi at `last` (the hidden state at the
+    /// state's head position), or with `Gt` the encoder over GT boxes — the history window for
+    /// LWM_0, and for LWM_{t+1} the window re-centred along the row's sampled block t.
+    fn lwm_state(&self, state: LwmRef, last: &Tensor) -> Result<Tensor> {
+        let x = self.x;
+        if x.source == LwmSource::Pred {
+            return Ok(self.vla.lwm_head(last)?);
+        }
+        let lwm = x.lwm.expect("checked by generate");
+        let clip = |row: usize| if self.forked { x.clips[row / self.samples] } else { x.clips[row] };
+        let ws: Vec<Window> = match state {
+            LwmRef::Zero => (0..self.rows()).map(|row| history_window(clip(row), lwm.cfg.agents)).collect(),
+            LwmRef::Branch { b, t } => {
+                ensure!(self.forked, "generate: LWM state of block {t} inside the shared prefix");
+                let deltas: Vec<Vec<Pose2>> = self
+                    .out
+                    .iter()
+                    .map(|o| o.proposals[b][t].iter().map(|&code| x.code_deltas[code as usize]).collect())
+                    .collect();
+                let reqs: Vec<BlockRequest> = (0..self.rows())
+                    .map(|row| BlockRequest { clip: clip(row), block: t, deltas: &deltas[row] })
+                    .collect();
+                block_windows(&reqs, lwm.cfg.agents)?
+            }
+        };
+        let refs: Vec<&Window> = ws.iter().collect();
+        Ok(lwm.encode(&WindowBatch::new(&refs, self.vla.device())?)?)
+    }
+
+    /// The decoder input embeddings `(rows, T, d)` of a taken input.
+    fn embed(&self, input: Input) -> Result<Tensor> {
+        Ok(match input {
+            Input::Prefix => self.vla.embed_prefix(self.x.images, self.x.ego)?,
+            Input::Ids(ids) => {
+                let rows = ids.len();
+                self.vla.decoder.embed(&Tensor::new(ids, self.vla.device())?.reshape((rows, 1))?)?
+            }
+            Input::Lwm(v) => self.vla.embed_lwm(&v.unsqueeze(1)?)?,
+        })
+    }
+}
+
 /// Sample `samples` completions per clip. Rows are clip-major: row `c · samples + s`.
+///
+/// Walks `x.layout` slot by slot in the calls of [`decoder_calls`]: fixed tokens are fed, LWM
+/// states computed (f_phi, or the GT encoder) and fed, discrete tokens sampled from the hidden
+/// state before them (one sampler draw per token, every row at once) and fed.
 pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<Rollout>> {
-    let spec = &x.layout.spec;
-    if spec.variant == Variant::Text {
+    let layout = x.layout;
+    if layout.spec.variant == Variant::Text {
         bail!("generate: the text layout is generated by the text-CoT path");
     }
     let dev = vla.device().clone();
-    let vocab = vla.spec.vocab();
     let c = x.clips.len();
     let s = x.samples.max(1);
     let n = c * s;
-    let uses_lwm = spec.variant.uses_lwm();
-    if uses_lwm && x.source == LwmSource::Gt && x.lwm.is_none() {
+    if layout.spec.variant.uses_lwm() && x.source == LwmSource::Gt && x.lwm.is_none() {
         bail!("generate: --lwm gt needs the latent world model");
     }
-    let mut calls = 0usize;
-    let mut cache = vla.decoder.new_cache(c, x.layout.len())?;
-    let special = |id: u32, rows: usize| -> Result<Tensor> {
-        Ok(vla.decoder.embed(&Tensor::new(vec![id; rows], &dev)?.reshape((rows, 1))?)?)
-    };
-
-    // Shared prefix: images, ego (+ [LWM0]).
-    let mut prefix = vla.embed_prefix(x.images, x.ego)?;
-    if uses_lwm {
-        prefix = Tensor::cat(&[prefix, special(vocab.lwm0(), c)?], 1)?;
-    }
-    let h = vla.decoder.forward_embeds(&prefix, 0, Some(&mut cache))?;
-    calls += 1;
-    let at_lwm0 = h.narrow(1, h.dim(1)? - 1, 1)?.squeeze(1)?; // (C, d): the hidden state at [LWM0]
-    let mut lwm0_rows = vec![Vec::new(); c];
-    if uses_lwm {
-        let lwm0 = match x.source {
-            LwmSource::Pred => vla.lwm_head(&at_lwm0)?, // (C, M, d_lwm)
-            LwmSource::Gt => {
-                let lwm = x.lwm.expect("checked above");
-                let ws: Vec<Window> = x.clips.iter().map(|cl| history_window(cl, lwm.cfg.agents)).collect();
-                let refs: Vec<&Window> = ws.iter().collect();
-                lwm.encode(&WindowBatch::new(&refs, &dev)?)?
-            }
-        };
-        lwm0_rows = rows_of(&lwm0)?;
-        vla.decoder.forward_embeds(&vla.embed_lwm(&lwm0.unsqueeze(1)?)?, cache.len(), Some(&mut cache))?;
-        calls += 1;
-    }
-    // The first format token after the prefix is the same for every sample: feed it before forking.
-    let first = if spec.variant == Variant::Latent { vocab.branch(0) } else { vocab.traj() };
-    let h = vla.decoder.forward_embeds(&special(first, c)?, cache.len(), Some(&mut cache))?;
-    calls += 1;
-    let last = h.squeeze(1)?;
-    // Fork into the samples: row r → rows r·S … r·S + S − 1.
-    let mut cache = cache.fork(s)?;
-    let rep: Vec<u32> = (0..n).map(|r| (r / s) as u32).collect();
-    let mut last = last.index_select(&Tensor::new(rep, &dev)?, 0)?;
-
-    let feed = |emb: &Tensor, cache: &mut super::kv_cache::KvCache| -> Result<Tensor> {
-        let t = emb.dim(1)?;
-        let h = vla.decoder.forward_embeds(emb, cache.len(), Some(cache))?;
-        Ok(h.narrow(1, t - 1, 1)?.squeeze(1)?)
-    };
-    let mut out: Vec<Rollout> = (0..n)
+    let calls = decoder_calls(layout);
+    let shared = layout.shared_len();
+    let out = (0..n)
         .map(|r| Rollout {
             clip: r / s,
             sample: r % s,
@@ -144,85 +279,41 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
             proposal_logp: Vec::new(),
             codes: Vec::with_capacity(TRAJ_LEN),
             logp: Vec::with_capacity(TRAJ_LEN),
-            lwm0: lwm0_rows.get(r / s).cloned().unwrap_or_default(),
+            lwm0: Vec::new(),
             lwm: Vec::new(),
-            decoder_calls: 0,
+            decoder_calls: calls.len(),
         })
         .collect();
-
-    if spec.variant == Variant::Latent {
-        for b in 0..spec.b {
-            if b > 0 {
-                last = feed(&special(vocab.branch(b), n)?, &mut cache)?;
-                calls += 1;
-            }
-            for o in out.iter_mut() {
-                o.proposals.push(Vec::with_capacity(spec.k));
-                o.proposal_logp.push(Vec::with_capacity(spec.k));
-                o.lwm.push(Vec::with_capacity(spec.k));
-            }
-            for t in 0..spec.k {
-                let mut block = vec![[0u32; BLOCK]; n];
-                let mut block_lp = vec![[0f32; BLOCK]; n];
-                for j in 0..BLOCK {
-                    let (ids, lps) = sampler.sample(&vla.action_logits(&last)?)?;
-                    for r in 0..n {
-                        block[r][j] = ids[r];
-                        block_lp[r][j] = lps[r];
-                    }
-                    let ids = Tensor::new(ids, &dev)?.reshape((n, 1))?;
-                    last = feed(&vla.decoder.embed(&ids)?, &mut cache)?;
-                    calls += 1;
-                }
-                // LWM_{t+1}: after the last token of A_t.
-                let next = match x.source {
-                    LwmSource::Pred => vla.lwm_head(&last)?,
-                    LwmSource::Gt => {
-                        let deltas: Vec<Vec<Pose2>> = block
-                            .iter()
-                            .map(|blk| blk.iter().map(|&code| x.code_deltas[code as usize]).collect())
-                            .collect();
-                        let reqs: Vec<BlockRequest> = (0..n)
-                            .map(|r| BlockRequest { clip: x.clips[r / s], block: t, deltas: &deltas[r] })
-                            .collect();
-                        let lwm = x.lwm.expect("checked above");
-                        let ws = block_windows(&reqs, lwm.cfg.agents)?;
-                        let refs: Vec<&Window> = ws.iter().collect();
-                        lwm.encode(&WindowBatch::new(&refs, &dev)?)?
-                    }
-                };
-                let rows = rows_of(&next)?;
-                last = feed(&vla.embed_lwm(&next.unsqueeze(1)?)?, &mut cache)?;
-                calls += 1;
-                for (r, o) in out.iter_mut().enumerate() {
-                    o.proposals[b].push(block[r]);
-                    o.proposal_logp[b].push(block_lp[r]);
-                    o.lwm[b].push(rows[r].clone());
-                }
-            }
+    let mut w = Walk { vla, x, sampler, samples: s, forked: false, out };
+    let mut cache = vla.decoder.new_cache(c, layout.len())?;
+    // The hidden state at the last fed position, one row per batch row.
+    let mut last: Option<Tensor> = None;
+    for call in &calls {
+        let mut embs = Vec::new();
+        let mut p = call.start;
+        while p < call.end {
+            let (input, next) = w.take(p, last.as_ref())?;
+            embs.push(w.embed(input)?);
+            p = next;
         }
-    }
-
-    if spec.variant == Variant::Latent {
-        last = feed(&special(vocab.traj(), n)?, &mut cache)?;
-        calls += 1;
-    }
-    for i in 0..TRAJ_LEN {
-        let (ids, lps) = sampler.sample(&vla.action_logits(&last)?)?;
-        for (r, o) in out.iter_mut().enumerate() {
-            o.codes.push(ids[r]);
-            o.logp.push(lps[r]);
+        let emb = if embs.len() == 1 { embs.remove(0) } else { Tensor::cat(&embs, 1)? };
+        let t = emb.dim(1)?;
+        let h = vla.decoder.forward_embeds(&emb, cache.len(), Some(&mut cache))?;
+        let mut h = h.narrow(1, t - 1, 1)?.squeeze(1)?;
+        if call.end == shared {
+            // Fork into the samples: row r → rows r·S … r·S + S − 1.
+            cache = cache.fork(s)?;
+            let rep: Vec<u32> = (0..n).map(|r| (r / s) as u32).collect();
+            h = h.index_select(&Tensor::new(rep, &dev)?, 0)?;
+            w.forked = true;
         }
-        if i + 1 < TRAJ_LEN {
-            let ids = Tensor::new(ids, &dev)?.reshape((n, 1))?;
-            last = feed(&vla.decoder.embed(&ids)?, &mut cache)?;
-            calls += 1;
-        }
+        last = Some(h);
     }
-    for o in out.iter_mut() {
-        o.decoder_calls = calls;
+    let mut p = calls.last().map_or(0, |c| c.end);
+    while p < layout.len() {
+        p = w.take(p, last.as_ref())?.1;
     }
-    Ok(out)
+    Ok(w.out)
 }
 
 #[cfg(test)]
@@ -231,7 +322,6 @@ pub(crate) mod tests {
     use crate::config::LwmConfig;
     use crate::data::fixtures::toy_clip;
     use crate::model::inputs::{ego_batch, image_batch};
-    use crate::model::sequence::{LwmRef, TokenRef};
     use crate::model::vla::{TeacherInputs, VlaConfig, VlaSpec};
     use candle_core::{Device, D};
     use candle_nn::VarMap;
@@ -398,6 +488,31 @@ pub(crate) mod tests {
             };
             assert_eq!(rs[0].decoder_calls, expect_calls, "{variant:?}");
         }
+    }
+
+    #[test]
+    fn decoder_calls_follow_the_layout() {
+        use crate::model::sequence::{LayoutSpec, Vocab};
+        let vocab = Vocab { codes: 16, max_branches: 4, text: 0 };
+        let spec =
+            |variant| LayoutSpec { variant, image_tokens: 3, ego_tokens: 2, k: 2, b: 2, m: 2, text_len: 0 };
+        // [img ego] [TRAJ], then a_1 … a_63 (a_64 is sampled, not fed).
+        let l = spec(Variant::None).build(&vocab);
+        let calls = decoder_calls(&l);
+        assert_eq!(calls[..2], [0..5, 5..6]);
+        assert_eq!((calls.len(), calls.last().unwrap().end), (2 + 63, l.len() - 1));
+        // [img ego LWM0] LWM_0 [BR1], then one call per token, per LWM state and per marker.
+        let l = spec(Variant::Latent).build(&vocab);
+        let calls = decoder_calls(&l);
+        assert_eq!(calls[..3], [0..6, 6..8, 8..9]);
+        for c in &calls[3..] {
+            let lwm = matches!(l.slots[c.start], Slot::Lwm(..));
+            assert_eq!(c.len(), if lwm { 2 } else { 1 }, "{c:?}");
+        }
+        assert_eq!(
+            (calls.len(), calls.last().unwrap().end),
+            (3 + 2 * 2 * (10 + 1) + 1 + 1 + 63, l.len() - 1)
+        );
     }
 
     #[test]

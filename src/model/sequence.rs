@@ -251,6 +251,12 @@ impl Layout {
         self.slots.is_empty()
     }
 
+    /// Slots before the first discrete token: the prefix and the format tokens and LWM_0 after
+    /// it, the same for every completion of a clip.
+    pub fn shared_len(&self) -> usize {
+        self.predictions.first().map_or(self.slots.len(), |(p, _)| p + 1)
+    }
+
     /// A compact human-readable rendering, runs of images/ego collapsed.
     pub fn describe(&self, vocab: &Vocab) -> String {
         let mut out = String::new();
@@ -344,6 +350,8 @@ mod tests {
         // 5 prefix + (1 + 2) + 2 × (1 + 2 × 12) + 1 + 64.
         assert_eq!(l.len(), 5 + 3 + 2 * 25 + 1 + 64);
         assert_eq!(s.reasoning_tokens(), l.traj_pos - l.prefix_len);
+        // Shared by every completion: the prefix, [LWM0], LWM_0 and [BR1].
+        assert_eq!(l.shared_len(), 5 + 3 + 1);
         // Every discrete token is predicted from the position before it.
         assert_eq!(l.predictions.len(), 2 * 2 * BLOCK + TRAJ_LEN);
         for (p, r) in &l.predictions {
@@ -390,6 +398,7 @@ mod tests {
         assert_eq!(l.describe(&V), "[img×3] [ego×2] [TRAJ] a1…a64");
         assert!(l.lwm_heads.is_empty());
         assert_eq!(l.predictions[0], (5, TokenRef::Final { i: 0 }));
+        assert_eq!(l.shared_len(), 6);
         let l = spec(Variant::Lwm0, 5, 2).build(&V);
         assert_eq!(l.describe(&V), "[img×3] [ego×2] [LWM0] LWM0(×2) [TRAJ] a1…a64");
         let tv = Vocab { text: 10, ..V };

@@ -6,16 +6,17 @@
 //! Rows finish their text at different steps but all advance one token per decoder call, each
 //! through its own sequence (position p of a row is its p-th token), so one call serves every
 //! row whatever its phase; a row that is done feeds padding its outputs never see. Every step
-//! draws one text and one action sample for every row and each row keeps the one its phase
+//! draws one text and one action sample for every row and each row keeps the one its slot
 //! needs: with `Sampler::per_row` a row's tokens then depend only on its own stream.
 
-use anyhow::{ensure, Result};
+use anyhow::{bail, ensure, Result};
 use candle_core::{Tensor, D};
 
+use super::teacher::layout;
 use super::tokenizer::TextTokenizer;
 use crate::data::Clip;
 use crate::model::sampling::Sampler;
-use crate::model::sequence::{reasoning_tokens, Variant, TRAJ_LEN};
+use crate::model::sequence::{reasoning_tokens, Layout, Slot, TokenRef, Variant, TRAJ_LEN};
 use crate::model::vla::Vla;
 
 /// What a text generation call needs besides the model.
@@ -57,18 +58,13 @@ impl TextRollout {
     }
 }
 
-#[derive(Clone, Copy, PartialEq)]
-enum Phase {
-    Text,
-    /// Feed [/TXT] without sampling (the length limit).
-    ForceEnd,
-    /// [/TXT] was fed: feed [TRAJ].
-    AfterEnd,
-    Traj,
-    Done,
-}
-
 /// Sample `samples` completions per clip. Rows are clip-major: row `c · samples + s`.
+///
+/// Every row walks its own text layout ([`super::teacher::layout`]), one slot per decoder call.
+/// A row's text length is known only once it samples [/TXT], so it starts on the layout of the
+/// longest text (`max_len` tokens, then its [/TXT] slot, which is forced, not sampled) and
+/// switches to the layout of its own length when it samples [/TXT] early; both agree on every
+/// slot before that one, so the walk goes on at the same position.
 pub fn generate_text(
     vla: &Vla,
     x: &TextGenInputs,
@@ -89,30 +85,44 @@ pub fn generate_text(
     let n = c * s;
     let prefix = vla.embed_prefix(x.images, x.ego)?;
     let p = prefix.dim(1)?;
-    // prefix + [TXT], max_len text tokens, [/TXT], [TRAJ], 63 fed codes.
-    let capacity = p + 1 + x.max_len + 2 + TRAJ_LEN - 1;
+    // Layouts by text length, built as rows reach them.
+    let mut layouts: Vec<Option<Layout>> = vec![None; x.max_len + 1];
+    layouts[x.max_len] = Some(layout(vla, x.max_len));
+    let longest = layouts[x.max_len].as_ref().expect("just built");
+    ensure!(longest.prefix_len == p, "generate_text: prefix of {p} tokens, layout {}", longest.prefix_len);
+    // The shared part is the prefix and [TXT]. Every slot of the longest layout is fed but its
+    // last code, which is only sampled.
+    let shared = longest.shared_len();
+    let capacity = longest.len() - 1;
     let max_pos = vla.decoder.config().max_position_embeddings;
     ensure!(
         capacity <= max_pos,
-        "generate_text: {capacity} positions (prefix {p} + text.max_len {} + 67) exceed \
+        "generate_text: {capacity} positions (prefix {p} + text.max_len {} + {}) exceed \
          model.decoder.max_position_embeddings = {max_pos}",
-        x.max_len
+        x.max_len,
+        capacity - p - x.max_len
     );
     let ids_emb = |ids: Vec<u32>| -> Result<Tensor> {
         let k = ids.len();
         Ok(vla.decoder.embed(&Tensor::from_vec(ids, (k, 1), &dev)?)?)
     };
+    // The shared part in one call, then fork into the samples.
+    let mut embs = vec![prefix];
+    for slot in &longest.slots[p..shared] {
+        match *slot {
+            Slot::Special(id) => embs.push(ids_emb(vec![id; c])?),
+            other => bail!("generate_text: {other:?} in the shared part of a text layout"),
+        }
+    }
     let mut cache = vla.decoder.new_cache(c, capacity)?;
-    let first = Tensor::cat(&[prefix, ids_emb(vec![vocab.txt(); c])?], 1)?;
+    let first = if embs.len() == 1 { embs.remove(0) } else { Tensor::cat(&embs, 1)? };
     let h = vla.decoder.forward_embeds(&first, 0, Some(&mut cache))?;
     let mut calls = 1usize;
-    let last = h.narrow(1, p, 1)?.squeeze(1)?.contiguous()?;
+    let last = h.narrow(1, shared - 1, 1)?.squeeze(1)?.contiguous()?;
     let mut cache = cache.fork(s)?;
     let rep: Vec<u32> = (0..n).map(|r| (r / s) as u32).collect();
     let mut last = last.index_select(&Tensor::new(rep, &dev)?, 0)?;
 
-    let start = if x.max_len == 0 { Phase::ForceEnd } else { Phase::Text };
-    let mut phase = vec![start; n];
     let mut out: Vec<TextRollout> = (0..n)
         .map(|r| TextRollout {
             clip: r / s,
@@ -128,10 +138,20 @@ pub fn generate_text(
         })
         .collect();
     let end_class = vocab.text as u32;
+    // The text length of each row's layout, and the position every row is at.
+    let mut row_len = vec![x.max_len; n];
+    let mut pos = shared;
     loop {
-        let sampling = phase.iter().any(|ph| matches!(ph, Phase::Text | Phase::Traj));
+        let slots: Vec<Option<Slot>> =
+            row_len.iter().map(|&l| layouts[l].as_ref().expect("built").slots.get(pos).copied()).collect();
+        // A text token below the length limit and a code are sampled; [/TXT] at the limit is not.
+        let sampled = |slot: &Option<Slot>| match slot {
+            Some(Slot::Token(TokenRef::Text { i })) => *i < x.max_len,
+            Some(Slot::Token(TokenRef::Final { .. })) => true,
+            _ => false,
+        };
         let (mut tc, mut tl, mut ac, mut al) = (vec![], vec![], vec![], vec![]);
-        if sampling {
+        if slots.iter().any(sampled) {
             let logits = vla.decoder.logits(&last)?; // (n, V)
             let text = Tensor::cat(
                 &[
@@ -145,54 +165,46 @@ pub fn generate_text(
         }
         let mut feed = Vec::with_capacity(n);
         for (r, o) in out.iter_mut().enumerate() {
-            let id = match phase[r] {
-                Phase::Text => {
+            let id = match slots[r] {
+                Some(Slot::Token(TokenRef::Text { i })) if i < x.max_len => {
                     if tc[r] == end_class {
                         o.ended = true;
                         o.end_logp = Some(tl[r]);
-                        phase[r] = Phase::AfterEnd;
-                        vocab.txt_end()
+                        row_len[r] = i;
+                        layouts[i].get_or_insert_with(|| layout(vla, i));
                     } else {
                         o.text.push(tc[r]);
                         o.text_logp.push(tl[r]);
-                        if o.text.len() == x.max_len {
-                            phase[r] = Phase::ForceEnd;
-                        }
-                        vocab.text_id(tc[r])
                     }
+                    vocab.text_id(tc[r])
                 }
-                Phase::ForceEnd => {
-                    phase[r] = Phase::AfterEnd;
-                    vocab.txt_end()
-                }
-                Phase::AfterEnd => {
-                    phase[r] = Phase::Traj;
-                    vocab.traj()
-                }
-                Phase::Traj => {
+                // [/TXT] at the length limit.
+                Some(Slot::Token(TokenRef::Text { .. })) => vocab.text_id(end_class),
+                Some(Slot::Special(id)) => id,
+                Some(Slot::Token(TokenRef::Final { .. })) => {
                     o.codes.push(ac[r]);
                     o.logp.push(al[r]);
-                    if o.codes.len() == TRAJ_LEN {
-                        phase[r] = Phase::Done;
-                    }
                     ac[r]
                 }
-                Phase::Done => vocab.txt_end(),
+                Some(other) => bail!("generate_text: {other:?} in a text layout"),
+                // Past the row's last slot: padding its outputs never see.
+                None => vocab.txt_end(),
             };
             feed.push(id);
         }
-        if phase.iter().all(|ph| *ph == Phase::Done) {
+        // Done when every row has taken its last slot.
+        if row_len.iter().all(|&l| pos + 1 >= layouts[l].as_ref().expect("built").len()) {
             break;
         }
         let h = vla.decoder.forward_embeds(&ids_emb(feed)?, cache.len(), Some(&mut cache))?;
         calls += 1;
         last = h.squeeze(1)?.contiguous()?;
+        pos += 1;
     }
-    for o in out.iter_mut() {
+    for (o, &l) in out.iter_mut().zip(&row_len) {
         o.decoded = tok.decode(&o.text)?;
-        // Prefix + [TXT] in one call, then the text, [/TXT], [TRAJ] and 63 codes (the 64th is
-        // not fed).
-        o.decoder_calls = 1 + o.text.len() + 2 + TRAJ_LEN - 1;
+        // The shared part in one call, then one per slot up to the last code (not fed).
+        o.decoder_calls = 1 + layouts[l].as_ref().expect("built").len() - 1 - shared;
         debug_assert!(o.decoder_calls <= calls);
     }
     Ok(out)
