@@ -731,9 +731,11 @@ fn draw_lamp_glow(view: &View, l: &TrafficLight, img: &mut [f32], zbuf: &mut [f3
     }
 }
 
-/// A hand-built scene for tests, benches and pictures: a straight 3-lane road (lanes 3.5 m,
+/// A hand-built scene for tests and benches: a straight 3-lane road (lanes 3.5 m,
 /// y ∈ [−5.25, 5.25]) with edge lines and dashed dividers, a crossing road at x ∈ [55, 70] with a
 /// stop line, a red light, a lead car, two more vehicles, a truck and a pedestrian on the verge.
+/// Built with `cfg(test)` or the `fixtures` feature, like `data::fixtures`.
+#[cfg(any(test, feature = "fixtures"))]
 pub fn demo_scene() -> Scene {
     use crate::geometry::{DrivableArea, OrientedBox, Polygon};
     let white = [235, 235, 235];
