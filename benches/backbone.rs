@@ -1,5 +1,5 @@
 //! Backbone speed: matmul peak, decoder training step (fwd + bwd + AdamW) and KV-cache
-//! generation, on the config of issue #4 — 4 layers, hidden 192, 4 q / 2 kv heads (head 48),
+//! generation, on a small Qwen3-style decoder — 4 layers, hidden 192, 4 q / 2 kv heads (head 48),
 //! MLP 512, vocab 1152, tied embeddings. Training batch: 16 × 384 tokens = 256 input embeddings
 //! + 128 ids, next-token cross-entropy on the 128 id positions. Generation: 64-token prompt,
 //! 200 new tokens, greedy, batch 1 and 8. `scripts/torch_bench.py` measures the same in PyTorch.

@@ -61,7 +61,8 @@ fn main_job_runs_resumes_and_reports_every_row() {
     };
     assert!(first.len() > 25, "{first:?}");
     for (name, status) in &first {
-        // Only the Text CoT slot may be unavailable (issue #9), and its eval then skipped.
+        // Only the Text CoT steps may not run: its training may end `unavailable` (an optional
+        // step that failed) and its eval is then `skipped`; every other step must have run.
         if name.contains("text") {
             assert!(
                 status.starts_with("ran")

@@ -76,9 +76,9 @@ pub fn silu_mul_reference(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
 
 // ---------------------------------------------------------------------------------------------
 // The whole SwiGLU MLP as one node: `down(silu(x Wgᵀ) · x Wuᵀ)` with `[gate | up]` stacked.
-// Its two intermediates (12 and 25 MB per layer at the training batch) stay inside the
-// op for backward, instead of being graph tensors whose gradients candle would each
-// accumulate into fresh zero-filled buffers.
+// Its two intermediates (12 and 25 MB per layer at the training batch of `benches/backbone.rs`,
+// 16 × 384 tokens with intermediate size 512) stay inside the op for backward, instead of being
+// graph tensors whose gradients candle would each accumulate into fresh zero-filled buffers.
 
 struct SwiGluMlp {
     /// `(x [Wg | Wu]ᵀ, silu(gate) · up)` of the forward pass, read by backward.

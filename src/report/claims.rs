@@ -280,7 +280,7 @@ fn final_beats_proposals(res: &Results) -> Claim {
     Claim { claim, paper, verdict: Verdict::of(holds), evidence: ev.join("; ") }
 }
 
-/// Every claim of issue #10 item 7, in order.
+/// Every paper claim this report checks, in the order RESULTS.md lists them.
 pub fn check(res: &Results) -> Vec<Claim> {
     vec![
         less(
