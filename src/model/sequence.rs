@@ -204,12 +204,38 @@ impl LayoutSpec {
 
     /// Reasoning positions per clip: everything between the prefix and [TRAJ].
     pub fn reasoning_tokens(&self) -> usize {
+        reasoning_tokens(self.variant, self.k, self.b, self.m, self.text_len)
+    }
+
+    /// [`Self::reasoning_tokens`] as a formula with this spec's numbers, e.g.
+    /// `(10 + 2)·5·2 + (1 + 2 + 2) = 125` for latent CoT.
+    pub fn reasoning_formula(&self) -> String {
+        let n = self.reasoning_tokens();
         match self.variant {
-            Variant::None => 0,
-            Variant::Lwm0 => 1 + self.m,
-            Variant::Latent => 1 + self.m + self.b * (1 + self.k * (BLOCK + self.m)),
-            Variant::Text => 2 + self.text_len,
+            Variant::Latent => {
+                format!("({BLOCK} + {})·{}·{} + (1 + {} + {}) = {n}", self.m, self.k, self.b, self.m, self.b)
+            }
+            Variant::Lwm0 => format!("1 + {} = {n}", self.m),
+            _ => format!("{n}"),
         }
+    }
+}
+
+/// Reasoning positions per clip of a `variant` layout with depth `k`, `b` branches, `m` LWM
+/// tokens per state and `text_len` text tokens: everything between the prefix and [TRAJ] that
+/// [`LayoutSpec::build`] lays out. The sizes a variant does not use are ignored.
+///
+/// - `none`: 0;
+/// - `lwm0`: [LWM0] and LWM_0, 1 + M;
+/// - `latent`: that, then per branch [BR_i] and K blocks of 10 codes and M LWM tokens,
+///   (10 + M)·K·B + 1 + M + B;
+/// - `text`: [TXT], the text and [/TXT], n + 2.
+pub fn reasoning_tokens(variant: Variant, k: usize, b: usize, m: usize, text_len: usize) -> usize {
+    match variant {
+        Variant::None => 0,
+        Variant::Lwm0 => 1 + m,
+        Variant::Latent => 1 + m + b * (1 + k * (BLOCK + m)),
+        Variant::Text => 2 + text_len,
     }
 }
 
@@ -220,6 +246,12 @@ impl Layout {
 
     pub fn is_empty(&self) -> bool {
         self.slots.is_empty()
+    }
+
+    /// Slots before the first discrete token: the prefix and the format tokens and LWM_0 after
+    /// it, the same for every completion of a clip.
+    pub fn shared_len(&self) -> usize {
+        self.predictions.first().map_or(self.slots.len(), |(p, _)| p + 1)
     }
 
     /// A compact human-readable rendering, runs of images/ego collapsed.
@@ -315,6 +347,8 @@ mod tests {
         // 5 prefix + (1 + 2) + 2 × (1 + 2 × 12) + 1 + 64.
         assert_eq!(l.len(), 5 + 3 + 2 * 25 + 1 + 64);
         assert_eq!(s.reasoning_tokens(), l.traj_pos - l.prefix_len);
+        // Shared by every completion: the prefix, [LWM0], LWM_0 and [BR1].
+        assert_eq!(l.shared_len(), 5 + 3 + 1);
         // Every discrete token is predicted from the position before it.
         assert_eq!(l.predictions.len(), 2 * 2 * BLOCK + TRAJ_LEN);
         for (p, r) in &l.predictions {
@@ -350,6 +384,9 @@ mod tests {
             text_len: 0,
         };
         assert_eq!(s.reasoning_tokens(), 12 * 5 * 2 + 1 + 2 + 2);
+        assert_eq!(s.reasoning_formula(), "(10 + 2)·5·2 + (1 + 2 + 2) = 125");
+        let lwm0 = LayoutSpec { variant: Variant::Lwm0, ..s };
+        assert_eq!((lwm0.reasoning_tokens(), lwm0.reasoning_formula()), (3, "1 + 2 = 3".to_string()));
     }
 
     #[test]
@@ -358,6 +395,7 @@ mod tests {
         assert_eq!(l.describe(&V), "[img×3] [ego×2] [TRAJ] a1…a64");
         assert!(l.lwm_heads.is_empty());
         assert_eq!(l.predictions[0], (5, TokenRef::Final { i: 0 }));
+        assert_eq!(l.shared_len(), 6);
         let l = spec(Variant::Lwm0, 5, 2).build(&V);
         assert_eq!(l.describe(&V), "[img×3] [ego×2] [LWM0] LWM0(×2) [TRAJ] a1…a64");
         let tv = Vocab { text: 10, ..V };
