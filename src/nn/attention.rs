@@ -132,15 +132,10 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom) -> Vec<f32> {
                             rows,
                             nk,
                             d,
-                            sp,
-                            g.tk,
+                            Dst { ptr: sp, rs: g.tk },
                             false,
-                            qb.add(i0 * hq * d),
-                            hq * d,
-                            1,
-                            kb,
-                            1,
-                            hkv * d,
+                            Src { ptr: qb.add(i0 * hq * d), rs: hq * d, cs: 1 },
+                            Src { ptr: kb, rs: 1, cs: hkv * d },
                             g.scale,
                         );
                         softmax_rows(s, g.tk, i0, rows, nk, &g);
@@ -148,15 +143,10 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom) -> Vec<f32> {
                             rows,
                             d,
                             nk,
-                            ob.add(i0 * hq * d),
-                            hq * d,
+                            Dst { ptr: ob.add(i0 * hq * d), rs: hq * d },
                             false,
-                            s.as_ptr(),
-                            g.tk,
-                            1,
-                            vb,
-                            hkv * d,
-                            1,
+                            Src { ptr: s.as_ptr(), rs: g.tk, cs: 1 },
+                            Src { ptr: vb, rs: hkv * d, cs: 1 },
                             1.0,
                         );
                         i0 += rows;
@@ -223,9 +213,27 @@ fn attention_bwd(
                         let nk = g.keys_for_block(i0 + rows);
                         let qi = qb.add(i0 * hq * d);
                         let goi = gob.add(i0 * hq * d);
-                        mm(rows, nk, d, p.as_mut_ptr(), g.tk, false, qi, hq * d, 1, kb, 1, hkv * d, g.scale);
+                        mm(
+                            rows,
+                            nk,
+                            d,
+                            Dst { ptr: p.as_mut_ptr(), rs: g.tk },
+                            false,
+                            Src { ptr: qi, rs: hq * d, cs: 1 },
+                            Src { ptr: kb, rs: 1, cs: hkv * d },
+                            g.scale,
+                        );
                         softmax_rows(p, g.tk, i0, rows, nk, &g);
-                        mm(rows, nk, d, dp.as_mut_ptr(), g.tk, false, goi, hq * d, 1, vb, 1, hkv * d, 1.0);
+                        mm(
+                            rows,
+                            nk,
+                            d,
+                            Dst { ptr: dp.as_mut_ptr(), rs: g.tk },
+                            false,
+                            Src { ptr: goi, rs: hq * d, cs: 1 },
+                            Src { ptr: vb, rs: 1, cs: hkv * d },
+                            1.0,
+                        );
                         for r in 0..rows {
                             let orow = std::slice::from_raw_parts(ob.add((i0 + r) * hq * d), d);
                             let grow = std::slice::from_raw_parts(goi.add(r * hq * d), d);
@@ -243,19 +251,32 @@ fn attention_bwd(
                             rows,
                             d,
                             nk,
-                            dqb.add(i0 * hq * d),
-                            hq * d,
+                            Dst { ptr: dqb.add(i0 * hq * d), rs: hq * d },
                             false,
-                            dp.as_ptr(),
-                            g.tk,
-                            1,
-                            kb,
-                            hkv * d,
-                            1,
+                            Src { ptr: dp.as_ptr(), rs: g.tk, cs: 1 },
+                            Src { ptr: kb, rs: hkv * d, cs: 1 },
                             1.0,
                         );
-                        mm(nk, d, rows, dkb, hkv * d, true, dp.as_ptr(), 1, g.tk, qi, hq * d, 1, 1.0);
-                        mm(nk, d, rows, dvb, hkv * d, true, p.as_ptr(), 1, g.tk, goi, hq * d, 1, 1.0);
+                        mm(
+                            nk,
+                            d,
+                            rows,
+                            Dst { ptr: dkb, rs: hkv * d },
+                            true,
+                            Src { ptr: dp.as_ptr(), rs: 1, cs: g.tk },
+                            Src { ptr: qi, rs: hq * d, cs: 1 },
+                            1.0,
+                        );
+                        mm(
+                            nk,
+                            d,
+                            rows,
+                            Dst { ptr: dvb, rs: hkv * d },
+                            true,
+                            Src { ptr: p.as_ptr(), rs: 1, cs: g.tk },
+                            Src { ptr: goi, rs: hq * d, cs: 1 },
+                            1.0,
+                        );
                         i0 += rows;
                     }
                 }
@@ -475,7 +496,15 @@ impl CustomOp3 for QkvAttention {
         let od = self.hq * g.d;
         let mut y = alloc(rows * dm);
         unsafe {
-            gemm_into(rows, dm, od, y.as_mut_ptr(), dm, false, saved.3.as_ptr(), od, 1, wo.as_ptr(), 1, od)
+            gemm_into(
+                rows,
+                dm,
+                od,
+                Dst { ptr: y.as_mut_ptr(), rs: dm },
+                false,
+                Src { ptr: saved.3.as_ptr(), rs: od, cs: 1 },
+                Src { ptr: wo.as_ptr(), rs: 1, cs: od },
+            )
         };
         *self.saved.lock().expect("qkv_attention state") = Some(saved);
         Ok((CpuStorage::F32(y), Shape::from((g.b, g.tq, dm))))
@@ -510,29 +539,19 @@ impl CustomOp3 for QkvAttention {
                                 dm,
                                 od,
                                 rows,
-                                dwo.as_mut_ptr(),
-                                od,
+                                Dst { ptr: dwo.as_mut_ptr(), rs: od },
                                 false,
-                                gd.as_ptr(),
-                                1,
-                                dm,
-                                a.as_ptr(),
-                                od,
-                                1,
+                                Src { ptr: gd.as_ptr(), rs: 1, cs: dm },
+                                Src { ptr: a.as_ptr(), rs: od, cs: 1 },
                             );
                             gemm_into(
                                 rows,
                                 od,
                                 dm,
-                                da.as_mut_ptr(),
-                                od,
+                                Dst { ptr: da.as_mut_ptr(), rs: od },
                                 false,
-                                gd.as_ptr(),
-                                dm,
-                                1,
-                                wod.as_ptr(),
-                                od,
-                                1,
+                                Src { ptr: gd.as_ptr(), rs: dm, cs: 1 },
+                                Src { ptr: wod.as_ptr(), rs: od, cs: 1 },
                             );
                         }
                         let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g);

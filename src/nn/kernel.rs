@@ -93,40 +93,37 @@ pub(crate) fn gemm_par(m: usize, n: usize, k: usize) -> Parallelism {
     }
 }
 
-/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm_into(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut f32,
-    dst_rs: usize,
-    acc: bool,
-    lhs: *const f32,
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: *const f32,
-    rhs_rs: usize,
-    rhs_cs: usize,
-) {
-    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, 1.0, gemm_par(m, n, k))
+/// A row-major output matrix: `ptr[i * rs + j]` is element (i, j).
+#[derive(Clone, Copy)]
+pub(crate) struct Dst {
+    pub(crate) ptr: *mut f32,
+    pub(crate) rs: usize,
 }
 
-/// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` (strided, row-major `dst`) through gemm.
+/// A strided input matrix: `ptr[i * rs + j * cs]` is element (i, j) (a transpose is a swap of
+/// the strides).
+#[derive(Clone, Copy)]
+pub(crate) struct Src {
+    pub(crate) ptr: *const f32,
+    pub(crate) rs: usize,
+    pub(crate) cs: usize,
+}
+
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading.
+pub(crate) unsafe fn gemm_into(m: usize, n: usize, k: usize, dst: Dst, acc: bool, lhs: Src, rhs: Src) {
+    gemm_raw(m, n, k, dst, acc, lhs, rhs, 1.0, gemm_par(m, n, k))
+}
+
+/// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` through gemm.
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn gemm_raw(
     m: usize,
     n: usize,
     k: usize,
-    dst: *mut f32,
-    dst_rs: usize,
+    dst: Dst,
     acc: bool,
-    lhs: *const f32,
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: *const f32,
-    rhs_rs: usize,
-    rhs_cs: usize,
+    lhs: Src,
+    rhs: Src,
     beta: f32,
     par: Parallelism,
 ) {
@@ -137,7 +134,7 @@ pub(crate) unsafe fn gemm_raw(
         // An empty product: the (unzeroed) output rows are zero.
         if !acc {
             for i in 0..m {
-                std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
+                std::slice::from_raw_parts_mut(dst.ptr.add(i * dst.rs), n).fill(0.0);
             }
         }
         return;
@@ -146,16 +143,16 @@ pub(crate) unsafe fn gemm_raw(
         m,
         n,
         k,
-        dst,
+        dst.ptr,
         1,
-        dst_rs as isize,
+        dst.rs as isize,
         acc,
-        lhs,
-        lhs_cs as isize,
-        lhs_rs as isize,
-        rhs,
-        rhs_cs as isize,
-        rhs_rs as isize,
+        lhs.ptr,
+        lhs.cs as isize,
+        lhs.rs as isize,
+        rhs.ptr,
+        rhs.cs as isize,
+        rhs.rs as isize,
         1.0,
         beta,
         false,
@@ -167,20 +164,6 @@ pub(crate) unsafe fn gemm_raw(
 
 /// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)`, single-threaded (callers parallelise).
 #[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn mm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut f32,
-    dst_rs: usize,
-    acc: bool,
-    lhs: *const f32,
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: *const f32,
-    rhs_rs: usize,
-    rhs_cs: usize,
-    beta: f32,
-) {
-    gemm_raw(m, n, k, dst, dst_rs, acc, lhs, lhs_rs, lhs_cs, rhs, rhs_rs, rhs_cs, beta, Parallelism::None)
+pub(crate) unsafe fn mm(m: usize, n: usize, k: usize, dst: Dst, acc: bool, lhs: Src, rhs: Src, beta: f32) {
+    gemm_raw(m, n, k, dst, acc, lhs, rhs, beta, Parallelism::None)
 }

@@ -103,7 +103,15 @@ impl SwiGluMlp {
     fn hidden(x: &[f32], wgu: &[f32], rows: usize, d: usize, i: usize) -> (Vec<f32>, Vec<f32>) {
         let mut gu = alloc(rows * 2 * i);
         unsafe {
-            gemm_into(rows, 2 * i, d, gu.as_mut_ptr(), 2 * i, false, x.as_ptr(), d, 1, wgu.as_ptr(), 1, d)
+            gemm_into(
+                rows,
+                2 * i,
+                d,
+                Dst { ptr: gu.as_mut_ptr(), rs: 2 * i },
+                false,
+                Src { ptr: x.as_ptr(), rs: d, cs: 1 },
+                Src { ptr: wgu.as_ptr(), rs: 1, cs: d },
+            )
         };
         let mut h = alloc(rows * i);
         rows_map(&mut h, i.max(1), |r, o| {
@@ -134,7 +142,17 @@ impl CustomOp3 for SwiGluMlp {
         let wd = contiguous_f32(s3, l3, "swiglu_mlp down")?;
         let (gu, h) = Self::hidden(x, wgu, rows, d, i);
         let mut y = alloc(rows * d);
-        unsafe { gemm_into(rows, d, i, y.as_mut_ptr(), d, false, h.as_ptr(), i, 1, wd.as_ptr(), 1, i) };
+        unsafe {
+            gemm_into(
+                rows,
+                d,
+                i,
+                Dst { ptr: y.as_mut_ptr(), rs: d },
+                false,
+                Src { ptr: h.as_ptr(), rs: i, cs: 1 },
+                Src { ptr: wd.as_ptr(), rs: 1, cs: i },
+            )
+        };
         *self.saved.lock().expect("swiglu_mlp state") = Some((gu, h));
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
@@ -165,29 +183,19 @@ impl CustomOp3 for SwiGluMlp {
                                 d,
                                 i,
                                 rows,
-                                dwd.as_mut_ptr(),
-                                i,
+                                Dst { ptr: dwd.as_mut_ptr(), rs: i },
                                 false,
-                                g.as_ptr(),
-                                1,
-                                d,
-                                h.as_ptr(),
-                                i,
-                                1,
+                                Src { ptr: g.as_ptr(), rs: 1, cs: d },
+                                Src { ptr: h.as_ptr(), rs: i, cs: 1 },
                             );
                             gemm_into(
                                 rows,
                                 i,
                                 d,
-                                dh.as_mut_ptr(),
-                                i,
+                                Dst { ptr: dh.as_mut_ptr(), rs: i },
                                 false,
-                                g.as_ptr(),
-                                d,
-                                1,
-                                wd.as_ptr(),
-                                i,
-                                1,
+                                Src { ptr: g.as_ptr(), rs: d, cs: 1 },
+                                Src { ptr: wd.as_ptr(), rs: i, cs: 1 },
                             );
                         }
                         rows_map(&mut dgu, (2 * i).max(1), |r, o| {
@@ -202,29 +210,19 @@ impl CustomOp3 for SwiGluMlp {
                                 2 * i,
                                 d,
                                 rows,
-                                dwgu.as_mut_ptr(),
-                                d,
+                                Dst { ptr: dwgu.as_mut_ptr(), rs: d },
                                 false,
-                                dgu.as_ptr(),
-                                1,
-                                2 * i,
-                                x.as_ptr(),
-                                d,
-                                1,
+                                Src { ptr: dgu.as_ptr(), rs: 1, cs: 2 * i },
+                                Src { ptr: x.as_ptr(), rs: d, cs: 1 },
                             );
                             gemm_into(
                                 rows,
                                 d,
                                 2 * i,
-                                dx.as_mut_ptr(),
-                                d,
+                                Dst { ptr: dx.as_mut_ptr(), rs: d },
                                 false,
-                                dgu.as_ptr(),
-                                2 * i,
-                                1,
-                                wgu.as_ptr(),
-                                d,
-                                1,
+                                Src { ptr: dgu.as_ptr(), rs: 2 * i, cs: 1 },
+                                Src { ptr: wgu.as_ptr(), rs: d, cs: 1 },
                             );
                         }
                         Ok((dx, dwgu, dwd))
