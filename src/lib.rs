@@ -5,21 +5,23 @@
 //! 10 Hz ego trajectory of 64 discrete motion tokens, optionally reasoning first in a *latent*
 //! chain of thought: action-proposal blocks interleaved with latent-world-model (LWM) tokens.
 //!
-//! Module map (see `README.md` for the pipeline):
-//! - [`config`]: typed TOML configs with `--set a.b=value` overrides.
-//! - [`geometry`]: SE(2) poses, Δ-poses, oriented boxes, polygons.
-//! - [`data`]: the [`data::Clip`] type, safetensors shards + manifest, importers.
-//! - [`world`]: the embedded synthetic driving benchmark (simulator, scenarios, cameras).
-//! - [`codebook`]: the 1024-code motion vocabulary (k-means, closed-loop encode, decode).
-//! - [`lwm`]: the latent world model (agent encoder, compressor, action-conditioned targets).
-//! - [`model`]: ViT, Qwen3-style decoder, KV cache, sampling, the VLA.
-//! - [`train`]: Stage 0 / 1 / 2 training loops, optimiser, checkpoints.
-//! - [`eval`]: metrics, evaluator, reasoning analysis, reports.
-//! - [`text`]: the Text-CoT baseline (tokenizer, variable-length teacher forcing).
-//! - [`viz`]: PNG pictures (camera views, BEV plots).
+//! Modules, lowest layer first (each imports only from layers below; `tests/layering.rs`
+//! checks it, `docs/MODULES.md` has the file-by-file map):
+//! - [`fsutil`], [`rng`], [`geometry`]: atomic writes and hashes, seeded streams, SE(2) poses,
+//!   oriented boxes, polygons and the one ADE.
+//! - [`config`]: the typed TOML schema (every section), `--set` overrides, validation.
+//! - [`nn`]: fused differentiable ops (one file per concern), the `Linear` layer, the seeded
+//!   parameter store.
+//! - [`data`]: the [`data::Clip`] type, safetensors shards + manifest.
+//! - [`world`]: the embedded synthetic driving benchmark; [`codebook`]: the motion vocabulary.
+//! - [`lwm`]: the latent world model (agent encoder, compressor, targets, forecasting head).
+//! - [`model`]: ViT, Qwen3-style decoder, KV cache, sampling, token layouts, generation, the VLA.
+//! - [`text`]: the Text-CoT baseline's tokenizer, teacher forcing, generation and consistency.
+//! - [`run`]: a run directory (`run.json`, checkpoints) and the model it holds.
+//! - [`train`]: runner, AdamW, LWM pretraining and probe, Stage 0/1 SFT, proposal bank, GRPO;
+//!   [`eval`]: metrics, planners, model and Text-CoT evaluation, reasoning analysis.
 //! - [`viz`]: PNG pictures (camera views, BEV plots, Fig. 4 of an evaluated row).
-//! - [`report`]: RESULTS.md from eval.json files (Tables 1–2, App. B–C, claims check, figures).
-//! - [`reproduce`]: the main job (`lcdrive reproduce`), a resumable plan of `lcdrive` steps.
+//! - [`report`]: RESULTS.md from eval.json files; [`reproduce`]: the main job; [`cli`]: flags.
 
 pub mod cli;
 pub mod codebook;

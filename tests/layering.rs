@@ -1,6 +1,6 @@
 //! The module layering of `src/`: each top-level module may name (`crate::x`) only modules of a
 //! lower layer, so imports flow one way and no two modules depend on each other. Test code
-//! inside `src/` is held to the same rule. The layers are the README's module map.
+//! inside `src/` is held to the same rule. The layers are those of `docs/MODULES.md`.
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 

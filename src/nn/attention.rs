@@ -1,3 +1,6 @@
+//! Attention as one graph node: masked (causal, grouped-query) attention over `(B, T, H, D)` with
+//! K/V read through any batch stride (KV-cache views), and the decoder's packed q/k/v attention
+//! (q/k RMSNorm, RoPE, softmax, output projection) with its analytic backward.
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 

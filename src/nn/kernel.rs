@@ -1,3 +1,5 @@
+//! What the CPU kernels share: the fused-path test, f32 views of CPU storage, uninitialised
+//! output buffers, parallel row maps, the allocator setting, and strided gemm calls.
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Shape, Storage, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;

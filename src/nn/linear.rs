@@ -1,3 +1,5 @@
+//! `y = x Wᵀ (+ b)` as one graph node, and [`Linear`], the one linear layer of the backbones and
+//! the LWM.
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 
 use candle_core::Module;

@@ -1,3 +1,4 @@
+//! Cross-entropy over the last axis as one node (log-softmax and the gather in one kernel).
 use candle_core::{bail, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 

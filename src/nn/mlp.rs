@@ -1,3 +1,5 @@
+//! MLP pieces: the SiLU gate `silu(g) · u`, the whole SwiGLU MLP as one node (its intermediates
+//! stay inside the op for backward), and exact (erf) GELU.
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 

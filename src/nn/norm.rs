@@ -1,3 +1,4 @@
+//! RMSNorm and LayerNorm over the last axis, fused forward and analytic backward.
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 

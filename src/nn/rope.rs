@@ -1,3 +1,4 @@
+//! Rotary position embedding (the HF rotate-half form) on `(B, T, H, D)`.
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::kernel::*;

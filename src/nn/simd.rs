@@ -1,3 +1,4 @@
+//! Vectorised exp, softmax and SiLU rows, compiled for AVX-512 / AVX2 when the CPU has them.
 // ---------------------------------------------------------------------------------------------
 // Vectorised exp for softmax and SiLU. glibc's `expf` is scalar and was ~10 % of a training
 // step; this is Cephes' expf (relative error < 2e-7 on its clamped range), written so that

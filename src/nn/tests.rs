@@ -1,3 +1,4 @@
+//! Every fused op against its reference composition, in value and in gradient.
 use super::simd::*;
 use super::*;
 use candle_core::Tensor;

@@ -1,3 +1,5 @@
+//! GRPO: advantages, rewards, gradients reaching every trained parameter, the KL term, and a
+//! policy that learns a rewarded code.
 use super::*;
 use crate::codebook::decode_with;
 use crate::config::Config;
