@@ -76,6 +76,36 @@ pub struct Step {
     /// Run again whenever an earlier step ran in this invocation (the pictures and the report,
     /// which read every row and the timings).
     pub refresh: bool,
+    /// Expected seconds when no earlier invocation recorded this step's time: only the ratios
+    /// matter, to order ready steps by the longest chain they start ([`critical_path`]).
+    pub estimate_s: f64,
+}
+
+/// Seconds per optimiser step of each training stage, and per evaluation, measured on the demo
+/// config (2-core machine, two processes side by side); other steps count 1 s.
+const EST_STEP_S: [f64; 3] = [0.2, 0.55, 2.0];
+const EST_EVAL_S: f64 = 20.0;
+
+/// Per step, the expected seconds of the longest chain of steps that starts with it: its own
+/// time plus the longest chain among the steps that need it. `steps` is in plan order (every
+/// step's needs come earlier), `secs` the expected time of each.
+pub fn critical_path(steps: &[Step], secs: &[f64]) -> Vec<f64> {
+    let mut chain = secs.to_vec();
+    for i in (0..steps.len()).rev() {
+        for need in &steps[i].needs {
+            if let Some(j) = steps[..i].iter().position(|s| &s.name == need) {
+                chain[j] = chain[j].max(secs[j] + chain[i]);
+            }
+        }
+    }
+    chain
+}
+
+/// Step indices by descending critical path, plan order among equals.
+fn by_critical_path(chain: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..chain.len()).collect();
+    order.sort_by(|&a, &b| chain[b].total_cmp(&chain[a]).then(a.cmp(&b)));
+    order
 }
 
 /// The inputs of a job: the config file, the user's overrides, where everything goes.
@@ -124,6 +154,7 @@ impl Planner<'_> {
             optional: false,
             needs: needs.iter().map(|x| x.to_string()).collect(),
             refresh: false,
+            estimate_s: if group == "eval" { EST_EVAL_S } else { 1.0 },
         });
     }
 
@@ -177,6 +208,7 @@ impl Planner<'_> {
         let steps = self.steps_of(stage, extra)?;
         let group = format!("stage {stage}");
         self.push(name, &group, vec![c], Done::Checkpoint { run, steps }, needs);
+        self.steps.last_mut().expect("pushed").estimate_s = steps as f64 * EST_STEP_S[stage.min(2) as usize];
         Ok(())
     }
 
@@ -388,7 +420,10 @@ fn job_slots(cfg: &Config) -> usize {
 
 /// Run the plan with the `lcdrive` binary `exe`, up to `reproduce.jobs` processes at a time: a
 /// step starts once every step it needs has succeeded (the pictures and the report once every
-/// earlier step has finished), earlier steps first. `progress` receives one line per step.
+/// earlier step has finished); among ready steps, the one that starts the longest remaining
+/// chain goes first (step times from the last invocation's `timings.json`, else the plan's
+/// estimates), so the cores stay busy until the last chain. `progress` receives one line per
+/// step.
 pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)) -> Result<Vec<Outcome>> {
     let steps = plan(cfg, a)?;
     for (i, st) in steps.iter().enumerate() {
@@ -406,6 +441,14 @@ pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)
         .ok()
         .and_then(|v| v.parse::<usize>().ok())
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let secs: Vec<f64> = steps
+        .iter()
+        .map(|st| {
+            let ran = old.steps.iter().find(|o| o.name == st.name && o.status == "ran");
+            ran.map(|o| o.seconds).unwrap_or(st.estimate_s)
+        })
+        .collect();
+    let order = by_critical_path(&critical_path(&steps, &secs));
     // Fixed per process (not per moment), so a step's numerics do not depend on what ran beside it.
     let per_process = |st: &Step| (threads / slots.max(st.commands.len())).max(1);
     let n = steps.len();
@@ -440,11 +483,11 @@ pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)
         };
     std::thread::scope(|scope| -> Result<()> {
         loop {
-            // Start (or settle without running) every step that can go now, in plan order.
+            // Start (or settle without running) every step that can go now, longest chain first.
             let mut progressed = true;
             while progressed && failure.is_none() {
                 progressed = false;
-                for i in 0..n {
+                for &i in &order {
                     if started[i] {
                         continue;
                     }
@@ -549,4 +592,64 @@ pub fn describe(cfg: &Config, a: &JobArgs) -> Result<String> {
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(name: &str, needs: &[&str]) -> Step {
+        Step {
+            name: name.into(),
+            group: "g".into(),
+            commands: vec![],
+            done: Done::Files(vec![]),
+            optional: false,
+            needs: needs.iter().map(|x| x.to_string()).collect(),
+            refresh: false,
+            estimate_s: 1.0,
+        }
+    }
+
+    /// A short independent step listed first waits behind the start of the long chain: with two
+    /// slots, plan order would run `quick` beside `a` and leave one core idle while `b` and
+    /// `c` run alone.
+    #[test]
+    fn ready_steps_go_by_longest_remaining_chain() {
+        let steps = [
+            step("root", &[]),
+            step("quick", &["root"]),
+            step("a", &["root"]),
+            step("b", &["a"]),
+            step("c", &["b"]),
+        ];
+        let secs = [1.0, 5.0, 2.0, 3.0, 4.0];
+        let chain = critical_path(&steps, &secs);
+        assert_eq!(chain, [10.0, 5.0, 9.0, 7.0, 4.0]);
+        assert_eq!(by_critical_path(&chain), [0, 2, 3, 1, 4]);
+        // Equal chains keep plan order.
+        assert_eq!(by_critical_path(&[1.0, 1.0, 2.0]), [2, 0, 1]);
+    }
+
+    /// The demo plan: every training chain is ordered before the evaluations it feeds, and the
+    /// estimates follow the configured step counts.
+    #[test]
+    fn the_demo_plan_starts_with_its_longest_chain() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("configs/demo.toml");
+        let cfg = Config::load(Some(&path), &[]).unwrap();
+        let out = Path::new("/nonexistent/demo");
+        let steps = plan(&cfg, &JobArgs { config_path: &path, sets: &[], out }).unwrap();
+        let secs: Vec<f64> = steps.iter().map(|s| s.estimate_s).collect();
+        let chain = critical_path(&steps, &secs);
+        let at = |n: &str| steps.iter().position(|s| s.name == n).unwrap();
+        let s1 = at("seed0/s1-latent");
+        assert_eq!(secs[s1], cfg.train.stage1.steps as f64 * EST_STEP_S[1]);
+        // Stage 1 → Stage 2 → its evaluation is longer than evaluating the Stage-0 model.
+        assert!(chain[at("seed0/s0-lwm0")] > chain[at("seed0/s0-none")], "{chain:?}");
+        let order = by_critical_path(&chain);
+        let pos = |i: usize| order.iter().position(|&o| o == i).unwrap();
+        assert!(pos(s1) < pos(at("eval/seed0/none")));
+        assert!(pos(at("synth")) == 0);
+    }
 }
