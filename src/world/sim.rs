@@ -18,6 +18,8 @@ pub struct World {
     pub agents: Vec<Agent>,
     pub t: f64,
     buf: Vec<Leader>,
+    /// Agents nobody sees any more (counterfactual runs); they keep their index.
+    hidden: Vec<bool>,
 }
 
 /// One recorded 10 Hz instant, world frame.
@@ -35,13 +37,28 @@ pub struct Frame {
 
 impl World {
     pub fn new(road: Road, ego: Ego, agents: Vec<Agent>) -> Self {
-        World { road, ego, agents, t: 0.0, buf: Vec::new() }
+        let hidden = vec![false; agents.len()];
+        World { road, ego, agents, t: 0.0, buf: Vec::new(), hidden }
+    }
+
+    /// From now on nobody sees agent `i` (its index stays, so scripts that name others by index
+    /// keep working): it stands still far outside every sensor and path.
+    pub fn hide(&mut self, i: usize) {
+        self.hidden[i] = true;
     }
 
     pub fn snapshot(&self) -> Vec<Obs> {
         let mut s = Vec::with_capacity(self.agents.len() + 1);
         s.push(self.ego.obs(&self.road));
-        s.extend(self.agents.iter().map(|a| a.obs(&self.road, self.t)));
+        s.extend(self.agents.iter().zip(&self.hidden).map(|(a, &hidden)| {
+            let mut o = a.obs(&self.road, self.t);
+            if hidden {
+                o.bx.cx = 1e9;
+                o.bx.cy = 1e9;
+                (o.vx, o.vy, o.a, o.on_path, o.moving) = (0.0, 0.0, 0.0, None, false);
+            }
+            o
+        }));
         s
     }
 
@@ -100,7 +117,7 @@ impl World {
 
     /// Warm up, then record `STEPS` frames 0.1 s apart; `on_frame(k, world)` sees each recorded
     /// instant (camera rendering hooks in here).
-    pub fn run(&mut self, cfg: &Config, mut on_frame: impl FnMut(usize, &World)) -> Vec<Frame> {
+    pub fn run(&mut self, cfg: &Config, mut on_frame: impl FnMut(usize, &mut World)) -> Vec<Frame> {
         let sub = cfg.world.sim_hz / 10;
         let dt = 1.0 / cfg.world.sim_hz as f64;
         let warm = (cfg.world.warmup_s * cfg.world.sim_hz as f64).round() as usize;

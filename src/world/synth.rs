@@ -44,7 +44,7 @@ pub fn synth_clip(cfg: &Config, scenario: Scenario, index: u64, id: String) -> C
     let mut world = setup.world;
     let first_cam = T0 + 1 - cfg.camera.frames;
     let mut scenes = Vec::new();
-    let frames = world.run(cfg, |k, w: &World| {
+    let frames = world.run(cfg, |k, w: &mut World| {
         if cfg.camera.enabled && k >= first_cam && k <= T0 {
             scenes.push((w.scene(), w.ego.pose(&w.road)));
         }
@@ -53,6 +53,50 @@ pub fn synth_clip(cfg: &Config, scenario: Scenario, index: u64, id: String) -> C
     let mut clip = to_clip(id, scenario, &frames, &world, cfg, Some(rationale));
     clip.cameras = render_cameras(cfg, &scenes);
     clip
+}
+
+/// How much the other road users decide a clip's expert plan: the ADE (m) between the recorded
+/// expert future and the future re-simulated from the same state at t0 with agents hidden from
+/// everyone — all of them (`all`), or only the scenario's decisive participant (`key`, where the
+/// scenario has one). The history is shared, so both futures start at the same rig(t0).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AgentDependence {
+    pub all: f64,
+    pub key: Option<f64>,
+}
+
+/// The expert's 64 future poses (world frame) of clip `index` with the agents `hide` selects
+/// (given the scenario's key participant) hidden from t0 on. No cameras are rendered.
+fn expert_future(
+    cfg: &Config,
+    scenario: Scenario,
+    index: u64,
+    hide: impl Fn(usize, Option<usize>) -> bool,
+) -> Vec<Pose2> {
+    let mut rng = rng_for(cfg.seed, "synth", index);
+    let setup = scenarios::build(scenario, cfg, &mut rng);
+    let key = setup.key;
+    let mut world = setup.world;
+    let frames = world.run(cfg, |k, w: &mut World| {
+        if k == T0 {
+            for i in 0..w.agents.len() {
+                if hide(i, key) {
+                    w.hide(i);
+                }
+            }
+        }
+    });
+    frames[T0 + 1..].iter().map(|f| f.ego).collect()
+}
+
+/// [`AgentDependence`] of clip `index` (three simulations, no rendering).
+pub fn agent_dependence(cfg: &Config, scenario: Scenario, index: u64) -> AgentDependence {
+    let real = expert_future(cfg, scenario, index, |_, _| false);
+    let all = crate::geometry::ade(&real, &expert_future(cfg, scenario, index, |_, _| true));
+    let has_key = scenarios::build(scenario, cfg, &mut rng_for(cfg.seed, "synth", index)).key.is_some();
+    let key = has_key
+        .then(|| crate::geometry::ade(&real, &expert_future(cfg, scenario, index, |i, k| Some(i) == k)));
+    AgentDependence { all, key }
 }
 
 /// Camera frames `[camera, frame, H, W, 3]` (wide then tele, oldest frame first) of the scenes
@@ -199,5 +243,62 @@ mod camera_tests {
         assert_ne!(cam.frame(0, 2), cam.frame(1, 2));
         cfg.camera.enabled = false;
         assert!(synth_clip(&cfg, Scenario::LeadVehicleFollowing, 7, "c".into()).cameras.is_none());
+    }
+}
+
+#[cfg(test)]
+mod agent_dependence_tests {
+    use super::*;
+
+    fn cfg() -> Config {
+        let mut c =
+            Config::load(Some(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/demo.toml"))), &[])
+                .unwrap();
+        c.camera.enabled = false;
+        c
+    }
+
+    /// Re-simulating with nothing hidden reproduces the recorded expert exactly, and the
+    /// recorded clip's future is that expert (so the counterfactuals share its t0 state).
+    #[test]
+    fn counterfactual_runs_share_the_clip_up_to_t0() {
+        let c = cfg();
+        let s = Scenario::StopForVehicle;
+        let clip = synth_clip(&c, s, 7, "c".into());
+        let a = expert_future(&c, s, 7, |_, _| false);
+        let b = expert_future(&c, s, 7, |_, _| false);
+        assert_eq!(a, b);
+        let t0 = {
+            let mut rng = rng_for(c.seed, "synth", 7);
+            let mut w = scenarios::build(s, &c, &mut rng).world;
+            w.run(&c, |_, _| {})[T0].ego
+        };
+        let rig: Vec<Pose2> = a.iter().map(|p| t0.inverse().compose(p)).collect();
+        assert!(crate::geometry::ade(&rig, &clip.future_poses()) < 1e-4);
+    }
+
+    /// The per-category distribution of agent dependence on the demo world (printed; run with
+    /// `--nocapture`). It holds only the sanity checks: the figures themselves are the finding.
+    #[test]
+    fn agent_dependence_per_category() {
+        let c = cfg();
+        let n = 12u64;
+        println!(
+            "category | clips | mean all-hidden ADE (m) | interactive (> 1 m) | mean key-hidden ADE (m)"
+        );
+        for (si, &s) in Scenario::ALL.iter().enumerate() {
+            let d: Vec<AgentDependence> =
+                (0..n).into_par_iter().map(|i| agent_dependence(&c, s, 1000 * si as u64 + i)).collect();
+            assert!(d.iter().all(|x| x.all.is_finite() && x.all >= 0.0));
+            let mean = d.iter().map(|x| x.all).sum::<f64>() / n as f64;
+            let inter = d.iter().filter(|x| x.all > 1.0).count();
+            let keys: Vec<f64> = d.iter().filter_map(|x| x.key).collect();
+            let key = if keys.is_empty() {
+                "-".to_string()
+            } else {
+                format!("{:.2}", keys.iter().sum::<f64>() / keys.len() as f64)
+            };
+            println!("{} | {n} | {mean:.2} | {inter}/{n} | {key}", s.name());
+        }
     }
 }
