@@ -341,10 +341,21 @@ fn config_diff(base: &BTreeMap<String, String>, v: &serde_json::Value) -> String
 
 /// Every evaluation behind the tables: where it came from, its seeds, and how its config
 /// differs from the report's.
+/// `p` relative to `root` when it lies below it, however either was written (relative to the
+/// working directory, absolute, through `.` or symbolic links); otherwise `p` as given.
+pub fn relative_to(p: &Path, root: &Path) -> String {
+    let full =
+        |x: &Path| std::fs::canonicalize(x).or_else(|_| std::path::absolute(x)).unwrap_or(x.to_path_buf());
+    match full(p).strip_prefix(full(root)) {
+        Ok(r) if !r.as_os_str().is_empty() => r.display().to_string(),
+        _ => p.display().to_string(),
+    }
+}
+
 pub fn provenance(res: &Results, base_cfg: &crate::config::Config, root: &Path) -> Result<String> {
     let mut base = BTreeMap::new();
     flatten(&serde_json::to_value(base_cfg)?, "", &mut base);
-    let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).display().to_string();
+    let rel = |p: &Path| relative_to(p, root);
     let mut s = String::from(
         "| Row | eval.json | run (stage, step) | training seed | eval seed | clips × samples | T / top-p | \
          config differences |\n|---|---|---|---|---|---|---|---|\n",
@@ -513,4 +524,27 @@ pub fn results_md(
         s.push_str(&timings_section(t));
     }
     Ok(s)
+}
+
+#[cfg(test)]
+mod relative_tests {
+    use super::relative_to;
+
+    /// Paths in RESULTS.md are relative to the report's directory whether the job was given
+    /// relative or absolute paths.
+    #[test]
+    fn paths_come_out_relative_to_the_report() {
+        let d = tempfile::tempdir().unwrap();
+        let run = d.path().join("seed0/s0-none");
+        std::fs::create_dir_all(&run).unwrap();
+        assert_eq!(relative_to(&run, d.path()), "seed0/s0-none");
+        let dotted = d.path().join(".").join("seed0/s0-none");
+        assert_eq!(relative_to(&dotted, d.path()), "seed0/s0-none");
+        let cwd = std::env::current_dir().unwrap();
+        let here = cwd.join("Cargo.toml");
+        assert_eq!(relative_to(std::path::Path::new("Cargo.toml"), &cwd), "Cargo.toml");
+        assert_eq!(relative_to(&here, std::path::Path::new(".")), "Cargo.toml");
+        // Outside the root: as given.
+        assert_eq!(relative_to(&run, &cwd), run.display().to_string());
+    }
 }
