@@ -11,10 +11,12 @@
 //! (cost does not depend on the values). Weights do not matter either: every layout has a fixed
 //! token count.
 //!
-//! cargo bench --bench stages [-- --reps N] [--breakdown] [--only stage0|stage1|stage2|decoder --steps N]
+//! cargo bench --bench stages [-- --reps N] [--breakdown] [--only stage0|stage1|stage2|decoder|vit|targets --steps N]
 //!
 //! `--breakdown` also times each component in isolation at Stage 0/1's shapes (forward and
-//! forward + backward); `--only` loops one stage's step (for `perf record`).
+//! forward + backward, process CPU time) and what one bias gradient costs; `--only` loops one
+//! stage's step, or one component's forward + backward (`vit`, `targets`), for `perf record`
+//! (`scripts/perf_stages.py` buckets the samples). BENCHMARKS.md "Training-pipeline profile".
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -626,19 +628,24 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
     let gr = Tensor::randn(0f32, 1.0, (r, lwm.cfg.d_lwm), dev)?;
     let ones = Tensor::ones((1, r), candle_core::DType::F32, dev)?;
     let t_sum = secs(reps, || Ok(gr.sum_keepdim(0).map(|_| ())?))?;
+    // The same gradient shaped (windows, agents, frames, d) as the encoder holds it: a bias's
+    // broadcast is summed over three leading dims (one divmod per dim and element).
+    let gr4 = gr.reshape((twb.len(), n, lcdrive::lwm::features::WINDOW, lwm.cfg.d_lwm))?;
+    let t_sum4 = secs(reps, || Ok(gr4.sum_keepdim(&[0usize, 1, 2][..]).map(|_| ())?))?;
     let t_mm = secs(reps, || Ok(ones.matmul(&gr).map(|_| ())?))?;
-    rows.insert("n. one bias gradient, candle sum_keepdim(0)", (t_sum, t_sum));
-    rows.insert("o. one bias gradient as ones(1, R)·G", (t_mm, t_mm));
+    rows.insert("n. one bias gradient, candle sum_keepdim(0) on (R, d)", (t_sum, t_sum));
+    rows.insert("o. same on (windows, agents, frames, d), dims 0-2", (t_sum4, t_sum4));
+    rows.insert("p. one bias gradient as ones(1, R)·G", (t_mm, t_mm));
 
     println!(
         "\ncomponents in isolation, Stage 0/1 shapes (batch {b}; {} target windows), median of {reps}:",
         reqs.len()
     );
-    println!("{:<46} {:>13} {:>13}", "component", "forward CPU", "fwd + bwd CPU");
+    println!("{:<52} {:>13} {:>13}", "component", "forward CPU", "fwd + bwd CPU");
     for (k, (f, fb)) in &rows {
-        println!("{k:<46} {:>7.1} ms {:>11.1} ms", f * 1e3, fb * 1e3);
+        println!("{k:<52} {:>10.1} ms {:>10.1} ms", f * 1e3, fb * 1e3);
     }
-    println!("(n, o: a (R = {r}, {}) gradient, R = target windows × agents × frames)", lwm.cfg.d_lwm);
+    println!("(n–p: a (R = {r}, {}) gradient, R = target windows × agents × frames)", lwm.cfg.d_lwm);
     println!(
         "full steps for reference (CPU): stage 0 {:.1} ms, stage 1 {:.1} ms",
         s0.cpu * 1e3,
