@@ -23,6 +23,7 @@ FORWARD = [
         "lcdrive::lwm::features::", "lcdrive::lwm::targets::block_window", "lcdrive::model::inputs::",
         "discrete_ids", "teacher_batch", "::sampled",
     )),
+    # (also the `--only targets` loop, which encodes the target windows without the wrapper)
     ("LWM encoder: LWM_0 inputs", ("lcdrive::lwm::LatentWorldModel::",)),
     ("ViT + adapter", ("lcdrive::model::vit::", "Vla::embed_images")),
     ("decoder", ("lcdrive::model::decoder::Decoder::forward_embeds",)),
