@@ -69,7 +69,8 @@ pub enum Command {
         data: PathBuf,
         #[arg(long, value_enum, default_value_t = Split::Val)]
         split: Split,
-        /// A reference planner, or `model` (a trained run: `--run`).
+        /// A reference planner, `model` (a trained run: `--run`) or `file` (trajectories another
+        /// program wrote: `--predictions`).
         #[arg(long, value_enum)]
         planner: PlannerKind,
         /// Codebook file (for codebook-gt; a model run names its own).
@@ -78,6 +79,11 @@ pub enum Command {
         /// Run directory of a trained model (`lcdrive train` output), for `--planner model`.
         #[arg(long)]
         run: Option<PathBuf>,
+        /// Predictions file for `--planner file`: safetensors with `trajectories` [clips, samples,
+        /// 64, 3] in rig(t0), optional `proposals`, and metadata `clip_ids` (README, "Scoring
+        /// predictions made elsewhere").
+        #[arg(long)]
+        predictions: Option<PathBuf>,
         /// LWM tokens during generation: `pred` (f_phi, the deployable model) or `gt` (oracle
         /// rows, *: encoded from GT boxes along the model's own proposals).
         #[arg(long, value_enum, default_value_t = LwmSource::Pred)]
@@ -91,13 +97,17 @@ pub enum Command {
         /// Output directory (eval.json).
         #[arg(long)]
         out: PathBuf,
-        /// Also write clips, predictions and per-sample metrics as JSON (for scripts/metrics_ref.py).
+        /// Also write clips, predictions and per-sample metrics as JSON (for scripts/metrics_ref.py;
+        /// `lcdrive predictions from-export` turns it into a `--planner file` predictions file).
         #[arg(long)]
         export: Option<PathBuf>,
         /// Evaluate only the first N clips of the split.
         #[arg(long)]
         limit: Option<usize>,
     },
+    /// Predictions files (`eval --planner file`): convert an `eval --export` file into one.
+    #[command(subcommand)]
+    Predictions(PredictionsCommand),
     /// The Text-CoT baseline's text tokenizer.
     #[command(subcommand, name = "text-tokenizer")]
     TextTokenizer(TextTokenizerCommand),
@@ -227,6 +237,22 @@ pub enum DataCommand {
 }
 
 #[derive(Debug, Subcommand)]
+pub enum PredictionsCommand {
+    /// Turn an `lcdrive eval --export` file (any planner) into a predictions file: its samples
+    /// (and proposals) as F64 `trajectories`, so `eval --planner file` reproduces its numbers.
+    FromExport {
+        /// The export (`lcdrive eval --export FILE`).
+        export: PathBuf,
+        /// The predictions file to write (.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// The row's name (default: the exported planner's); the row is labelled `file:NAME`.
+        #[arg(long)]
+        name: Option<String>,
+    },
+}
+
+#[derive(Debug, Subcommand)]
 pub enum TextTokenizerCommand {
     /// Fit a byte-level BPE (`text.vocab_size`, `text.min_frequency`) on the train split's
     /// rationales; prints the token statistics of both splits.
@@ -328,17 +354,26 @@ pub enum VizCommand {
     },
 }
 
-/// `--planner`, `--run`, `--lwm` and `--codebook` of `lcdrive eval` as one typed choice.
+/// `--planner`, `--run`, `--predictions`, `--lwm` and `--codebook` of `lcdrive eval` as one typed
+/// choice.
 fn eval_planner<'a>(
     planner: PlannerKind,
     run: Option<&'a Path>,
+    predictions: Option<&'a Path>,
     lwm: LwmSource,
     codebook: Option<&Path>,
 ) -> Result<EvalPlanner<'a>> {
+    if predictions.is_some() && planner != PlannerKind::File {
+        bail!("--predictions is for --planner file (got --planner {})", planner.name());
+    }
     match (planner, run) {
         (PlannerKind::Model, Some(run)) => Ok(EvalPlanner::Model { run, lwm }),
         (PlannerKind::Model, None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
         (p, Some(_)) => bail!("--run is for --planner model (got --planner {})", p.name()),
+        (PlannerKind::File, None) => match predictions {
+            Some(predictions) => Ok(EvalPlanner::File { predictions }),
+            None => bail!("--planner file needs --predictions FILE (safetensors: `trajectories` and metadata `clip_ids`)"),
+        },
         (PlannerKind::CodebookGt, None) if codebook.is_none() => {
             bail!("planner `codebook-gt` needs --codebook FILE (from `lcdrive codebook fit`)")
         }
@@ -415,6 +450,7 @@ pub fn run(cli: Cli) -> Result<()> {
             planner,
             codebook,
             run,
+            predictions,
             lwm,
             shard,
             latency,
@@ -426,7 +462,13 @@ pub fn run(cli: Cli) -> Result<()> {
             let args = crate::eval::evaluate::EvalArgs {
                 data: &data,
                 split,
-                planner: eval_planner(planner, run.as_deref(), lwm, codebook.as_deref())?,
+                planner: eval_planner(
+                    planner,
+                    run.as_deref(),
+                    predictions.as_deref(),
+                    lwm,
+                    codebook.as_deref(),
+                )?,
                 codebook: codebook.as_deref(),
                 shard,
                 latency,
@@ -435,6 +477,10 @@ pub fn run(cli: Cli) -> Result<()> {
                 limit,
             };
             print!("{}", crate::eval::evaluate::run(&cfg, &args)?);
+            Ok(())
+        }
+        Command::Predictions(PredictionsCommand::FromExport { export, out, name }) => {
+            print!("{}", crate::eval::predictions::run_from_export(&export, &out, name.as_deref())?);
             Ok(())
         }
         Command::TextTokenizer(TextTokenizerCommand::Fit { cfg, data, out }) => {
@@ -490,5 +536,34 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", crate::model::hf::init_report(&cfg, forward, out.as_deref())?);
             Ok(())
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn planner(kind: PlannerKind, run: Option<&str>, preds: Option<&str>) -> Result<EvalPlanner<'static>> {
+        let leak = |s: Option<&str>| s.map(|s| &*Box::leak(PathBuf::from(s).into_boxed_path()));
+        eval_planner(kind, leak(run), leak(preds), LwmSource::Pred, None)
+    }
+
+    #[test]
+    fn eval_planner_cross_flag_checks() {
+        let p = planner(PlannerKind::File, None, Some("p.safetensors")).unwrap();
+        assert_eq!(p, EvalPlanner::File { predictions: Path::new("p.safetensors") });
+        let e = planner(PlannerKind::File, None, None).unwrap_err().to_string();
+        assert!(e.contains("--planner file needs --predictions"), "{e}");
+        for k in [PlannerKind::Gt, PlannerKind::ConstantVelocity, PlannerKind::Model] {
+            let e = planner(k, Some("run"), Some("p.safetensors")).unwrap_err().to_string();
+            assert!(e.contains("--predictions is for --planner file"), "{e}");
+        }
+        let e = planner(PlannerKind::File, Some("run"), Some("p.safetensors")).unwrap_err().to_string();
+        assert!(e.contains("--run is for --planner model") && e.contains("file"), "{e}");
+        // The existing choices are unchanged.
+        assert_eq!(planner(PlannerKind::Gt, None, None).unwrap(), EvalPlanner::Reference(PlannerKind::Gt));
+        assert!(matches!(planner(PlannerKind::Model, Some("run"), None).unwrap(), EvalPlanner::Model { .. }));
+        assert!(planner(PlannerKind::Model, None, None).is_err());
+        assert!(planner(PlannerKind::CodebookGt, None, None).unwrap_err().to_string().contains("--codebook"));
     }
 }

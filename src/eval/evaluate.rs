@@ -18,6 +18,7 @@ use super::export::Export;
 use super::metrics::{ClipTruth, SampleMetrics, WINDOW_2_5, WINDOW_5_0};
 use super::model::{Cost, ModelPlanner, ModelRow};
 use super::planner::{Plan, Planner};
+use super::predictions::{FilePlanner, PredictionsSource};
 use super::reasoning::{self, Reasoning, ReasoningSummary};
 use crate::config::LwmSource;
 use crate::config::{Config, EgoConfig, EvalConfig};
@@ -227,6 +228,9 @@ pub fn evaluate_at(
         bail!("eval.batch_size and eval.samples must be at least 1");
     }
     let name = planner.name();
+    if let Some(e) = export.as_deref_mut() {
+        e.set_planner(&name);
+    }
     let pb = indicatif::ProgressBar::new(clips.len() as u64);
     pb.set_style(
         indicatif::ProgressStyle::with_template(
@@ -310,6 +314,9 @@ pub struct EvalFile {
     /// Text-CoT rows: text token statistics (App. C) and text–trajectory consistency.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub text: Option<crate::eval::text::TextEval>,
+    /// `--planner file` rows: the predictions file (path, sha256, planner name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predictions: Option<PredictionsSource>,
     #[serde(flatten)]
     pub eval: Evaluation,
 }
@@ -410,26 +417,50 @@ pub enum EvalPlanner<'a> {
     Reference(PlannerKind),
     /// A trained run, with LWM tokens from f_phi (`pred`) or the GT encoder (`gt`, oracle rows).
     Model { run: &'a Path, lwm: LwmSource },
+    /// Trajectories from a predictions file ([`super::predictions`]); its sample count is used.
+    File { predictions: &'a Path },
 }
 
 /// `lcdrive eval`: evaluate a planner, write OUT/eval.json, return the Markdown tables.
 pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
-    let (model, baseline) = match a.planner {
+    let (mut model, mut baseline, mut file) = (None, None, None);
+    match a.planner {
         EvalPlanner::Model { run, lwm } => {
-            (Some(ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?), None)
+            model = Some(ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?)
         }
+        EvalPlanner::File { predictions } => file = Some(FilePlanner::load(predictions)?),
         EvalPlanner::Reference(kind) => {
             let codebook = a.codebook.map(crate::codebook::Codebook::load).transpose()?;
-            (None, Some(super::planner::reference(kind, codebook)?))
+            baseline = Some(super::planner::reference(kind, codebook)?);
         }
+    }
+    let planner: &dyn Planner = match (&model, &baseline, &file) {
+        (Some(m), _, _) => m,
+        (_, Some(b), _) => b.as_ref(),
+        (_, _, Some(f)) => f,
+        _ => unreachable!("one planner is built"),
     };
-    let planner: &dyn Planner = match (&model, &baseline) {
-        (Some(m), _) => m,
-        (None, Some(b)) => b.as_ref(),
-        (None, None) => unreachable!("one planner is built"),
-    };
+    // A predictions file sets the sample count (the written config says so too).
+    let mut cfg = cfg.clone();
+    let mut out = String::new();
+    if let Some(f) = &file {
+        if f.samples() != cfg.eval.samples {
+            out.push_str(&format!(
+                "{}: {} samples per clip (used instead of eval.samples = {})\n\n",
+                f.source.file.display(),
+                f.samples(),
+                cfg.eval.samples
+            ));
+        }
+        cfg.eval.samples = f.samples();
+    }
+    let cfg = &cfg;
     let ds = crate::data::Dataset::open(a.data)?;
     let mut clips = ds.load_split(a.split.name())?;
+    let split_ids: Vec<String> = match &file {
+        Some(_) => clips.iter().map(|c| c.id.clone()).collect(),
+        None => Vec::new(),
+    };
     if let Some(n) = a.limit {
         clips.truncate(n);
     }
@@ -453,6 +484,10 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     if let Some(m) = &model {
         m.check_clips(&clips, &format!("{} split `{}`", a.data.display(), a.split))?;
     }
+    if let Some(f) = &file {
+        let ids: Vec<&str> = split_ids.iter().map(String::as_str).collect();
+        f.check_clips(&ids, &clips, &format!("split `{}` of {}", a.split, a.data.display()))?;
+    }
     let mut export = a.export.map(|_| Export::default());
     let t = std::time::Instant::now();
     let ev = evaluate_at(&clips, &index, planner, &cfg.ego, &cfg.eval, cfg.seed, export.as_mut())?;
@@ -460,7 +495,6 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     if let (Some(e), Some(p)) = (export, a.export) {
         e.write(p, Some(&ev.overall))?;
     }
-    let mut out = String::new();
     if let Some(s) = a.shard {
         out.push_str(&format!(
             "shard {}/{}: {} of the split's {split_clips} clips\n\n",
@@ -501,6 +535,7 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
         shard: a.shard.map(|s| ShardSpec { split_clips, ..s }),
         cost,
         text,
+        predictions: file.as_ref().map(|f| f.source.clone()),
         eval: ev,
     };
     std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;

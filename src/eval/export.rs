@@ -2,7 +2,10 @@
 //! the input of the independent shapely implementation in `scripts/metrics_ref.py`.
 //!
 //! Every number is written with serde_json's shortest round-trip form, so Python reads exactly
-//! the f64 values Rust computed with.
+//! the f64 values Rust computed with. Per clip, `samples` are the planner's trajectories and, for
+//! planners with proposals, `proposals` `[sample][branch][step][x, y, yaw]`;
+//! `lcdrive predictions from-export` turns the file into a predictions file
+//! ([`super::predictions`]) that `--planner file` scores to the same numbers.
 use std::path::Path;
 
 use anyhow::Result;
@@ -18,10 +21,16 @@ pub const FORMAT: &str = "lcdrive-metrics-export/1";
 #[derive(Debug, Default)]
 pub struct Export {
     ego: Option<EgoConfig>,
+    planner: Option<String>,
     clips: Vec<Value>,
 }
 
 impl Export {
+    /// Record the planner's name (the evaluator does; `null` in the file otherwise).
+    pub fn set_planner(&mut self, name: &str) {
+        self.planner = Some(name.to_string());
+    }
+
     pub fn push(&mut self, clip: &Clip, plan: &Plan, s: &[SampleMetrics], ego: &EgoConfig) {
         self.ego = Some(*ego);
         let agents: Vec<Value> = clip
@@ -42,7 +51,7 @@ impl Export {
                 .collect::<Vec<_>>()
         });
         let traj = |t: &[crate::geometry::Pose2]| t.iter().map(|p| [p.x, p.y, p.yaw]).collect::<Vec<_>>();
-        self.clips.push(json!({
+        let mut v = json!({
             "id": clip.id,
             "scenario": clip.scenario.name(),
             "gt": traj(&clip.future_poses()),
@@ -56,7 +65,15 @@ impl Export {
                 "offroad_step": s.iter().map(|m| m.offroad_step).collect::<Vec<_>>(),
                 "coll_step": s.iter().map(|m| m.coll_step).collect::<Vec<_>>(),
             },
-        }));
+        });
+        if !plan.proposals.is_empty() {
+            v["proposals"] = json!(plan
+                .proposals
+                .iter()
+                .map(|sample| sample.iter().map(|b| traj(b)).collect::<Vec<_>>())
+                .collect::<Vec<_>>());
+        }
+        self.clips.push(v);
     }
 
     pub fn len(&self) -> usize {
@@ -72,6 +89,7 @@ impl Export {
         let e = self.ego.unwrap_or_default();
         let v = json!({
             "format": FORMAT,
+            "planner": self.planner,
             "ego": {"length": e.length, "width": e.width, "rear_axle_to_center": e.rear_axle_to_center},
             "t0_step": crate::data::clip::T0,
             "windows": [super::metrics::WINDOW_2_5, super::metrics::WINDOW_5_0],

@@ -203,7 +203,7 @@ fn counted_reasoning_tokens(r: &Rollout, spec: &LayoutSpec, d_lwm: usize) -> usi
 
 /// Poses as `[x, y, yaw]` rounded to 1 mm / 1 mrad (the viz needs no more, and it keeps
 /// eval.json small).
-fn poses_json(t: &[Pose2]) -> serde_json::Value {
+pub(super) fn poses_json(t: &[Pose2]) -> serde_json::Value {
     let r = |v: f64| (v * 1000.0).round() / 1000.0;
     json!(t.iter().map(|p| [r(p.x), r(p.y), r(p.yaw)]).collect::<Vec<_>>())
 }

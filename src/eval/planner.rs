@@ -36,8 +36,8 @@ fn repeat(traj: Vec<Pose2>, samples: usize) -> Vec<Vec<Pose2>> {
     vec![traj; samples]
 }
 
-/// The planners `lcdrive eval --planner` names: three references that need no model, and a
-/// trained run.
+/// The planners `lcdrive eval --planner` names: three references that need no model, a
+/// trained run, and predictions made elsewhere.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PlannerKind {
     /// The expert trajectory itself.
@@ -48,6 +48,8 @@ pub enum PlannerKind {
     ConstantVelocity,
     /// A trained run (needs `--run`).
     Model,
+    /// Trajectories another program wrote (needs `--predictions`, a safetensors file; README).
+    File,
 }
 
 impl PlannerKind {
@@ -103,7 +105,8 @@ impl Planner for ConstantVelocity {
     }
 }
 
-/// A reference planner (every kind but `Model`, which [`super::model::ModelPlanner`] loads).
+/// A reference planner (every kind but `Model`, which [`super::model::ModelPlanner`] loads, and
+/// `File`, which [`super::predictions::FilePlanner`] reads).
 pub fn reference(kind: PlannerKind, codebook: Option<Codebook>) -> Result<Box<dyn Planner>> {
     Ok(match (kind, codebook) {
         (PlannerKind::Gt, _) => Box::new(GroundTruth),
@@ -111,5 +114,6 @@ pub fn reference(kind: PlannerKind, codebook: Option<Codebook>) -> Result<Box<dy
         (PlannerKind::CodebookGt, Some(cb)) => Box::new(CodebookGt(cb)),
         (PlannerKind::CodebookGt, None) => bail!("planner `codebook-gt` needs a codebook"),
         (PlannerKind::Model, _) => bail!("planner `model` is a trained run, not a reference planner"),
+        (PlannerKind::File, _) => bail!("planner `file` reads a predictions file, not a reference planner"),
     })
 }

@@ -68,6 +68,7 @@ fn write_row(
         shard: None,
         cost: None,
         text: None,
+        predictions: None,
         eval: ev,
     };
     let mut v = serde_json::to_value(&file).unwrap();
