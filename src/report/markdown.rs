@@ -472,7 +472,7 @@ pub fn results_md(
     }
     s.push_str("## Table 1 — main results\n\n");
     s.push_str(&table1(res));
-    s.push_str("\nReference planners (no model):\n\n");
+    s.push_str("\nReference planners (no model), and predictions scored with `eval --planner file`:\n\n");
     s.push_str(&references(res));
     s.push_str("\n## Table 2 — ADE by scenario\n\n");
     s.push_str(&table2(res));
