@@ -631,6 +631,7 @@ impl Config {
     }
 
     fn from_table(table: toml::Table, origin: &str) -> Result<Self> {
+        check_backbone_keys(&table).with_context(|| format!("config {origin}"))?;
         // Keys a table leaves out take the *enclosing* default's values, not their own type's
         // `Default`: e.g. `[train.stage2]` with only `steps` keeps Stage 2's lr 1e-6 (serde's
         // field defaults would give RunConfig's 1e-3), and `[model.decoder]` keeps the default
@@ -761,6 +762,56 @@ fn check(ok: bool, key: &str, msg: &str) -> Result<()> {
 /// Apply one `a.b.c=value` override. The value is read as TOML (numbers, booleans, arrays,
 /// quoted strings) and falls back to a bare string.
 /// Overlay `over` on `base`: tables merge key by key, anything else replaces.
+/// The field names serde knows for struct `T` (its `deserialize_struct` call lists them).
+fn struct_fields<'de, T: Deserialize<'de>>() -> &'static [&'static str] {
+    use serde::de::{value::Error, Error as _, Visitor};
+    struct Grab<'a>(&'a mut &'static [&'static str]);
+    impl<'de> serde::Deserializer<'de> for Grab<'_> {
+        type Error = Error;
+        fn deserialize_any<V: Visitor<'de>>(self, _: V) -> Result<V::Value, Error> {
+            Err(Error::custom("not a struct"))
+        }
+        fn deserialize_struct<V: Visitor<'de>>(
+            self,
+            _: &'static str,
+            fields: &'static [&'static str],
+            _: V,
+        ) -> Result<V::Value, Error> {
+            *self.0 = fields;
+            Err(Error::custom("fields read"))
+        }
+        serde::forward_to_deserialize_any! {
+            bool i8 i16 i32 i64 i128 u8 u16 u32 u64 u128 f32 f64 char str string bytes byte_buf
+            option unit unit_struct newtype_struct seq tuple tuple_struct map enum identifier
+            ignored_any
+        }
+    }
+    let mut fields: &'static [&'static str] = &[];
+    let _ = T::deserialize(Grab(&mut fields));
+    fields
+}
+
+/// `[model.decoder]` and `[model.vit]` mirror HF `config.json`, whose reader ignores unknown keys
+/// (HF files carry many); in a config file an unknown key there is a typo, so name it.
+fn check_backbone_keys(table: &toml::Table) -> Result<()> {
+    fn sub<'a>(t: Option<&'a toml::Table>, k: &str) -> Option<&'a toml::Table> {
+        t.and_then(|t| t.get(k)).and_then(toml::Value::as_table)
+    }
+    let model = sub(Some(table), "model");
+    let decoder = sub(model, "decoder");
+    let sections = [
+        ("model.decoder", decoder, struct_fields::<Qwen3Config>()),
+        ("model.decoder.rope_parameters", sub(decoder, "rope_parameters"), struct_fields::<RopeParameters>()),
+        ("model.vit", sub(model, "vit"), struct_fields::<Dinov2Config>()),
+    ];
+    for (name, t, fields) in sections {
+        if let Some(k) = t.into_iter().flat_map(|t| t.keys()).find(|k| !fields.contains(&k.as_str())) {
+            bail!("key `{name}.{k}`: unknown field `{k}`, expected one of {}", fields.join(", "));
+        }
+    }
+    Ok(())
+}
+
 fn merge(base: &mut toml::Value, over: toml::Value) {
     match (base, over) {
         (toml::Value::Table(b), toml::Value::Table(o)) => {
@@ -837,6 +888,36 @@ mod tests {
         assert_eq!(c.model.decoder.hidden_size, d.model.decoder.hidden_size);
         let c = Config::from_toml_str("[train.stage2]\nsteps = 5\n", "y").unwrap();
         assert_eq!((c.train.stage2.steps, c.train.stage2.lr), (5, d.train.stage2.lr));
+    }
+
+    #[test]
+    fn unknown_backbone_keys_name_the_path() {
+        for (text, key) in [
+            ("[model.decoder]\nhidden_sise = 64\n", "model.decoder.hidden_sise"),
+            ("[model.vit]\npatch = 4\n", "model.vit.patch"),
+            (
+                "[model.decoder]\nrope_parameters = { rope_theta = 1.0, rope_tipe = \"default\" }\n",
+                "model.decoder.rope_parameters.rope_tipe",
+            ),
+        ] {
+            let msg = format!("{:#}", Config::from_toml_str(text, "b.toml").unwrap_err());
+            assert!(msg.contains(key) && msg.contains("b.toml") && msg.contains("expected one of"), "{msg}");
+        }
+        let mut t = toml::Table::new();
+        apply_set(&mut t, "model.vit.hiden_size=3").unwrap();
+        assert!(format!("{:#}", Config::from_table(t, "x").unwrap_err()).contains("model.vit.hiden_size"));
+        // Every real field is still accepted.
+        let c = Config::from_toml_str(
+            "[model.decoder]\nhead_dim = 16\nrope_theta = 1e6\nrope_parameters = { rope_theta = 1e6 }\n\
+             initializer_range = 0.02\n[model.vit]\nuse_mask_token = false\nnum_register_tokens = 0\n",
+            "ok",
+        )
+        .unwrap();
+        assert_eq!(c.model.decoder.head_dim, Some(16));
+        assert!(
+            struct_fields::<Qwen3Config>().contains(&"vocab_size")
+                && struct_fields::<Dinov2Config>().contains(&"use_mask_token")
+        );
     }
 
     #[test]
