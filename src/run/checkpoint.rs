@@ -50,18 +50,29 @@ pub fn save(run: &Path, state: &TrainState, tensors: &[(String, Tensor)], keep: 
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
-    std::fs::create_dir_all(&tmp)?;
     let map: std::collections::HashMap<String, Tensor> = tensors.iter().cloned().collect();
     anyhow::ensure!(map.len() == tensors.len(), "checkpoint: duplicate tensor names");
-    let wpath = tmp.join("weights.safetensors");
-    candle_core::safetensors::save(&map, &wpath).with_context(|| format!("writing {}", wpath.display()))?;
-    std::fs::File::open(&wpath)?.sync_all()?;
-    crate::fsutil::atomic_write(&tmp.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())?;
-    if final_dir.exists() {
-        std::fs::remove_dir_all(&final_dir)?;
+    let staged = (|| -> Result<()> {
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let wpath = tmp.join("weights.safetensors");
+        write_weights(&map, &wpath)?;
+        std::fs::File::open(&wpath)?.sync_all()?;
+        crate::fsutil::atomic_write(
+            &tmp.join("state.json"),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )?;
+        if final_dir.exists() {
+            std::fs::remove_dir_all(&final_dir)
+                .with_context(|| format!("removing the old {}", final_dir.display()))?;
+        }
+        std::fs::rename(&tmp, &final_dir)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), final_dir.display()))
+    })();
+    if staged.is_err() {
+        // A failed save (a full disk, a path in the way) leaves no temporary directory behind.
+        let _ = std::fs::remove_dir_all(&tmp);
     }
-    std::fs::rename(&tmp, &final_dir)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), final_dir.display()))?;
+    staged?;
     if let Ok(d) = std::fs::File::open(&root) {
         let _ = d.sync_all();
     }
@@ -71,6 +82,12 @@ pub fn save(run: &Path, state: &TrainState, tensors: &[(String, Tensor)], keep: 
         std::fs::remove_dir_all(step_dir(run, s))?;
     }
     Ok(final_dir)
+}
+
+/// Write tensors as safetensors to `path`. The safetensors error spells out its I/O cause and
+/// also returns it as its source, so the error chain would print it twice: keep the message.
+fn write_weights(map: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    candle_core::safetensors::save(map, path).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
 /// Completed checkpoint steps, oldest first (temp dirs of killed writes are ignored).
@@ -218,6 +235,36 @@ mod tests {
         other.data.max_agents += 1;
         let msg = format!("{:#}", check_compatible(&st, &other, Path::new("ck")).unwrap_err());
         assert!(msg.contains("data.max_agents") && msg.contains("ck"), "{msg}");
+    }
+
+    #[test]
+    fn a_failed_save_leaves_no_temporary() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let t = Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap();
+        save(d.path(), &state(1, &cfg), &[("model/w".into(), t.clone())], 2).unwrap();
+        // A regular file where step 2's directory goes: the save fails after writing its temp dir.
+        std::fs::write(step_dir(d.path(), 2), b"in the way").unwrap();
+        assert!(save(d.path(), &state(2, &cfg), &[("model/w".into(), t)], 2).is_err());
+        let names: Vec<String> = std::fs::read_dir(checkpoints_dir(d.path()))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into())
+            .collect();
+        assert!(names.iter().all(|n| !n.starts_with(".tmp")), "{names:?}");
+    }
+
+    /// An I/O failure of the weights file reads once, not once per error in the chain (the
+    /// safetensors error repeats its source's message). A missing directory triggers the same
+    /// error path as a full disk.
+    #[test]
+    fn a_failed_weights_write_names_the_cause_once() {
+        let d = tempfile::tempdir().unwrap();
+        let t = Tensor::zeros(16, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let map = std::collections::HashMap::from([("model/w".to_string(), t)]);
+        let path = d.path().join("missing").join("weights.safetensors");
+        let msg = format!("{:#}", write_weights(&map, &path).unwrap_err());
+        assert_eq!(msg.matches("No such file or directory").count(), 1, "{msg}");
+        assert!(msg.contains("weights.safetensors"), "{msg}");
     }
 
     #[test]
