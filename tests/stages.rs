@@ -122,3 +122,112 @@ fn stages_0_1_2_train_and_reuse_the_bank() {
     .unwrap_err();
     assert!(format!("{err:#}").contains("variant"), "{err:#}");
 }
+
+fn tiny(sets: &[&str]) -> Config {
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Config::load(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")), &sets).unwrap()
+}
+
+/// The toy dataset and its codebook under `root`.
+fn data_and_codebook(root: &Path, cfg: &Config) -> (std::path::PathBuf, std::path::PathBuf) {
+    let data = root.join("data");
+    dataset(&data);
+    let train = lcdrive::data::Dataset::open(&data).unwrap().load_split("train").unwrap();
+    let cb = Codebook::fit(&training_deltas(&train), &cfg.codebook, cfg.seed).unwrap();
+    let cb_path = root.join("codebook.safetensors");
+    cb.save(&cb_path).unwrap();
+    (data, cb_path)
+}
+
+struct Sft<'a> {
+    data: &'a Path,
+    codebook: &'a Path,
+}
+
+impl Sft<'_> {
+    fn run(
+        &self,
+        cfg: &Config,
+        stage: u8,
+        variant: Variant,
+        out: &Path,
+        init: Option<&Path>,
+        resume: bool,
+    ) -> anyhow::Result<String> {
+        run_sft(
+            cfg,
+            &SftArgs {
+                stage,
+                variant,
+                data: self.data,
+                out,
+                codebook: self.codebook,
+                lwm_dir: None,
+                init,
+                teacher: None,
+                resume,
+            },
+        )
+    }
+}
+
+/// Every file under `dir` (recursively) with its bytes.
+fn snapshot(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else {
+                out.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// A refused command leaves the run directory byte for byte as it was, and the run still loads.
+#[test]
+fn a_refused_resume_leaves_the_run_as_it_was() {
+    let root = tempfile::tempdir().unwrap();
+    let cfg = tiny(&[]);
+    let (data, codebook) = data_and_codebook(root.path(), &cfg);
+    let sft = Sft { data: &data, codebook: &codebook };
+    let run0 = root.path().join("s0");
+    sft.run(&cfg, 0, Variant::None, &run0, None, false).unwrap();
+    let before = snapshot(&run0);
+    // --resume with another model size: refused, naming the key.
+    let wide = tiny(&["model.decoder.hidden_size=96"]);
+    let err = format!("{:#}", sft.run(&wide, 0, Variant::None, &run0, None, true).unwrap_err());
+    assert!(err.contains("model.decoder.hidden_size"), "{err}");
+    assert!(snapshot(&run0) == before, "a refused --resume changed the run directory");
+    // Without --resume a directory that holds checkpoints is refused, and left alone too.
+    let err = format!("{:#}", sft.run(&cfg, 0, Variant::None, &run0, None, false).unwrap_err());
+    assert!(err.contains("--resume"), "{err}");
+    assert!(snapshot(&run0) == before, "a refused start changed the run directory");
+    // --resume with another codebook (same size, other data): refused, naming it.
+    let val = lcdrive::data::Dataset::open(&data).unwrap().load_split("val").unwrap();
+    let other_cb = root.path().join("other-codebook.safetensors");
+    Codebook::fit(&training_deltas(&val), &cfg.codebook, cfg.seed).unwrap().save(&other_cb).unwrap();
+    let other = Sft { data: &data, codebook: &other_cb };
+    let err = format!("{:#}", other.run(&cfg, 0, Variant::None, &run0, None, true).unwrap_err());
+    assert!(err.contains("codebook") && err.contains("other-codebook"), "{err}");
+    assert!(snapshot(&run0) == before, "a refused --resume changed the run directory");
+    load_run(&run0, &candle_core::Device::Cpu).unwrap();
+
+    // Stage 2 likewise.
+    let cfg2 = tiny(&["train.stage2.steps=2"]);
+    let s2 = root.path().join("s2");
+    let grpo = |cfg: &Config, resume: bool| {
+        run_grpo(cfg, &GrpoArgs { init: &run0, variant: None, data: &data, out: &s2, codebook: None, resume })
+    };
+    grpo(&cfg2, false).unwrap();
+    let before = snapshot(&s2);
+    let other = tiny(&["train.stage2.steps=2", "train.stage2.lr=2e-4"]);
+    let err = format!("{:#}", grpo(&other, true).unwrap_err());
+    assert!(err.contains("train.stage2.lr"), "{err}");
+    assert!(snapshot(&s2) == before, "a refused stage-2 --resume changed the run directory");
+    load_run(&s2, &candle_core::Device::Cpu).unwrap();
+}

@@ -53,6 +53,41 @@ impl RunInfo {
     pub fn config(&self) -> Result<Config> {
         Config::from_toml_str(&self.config, "run.json")
     }
+
+    /// Refuse to resume the run in `run` as another model than the one its `run.json` records:
+    /// another stage or variant, another codebook, another image geometry. (The config is checked
+    /// key by key against the checkpoint's.) A run without `run.json` has nothing to compare.
+    pub fn check_resumes(&self, run: &Path) -> Result<()> {
+        if !run.join(RUN_INFO).exists() {
+            return Ok(());
+        }
+        let old = RunInfo::read(run)?;
+        let mut diffs = Vec::new();
+        let mut differ = |what: &str, then: String, now: String| {
+            if then != now {
+                diffs.push(format!("{what}: run {then} vs now {now}"));
+            }
+        };
+        differ("stage", old.stage.clone(), self.stage.clone());
+        differ("variant", old.variant.name().into(), self.variant.name().into());
+        if old.codebook_hash != self.codebook_hash {
+            differ(
+                "codebook",
+                format!("{} (data hash {})", old.codebook.display(), old.codebook_hash),
+                format!("{} (data hash {})", self.codebook.display(), self.codebook_hash),
+            );
+        }
+        differ("images per clip", old.images_per_clip.to_string(), self.images_per_clip.to_string());
+        differ("image size", format!("{:?}", old.image_hw), format!("{:?}", self.image_hw));
+        if !diffs.is_empty() {
+            bail!(
+                "{}: cannot resume this run as another model: {}",
+                run.join(RUN_INFO).display(),
+                diffs.join("; ")
+            );
+        }
+        Ok(())
+    }
 }
 
 /// A VLA and its LWM in one VarMap (Stage 1 trains both).

@@ -99,34 +99,6 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
         let step = load_weights_from_run(&model.varmap, init, &dev)?;
         eprintln!("initialised from {} (step {step})", init.display());
     }
-    std::fs::create_dir_all(a.out)?;
-    if let Some((path, _)) = &text_tok {
-        // The run keeps the exact file it was trained with.
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), &bytes)?;
-    }
-    let info = RunInfo {
-        stage: stage_name.into(),
-        variant: a.variant,
-        codebook: std::fs::canonicalize(a.codebook)?,
-        codebook_hash: cb.meta.data_hash.clone(),
-        images_per_clip,
-        image_hw,
-        config: toml::to_string(cfg)?,
-        init: a.init.map(std::fs::canonicalize).transpose()?,
-    };
-    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&info)?.as_bytes())?;
-
-    let layout = spec.layout_spec(a.variant, 0).build(&spec.vocab());
-    let mut bank_note = String::new();
-    let bank = if a.stage == 1 {
-        let (bank, path, reused) = proposal_bank(cfg, a, &train, &dev)?;
-        bank_note =
-            format!("  proposal bank {} {}\n", if reused { "reused:" } else { "built:" }, path.display());
-        Some(bank)
-    } else {
-        None
-    };
     let lwm_prefix = format!("{}.", crate::lwm::PREFIX);
     let (params, frozen): (Params, Params) =
         crate::nn::params::sorted_params(&model.varmap).into_iter().partition(|(n, _)| {
@@ -137,51 +109,92 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
                 cfg.train.train_lwm || !n.starts_with(&lwm_prefix)
             }
         });
-    if let Some((_, tok)) = &text_tok {
-        let rows = |clips: &[Clip], what: &str| -> Result<Vec<crate::text::TextRow>> {
-            let (rows, empty, cut) = crate::text::tokenizer::text_rows(tok, clips, cfg.text.max_len)?;
-            if empty + cut > 0 {
-                eprintln!(
-                    "{what}: {empty} clips without rationale, {cut} cut at text.max_len = {}",
-                    cfg.text.max_len
-                );
-            }
-            Ok(rows)
-        };
-        let mut obj = super::sft::TextSft {
-            vla: &model.vla,
-            train: &train,
-            val: &val,
-            train_codes: gt_codes(&cb, &train),
-            val_codes: gt_codes(&cb, &val),
-            train_text: rows(&train, "train split")?,
-            val_text: rows(&val, "val split")?,
-            text_weight: cfg.text.loss_weight,
-            val_batch: cfg.train.val_batch,
-        };
-        let stage = format!("{stage_name}-text");
-        let mut runner =
-            Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
-        let v = runner.run(&mut obj)?;
-        return Ok(summary(&stage, &runner, train.len(), a.out, "", &v));
-    }
-    let mut obj = Sft {
-        vla: &model.vla,
-        lwm: if a.variant.uses_lwm() { Some(&model.lwm) } else { None },
-        codebook: &cb,
-        layout,
-        train: &train,
-        val: &val,
-        train_codes: gt_codes(&cb, &train),
-        val_codes: gt_codes(&cb, &val),
-        bank,
-        stage1: Stage1Opts { lambda: cfg.train.lambda_lwm, stop_grad_targets: cfg.train.stop_grad_targets },
-        val_batch: cfg.train.val_batch,
+    let stage = match &text_tok {
+        Some(_) => format!("{stage_name}-text"),
+        None => format!("{stage_name}-{}", a.variant.name()),
     };
-    let stage = format!("{stage_name}-{}", a.variant.name());
+    // Everything that can refuse the command (a checkpoint this config cannot resume, checkpoints
+    // without --resume, a wrong teacher) runs before the first write: a refused command leaves
+    // the run directory as it was.
     let mut runner =
         Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
-    let v = runner.run(&mut obj)?;
+    let info = RunInfo {
+        stage: stage_name.into(),
+        variant: a.variant,
+        codebook: std::fs::canonicalize(a.codebook)?,
+        codebook_hash: cb.meta.data_hash.clone(),
+        images_per_clip,
+        image_hw,
+        config: toml::to_string(cfg)?,
+        init: a.init.map(std::fs::canonicalize).transpose()?,
+    };
+    if runner.step > 0 {
+        info.check_resumes(a.out)?;
+    }
+    let mut bank_note = String::new();
+    let mut obj: Box<dyn super::runner::Objective + '_> = match &text_tok {
+        Some((_, tok)) => {
+            let rows = |clips: &[Clip], what: &str| -> Result<Vec<crate::text::TextRow>> {
+                let (rows, empty, cut) = crate::text::tokenizer::text_rows(tok, clips, cfg.text.max_len)?;
+                if empty + cut > 0 {
+                    eprintln!(
+                        "{what}: {empty} clips without rationale, {cut} cut at text.max_len = {}",
+                        cfg.text.max_len
+                    );
+                }
+                Ok(rows)
+            };
+            Box::new(super::sft::TextSft {
+                vla: &model.vla,
+                train: &train,
+                val: &val,
+                train_codes: gt_codes(&cb, &train),
+                val_codes: gt_codes(&cb, &val),
+                train_text: rows(&train, "train split")?,
+                val_text: rows(&val, "val split")?,
+                text_weight: cfg.text.loss_weight,
+                val_batch: cfg.train.val_batch,
+            })
+        }
+        None => {
+            let layout = spec.layout_spec(a.variant, 0).build(&spec.vocab());
+            let bank = if a.stage == 1 {
+                let (bank, path, reused) = proposal_bank(cfg, a, &train, &dev)?;
+                bank_note = format!(
+                    "  proposal bank {} {}\n",
+                    if reused { "reused:" } else { "built:" },
+                    path.display()
+                );
+                Some(bank)
+            } else {
+                None
+            };
+            Box::new(Sft {
+                vla: &model.vla,
+                lwm: if a.variant.uses_lwm() { Some(&model.lwm) } else { None },
+                codebook: &cb,
+                layout,
+                train: &train,
+                val: &val,
+                train_codes: gt_codes(&cb, &train),
+                val_codes: gt_codes(&cb, &val),
+                bank,
+                stage1: Stage1Opts {
+                    lambda: cfg.train.lambda_lwm,
+                    stop_grad_targets: cfg.train.stop_grad_targets,
+                },
+                val_batch: cfg.train.val_batch,
+            })
+        }
+    };
+    std::fs::create_dir_all(a.out)?;
+    if let Some((path, _)) = &text_tok {
+        // The run keeps the exact file it was trained with.
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), &bytes)?;
+    }
+    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&info)?.as_bytes())?;
+    let v = runner.run(obj.as_mut())?;
     Ok(summary(&stage, &runner, train.len(), a.out, &bank_note, &v))
 }
 
@@ -336,7 +349,6 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
         );
     }
     let reference = if g.kl_coef > 0.0 { Some(load_run(a.init, &dev)?.0) } else { None };
-    std::fs::create_dir_all(a.out)?;
     let run_info = RunInfo {
         stage: "2".into(),
         variant,
@@ -344,7 +356,6 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
         init: Some(std::fs::canonicalize(a.init)?),
         ..info
     };
-    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&run_info)?.as_bytes())?;
 
     let deltas = cb.deltas.clone();
     let val_sampling = ValSampling {
@@ -357,14 +368,13 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     let text_tok = if variant == Variant::Text {
         let tok = crate::text::tokenizer::load_run_tokenizer(a.init)?;
         let bytes = std::fs::read(a.init.join(crate::text::tokenizer::RUN_TOKENIZER))?;
-        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), &bytes)?;
-        Some(tok)
+        Some((tok, bytes))
     } else {
         None
     };
     let mut obj: Box<dyn super::runner::Objective + '_> = match &text_tok {
         // Text CoT: the sampled text (up to text.max_len tokens) is part of the completion.
-        Some(tok) => Box::new(Grpo::new(
+        Some((tok, _)) => Box::new(Grpo::new(
             TextPolicy {
                 vla: &model.vla,
                 tok,
@@ -401,8 +411,18 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
             !n.starts_with(&format!("{}.", crate::lwm::PREFIX)) && !n.starts_with(frozen_vla)
         });
     let stage = format!("2-{}", variant.name());
+    // The runner's checks (a checkpoint this config cannot resume, checkpoints without --resume)
+    // come before the first write: a refused command leaves the run directory as it was.
     let mut runner =
         Runner::new(a.out, &stage, run_cfg, cfg, params, train.len(), a.resume)?.with_frozen(frozen)?;
+    if runner.step > 0 {
+        run_info.check_resumes(a.out)?;
+    }
+    std::fs::create_dir_all(a.out)?;
+    if let Some((_, bytes)) = &text_tok {
+        crate::fsutil::atomic_write(&a.out.join(crate::text::tokenizer::RUN_TOKENIZER), bytes)?;
+    }
+    crate::fsutil::atomic_write(&a.out.join(RUN_INFO), serde_json::to_string_pretty(&run_info)?.as_bytes())?;
     let v = runner.run(obj.as_mut())?;
     let note = match (variant, g.lwm) {
         (Variant::Text, _) => "  GRPO rollouts with sampled text\n",
