@@ -231,3 +231,31 @@ fn a_refused_resume_leaves_the_run_as_it_was() {
     assert!(snapshot(&s2) == before, "a refused stage-2 --resume changed the run directory");
     load_run(&s2, &candle_core::Device::Cpu).unwrap();
 }
+
+/// `--init` from a run of another model size names the config key and both values.
+#[test]
+fn init_from_another_model_size_names_the_key() {
+    let root = tempfile::tempdir().unwrap();
+    let cfg = tiny(&[]);
+    let (data, codebook) = data_and_codebook(root.path(), &cfg);
+    let sft = Sft { data: &data, codebook: &codebook };
+    let run0 = root.path().join("s0-lwm0");
+    sft.run(&cfg, 0, Variant::Lwm0, &run0, None, false).unwrap();
+    let wide = tiny(&["model.decoder.hidden_size=96"]);
+    let want = "`model.decoder.hidden_size`: init run 64 vs now 96";
+    let s1 = root.path().join("s1");
+    let err = format!("{:#}", sft.run(&wide, 1, Variant::Latent, &s1, Some(&run0), false).unwrap_err());
+    assert!(err.contains(want) && err.contains("s0-lwm0"), "{err}");
+    assert!(!s1.exists(), "a refused stage 1 created its run directory");
+    let s2 = root.path().join("s2");
+    let err = format!(
+        "{:#}",
+        run_grpo(
+            &wide,
+            &GrpoArgs { init: &run0, variant: None, data: &data, out: &s2, codebook: None, resume: false }
+        )
+        .unwrap_err()
+    );
+    assert!(err.contains("[model]") && err.contains(want), "{err}");
+    assert!(!s2.exists(), "a refused stage 2 created its run directory");
+}

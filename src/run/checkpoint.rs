@@ -168,25 +168,48 @@ fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
     }
 }
 
+/// One config key whose value differs between two configs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyDiff {
+    /// Dotted key, e.g. `model.decoder.hidden_size`.
+    pub key: String,
+    /// Both values as TOML, `<absent>` where a config lacks the key.
+    pub old: String,
+    pub new: String,
+}
+
+impl KeyDiff {
+    /// "`key`: `then` OLD vs now NEW", e.g. then = "checkpoint" or "init run".
+    pub fn describe(&self, then: &str) -> String {
+        format!("`{}`: {then} {} vs now {}", self.key, self.old, self.new)
+    }
+}
+
+/// Every key (flattened, sorted) whose value differs between `old` and `new`.
+pub fn config_diff(old: &toml::Value, new: &toml::Value) -> Vec<KeyDiff> {
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", old, &mut a);
+    flatten("", new, &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| KeyDiff {
+            key: k.clone(),
+            old: a.get(k).cloned().unwrap_or_else(|| "<absent>".into()),
+            new: b.get(k).cloned().unwrap_or_else(|| "<absent>".into()),
+        })
+        .collect()
+}
+
 /// Refuse a checkpoint written under a different config, naming every differing key.
 pub fn check_compatible(state: &TrainState, cfg: &Config, source: &Path) -> Result<()> {
     let old: toml::Value =
         toml::from_str(&state.config).with_context(|| format!("{}: stored config", source.display()))?;
     let new = toml::Value::try_from(cfg)?;
-    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
-    flatten("", &old, &mut a);
-    flatten("", &new, &mut b);
-    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    let diffs: Vec<String> = keys
+    let diffs: Vec<String> = config_diff(&old, &new)
         .into_iter()
-        .filter(|k| !resumable(k) && a.get(*k) != b.get(*k))
-        .map(|k| {
-            format!(
-                "`{k}`: checkpoint {} vs now {}",
-                a.get(k).map(String::as_str).unwrap_or("<absent>"),
-                b.get(k).map(String::as_str).unwrap_or("<absent>")
-            )
-        })
+        .filter(|d| !resumable(&d.key))
+        .map(|d| d.describe("checkpoint"))
         .collect();
     if !diffs.is_empty() {
         bail!("checkpoint {} was written with a different config: {}", source.display(), diffs.join("; "));

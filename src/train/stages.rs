@@ -16,6 +16,7 @@ use crate::data::{Clip, Dataset};
 use crate::lwm::LatentWorldModel;
 use crate::model::sequence::{Layout, Variant};
 use crate::nn::params::Params;
+use crate::run::checkpoint::config_diff;
 use crate::run::{build, device, image_geometry, load_run, load_weights_from_run, spec, RunInfo, RUN_INFO};
 
 /// Everything `lcdrive train --stage 0|1` is given.
@@ -96,7 +97,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
         LatentWorldModel::load_weights(dir, &model.varmap)?;
     }
     if let Some(init) = a.init {
-        let step = load_weights_from_run(&model.varmap, init, &dev)?;
+        let step = load_init(&model, cfg, init, &dev)?;
         eprintln!("initialised from {} (step {step})", init.display());
     }
     let lwm_prefix = format!("{}.", crate::lwm::PREFIX);
@@ -273,6 +274,10 @@ pub struct GrpoArgs<'a> {
     pub resume: bool,
 }
 
+/// The `[lwm]` keys that fix the LWM's shape (and what its tokens mean).
+const LWM_ARCH: [&str; 8] =
+    ["d_lwm", "agents", "queries", "mlp_blocks", "compressor_layers", "heads", "ffn_mult", "horizon"];
+
 /// The parts of a config that fix the model's shape; Stage 2 must keep its init run's.
 fn architecture_mismatch(now: &Config, init: &Config) -> Option<&'static str> {
     let lwm_arch = |c: &crate::config::LwmConfig| {
@@ -287,6 +292,41 @@ fn architecture_mismatch(now: &Config, init: &Config) -> Option<&'static str> {
     } else {
         None
     }
+}
+
+/// The keys of `[model]`, `[vla]` and the LWM's architecture whose values differ between the
+/// init run's config and this one, as "`key`: init run A vs now B".
+fn architecture_diffs(now: &Config, init: &Config) -> Result<Vec<String>> {
+    let diffs = config_diff(&toml::Value::try_from(init)?, &toml::Value::try_from(now)?);
+    Ok(diffs
+        .into_iter()
+        .filter(|d| {
+            d.key.starts_with("model.")
+                || d.key.starts_with("vla.")
+                || d.key.strip_prefix("lwm.").is_some_and(|k| LWM_ARCH.contains(&k))
+        })
+        .map(|d| d.describe("init run"))
+        .collect())
+}
+
+/// Fill the model from the newest checkpoint of the `--init` run. When its weights do not fit,
+/// the error names each architecture key the two configs disagree on, with both values.
+fn load_init(model: &crate::run::Model, cfg: &Config, init: &Path, dev: &Device) -> Result<u64> {
+    load_weights_from_run(&model.varmap, init, dev).map_err(|e| {
+        let diffs = RunInfo::read(init)
+            .and_then(|i| i.config())
+            .and_then(|old| architecture_diffs(cfg, &old))
+            .unwrap_or_default();
+        if diffs.is_empty() {
+            e
+        } else {
+            e.context(format!(
+                "--init {}: the run was trained with another model ({RUN_INFO}): {}",
+                init.display(),
+                diffs.join("; ")
+            ))
+        }
+    })
 }
 
 /// Stage 2: GRPO from a trained run (paper §3.3). The VLA learns except f_phi (its LWM head gets
@@ -309,10 +349,12 @@ pub fn run_grpo(cfg: &Config, a: &GrpoArgs) -> Result<String> {
     }
     let dev = device(cfg)?;
     let (model, info, cb) = load_run(a.init, &dev)?;
-    if let Some(section) = architecture_mismatch(cfg, &info.config()?) {
+    let init_cfg = info.config()?;
+    if let Some(section) = architecture_mismatch(cfg, &init_cfg) {
         bail!(
-            "{}: this config's {section} differs from the one the init run was trained with (see its {RUN_INFO})",
-            a.init.display()
+            "{}: this config's {section} differs from the one the init run was trained with (see its {RUN_INFO}): {}",
+            a.init.display(),
+            architecture_diffs(cfg, &init_cfg)?.join("; ")
         );
     }
     if let Some(p) = a.codebook {
