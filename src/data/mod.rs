@@ -9,7 +9,7 @@ pub mod loader;
 pub mod shard;
 
 pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, EgoDims, Scenario};
-pub use shard::{Dataset, Manifest, ShardWriter};
+pub use shard::{CameraShape, Dataset, Manifest, ShardWriter};
 
 /// The dataset splits a command reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

@@ -39,6 +39,29 @@ pub struct SplitInfo {
     pub scenarios: BTreeMap<String, usize>,
 }
 
+/// The camera geometry every clip of a dataset shares: `camera [cameras, frames, height, width, 3]`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct CameraShape {
+    pub cameras: usize,
+    pub frames: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl CameraShape {
+    pub fn of(c: &CameraFrames) -> Self {
+        CameraShape { cameras: c.cameras, frames: c.frames, height: c.height, width: c.width }
+    }
+}
+
+impl std::fmt::Display for CameraShape {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let CameraShape { cameras, frames, height, width } = self;
+        write!(f, "{cameras} cameras × {frames} frames × {height}×{width}")
+    }
+}
+
 /// `manifest.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -50,6 +73,10 @@ pub struct Manifest {
     /// The generator's configuration, verbatim.
     pub generator_config: serde_json::Value,
     pub camera_names: Vec<String>,
+    /// The camera geometry of every clip that has camera frames, when the writer states it
+    /// (absent in datasets written before it was recorded: then nothing is checked against it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub camera: Option<CameraShape>,
     pub splits: BTreeMap<String, SplitInfo>,
 }
 
@@ -66,6 +93,7 @@ impl Manifest {
             seed,
             generator_config,
             camera_names,
+            camera: None,
             splits: BTreeMap::new(),
         }
     }
@@ -81,6 +109,19 @@ impl Manifest {
         let m: Manifest = serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
         if m.format_version != FORMAT_VERSION {
             bail!("{}: format_version {} (this build reads {FORMAT_VERSION})", p.display(), m.format_version);
+        }
+        if let Some(c) = &m.camera {
+            if c.cameras == 0 || c.frames == 0 || c.height == 0 || c.width == 0 {
+                bail!("{}: camera: {c} (every size must be > 0)", p.display());
+            }
+            if !m.camera_names.is_empty() && m.camera_names.len() != c.cameras {
+                bail!(
+                    "{}: camera_names names {} cameras, camera says {}",
+                    p.display(),
+                    m.camera_names.len(),
+                    c.cameras
+                );
+            }
         }
         Ok(m)
     }
@@ -374,8 +415,15 @@ fn decode_clip(st: &SafeTensors, key: &str, m: &ClipMeta) -> Result<Clip, String
     Ok(clip)
 }
 
-/// Parse shard bytes (already checksum-verified) into clips. `label` names the shard in errors.
-pub fn decode_shard(bytes: &[u8], label: &str) -> Result<Vec<Clip>> {
+/// The tensors a clip stores: always, with a map, with camera frames.
+const CLIP_FIELDS: [&str; 6] =
+    ["ego_hist", "ego_future", "agent_states", "agent_class", "agent_valid", "ego_dims"];
+const MAP_FIELDS: [&str; 3] = ["map_vertices", "map_ring_len", "map_poly_rings"];
+const CAMERA_FIELD: &str = "camera";
+
+/// Parse shard bytes (already checksum-verified) into the split its metadata names and its
+/// clips. `label` names the shard in errors.
+pub fn decode_shard(bytes: &[u8], label: &str) -> Result<(String, Vec<Clip>)> {
     let st = SafeTensors::deserialize(bytes)
         .map_err(|e| anyhow::anyhow!("shard {label}: not a valid safetensors file: {e}"))?;
     let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow::anyhow!("shard {label}: {e}"))?;
@@ -389,14 +437,36 @@ pub fn decode_shard(bytes: &[u8], label: &str) -> Result<Vec<Clip>> {
     if meta.format_version != FORMAT_VERSION {
         bail!("shard {label}: format_version {} (this build reads {FORMAT_VERSION})", meta.format_version);
     }
-    meta.clips
+    let clips = meta
+        .clips
         .iter()
         .enumerate()
         .map(|(j, m)| {
             decode_clip(&st, &format!("c{j:05}"), m)
                 .map_err(|e| anyhow::anyhow!("shard {label}: clip {}: {e}", m.id))
         })
-        .collect()
+        .collect::<Result<Vec<_>>>()?;
+    // Every tensor must be a field of a clip the metadata lists: anything else is a writer's bug
+    // or a tampered file, not something to skip silently.
+    let mut known = std::collections::HashSet::new();
+    for (j, m) in meta.clips.iter().enumerate() {
+        let map: &[&str] = if m.has_map { &MAP_FIELDS } else { &[] };
+        let cam: &[&str] = if m.has_camera { &[CAMERA_FIELD] } else { &[] };
+        for f in CLIP_FIELDS.iter().chain(map).chain(cam) {
+            known.insert(format!("c{j:05}.{f}"));
+        }
+    }
+    let mut unknown: Vec<&str> = st.names().into_iter().filter(|n| !known.contains(*n)).collect();
+    if !unknown.is_empty() {
+        unknown.sort();
+        let n = unknown.len();
+        let shown = unknown.iter().take(8).map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
+        bail!(
+            "shard {label}: {n} tensor(s) that are no field of a clip its metadata lists: {shown}{}",
+            if n > 8 { ", …" } else { "" }
+        );
+    }
+    Ok((meta.split, clips))
 }
 
 /// A dataset directory (manifest + shards).
@@ -420,8 +490,8 @@ impl Dataset {
         })
     }
 
-    /// Read and verify one shard.
-    pub fn read_shard(&self, info: &ShardInfo) -> Result<Vec<Clip>> {
+    /// Read and verify one shard of `split`.
+    pub fn read_shard(&self, split: &str, info: &ShardInfo) -> Result<Vec<Clip>> {
         let p = self.dir.join(&info.file);
         let label = p.display().to_string();
         let bytes = std::fs::read(&p).with_context(|| format!("shard {label}: cannot read"))?;
@@ -436,9 +506,24 @@ impl Dataset {
         if sum != info.sha256 {
             bail!("shard {label}: sha256 {sum} does not match the manifest's {}", info.sha256);
         }
-        let clips = decode_shard(&bytes, &label)?;
+        let (written_for, clips) = decode_shard(&bytes, &label)?;
+        if written_for != split {
+            bail!(
+                "shard {label}: written for split `{written_for}`, but the manifest lists it under `{split}`"
+            );
+        }
         if clips.len() != info.clips {
             bail!("shard {label}: {} clips, manifest says {}", clips.len(), info.clips);
+        }
+        if let Some(want) = &self.manifest.camera {
+            for c in &clips {
+                if let Some(cam) = &c.cameras {
+                    let got = CameraShape::of(cam);
+                    if got != *want {
+                        bail!("shard {label}: clip {}: field camera: {got}, the manifest says {want}", c.id);
+                    }
+                }
+            }
         }
         Ok(clips)
     }
@@ -447,7 +532,7 @@ impl Dataset {
     pub fn load_split(&self, split: &str) -> Result<Vec<Clip>> {
         let info = self.split_info(split)?;
         let parts: Vec<Vec<Clip>> =
-            info.shards.par_iter().map(|s| self.read_shard(s)).collect::<Result<_>>()?;
+            info.shards.par_iter().map(|s| self.read_shard(split, s)).collect::<Result<_>>()?;
         Ok(parts.into_iter().flatten().collect())
     }
 }
@@ -614,6 +699,74 @@ mod tests {
         let d = fresh();
         let msg = format!("{:#}", Dataset::open(d.path()).unwrap().load_split("train").unwrap_err());
         assert!(msg.contains("no split `train`"), "{msg}");
+    }
+
+    #[test]
+    fn rejects_unknown_tensors_naming_them() {
+        let d = fresh();
+        let msg = tamper(d.path(), |ts| {
+            ts.push(("c00000.bogus".into(), Dtype::F32, vec![1], vec![0; 4]));
+            ts.push(("c00007.ego_hist".into(), Dtype::F32, vec![1], vec![0; 4]));
+        });
+        assert!(
+            msg.contains("shard_00000")
+                && msg.contains("`c00000.bogus`")
+                && msg.contains("`c00007.ego_hist`"),
+            "{msg}"
+        );
+    }
+
+    /// Set `manifest.json`'s camera geometry by editing its JSON.
+    fn set_manifest_camera(dir: &Path, camera: serde_json::Value) {
+        let p = dir.join("manifest.json");
+        let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        m["camera"] = camera;
+        std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    }
+
+    #[test]
+    fn rejects_a_camera_of_another_size_than_the_manifest_says() {
+        let d = tempfile::tempdir().unwrap();
+        let a = toy_clip("a", 8.0, 0.0, Some((2, 8, 12)));
+        let b = toy_clip("b", 5.0, 0.0, Some((2, 10, 12)));
+        write_ds(d.path(), &[a, b]);
+        let shape = |h: usize| serde_json::json!({"cameras": 2, "frames": 2, "height": h, "width": 12});
+        set_manifest_camera(d.path(), shape(8));
+        let msg = format!("{:#}", Dataset::open(d.path()).unwrap().load_split("val").unwrap_err());
+        assert!(
+            msg.contains("shard_00000")
+                && msg.contains("clip b")
+                && msg.contains("camera")
+                && msg.contains("10×12")
+                && msg.contains("8×12"),
+            "{msg}"
+        );
+        // A manifest whose geometry has another camera count than it names cameras is refused too.
+        set_manifest_camera(
+            d.path(),
+            serde_json::json!({"cameras": 3, "frames": 2, "height": 8, "width": 12}),
+        );
+        let msg = format!("{:#}", Dataset::open(d.path()).err().unwrap());
+        assert!(msg.contains("manifest.json") && msg.contains("camera_names"), "{msg}");
+    }
+
+    #[test]
+    fn rejects_shards_listed_under_the_wrong_split() {
+        let d = tempfile::tempdir().unwrap();
+        let mut m = Manifest::new("test", 7, serde_json::json!({}), vec!["wide".into(), "tele".into()]);
+        for (split, clips) in [("train", &clips()[..2]), ("val", &clips()[2..])] {
+            let mut w = ShardWriter::new(d.path(), split);
+            w.write(clips).unwrap();
+            let (s, info) = w.finish();
+            m.splits.insert(s, info);
+        }
+        let train = m.splits["train"].clone();
+        let val = m.splits["val"].clone();
+        m.splits.insert("train".into(), val);
+        m.splits.insert("val".into(), train);
+        m.write(d.path()).unwrap();
+        let msg = format!("{:#}", Dataset::open(d.path()).unwrap().load_split("val").unwrap_err());
+        assert!(msg.contains("shard_00000") && msg.contains("`train`") && msg.contains("`val`"), "{msg}");
     }
 
     #[test]

@@ -73,7 +73,7 @@ pub fn viz_clip(dir: &Path, split: crate::data::Split, id: &str, out: &Path, all
     let info = ds.split_info(split.name())?;
     for shard in &info.shards {
         // Read shard by shard and stop at the clip: large splits never sit in memory at once.
-        if let Some(clip) = ds.read_shard(shard)?.into_iter().find(|c| c.id == id) {
+        if let Some(clip) = ds.read_shard(split.name(), shard)?.into_iter().find(|c| c.id == id) {
             let pic = clip_picture(&clip, &ds.manifest.camera_names, &[], all_frames);
             pic.write_png(out)?;
             println!("wrote {} ({}×{}, clip {id}, {})", out.display(), pic.width, pic.height, clip.scenario);

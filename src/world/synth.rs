@@ -11,7 +11,7 @@ use rayon::prelude::*;
 use crate::config::Config;
 use crate::data::clip::{Clip, Scenario, T0};
 use crate::data::CameraFrames;
-use crate::data::{Manifest, ShardWriter};
+use crate::data::{CameraShape, Manifest, ShardWriter};
 use crate::geometry::Pose2;
 use crate::rng::rng_for;
 use crate::world::render::{camera_for, render_camera};
@@ -111,7 +111,7 @@ pub fn synth(cfg: &Config, out: &Path) -> Result<Manifest> {
             .expect("static template"),
     );
     let mut manifest = Manifest::new("lcdrive-synth", cfg.seed, serde_json::to_value(cfg)?, vec![]);
-    let mut any_camera = false;
+    let mut camera = None;
     for (split, n, base) in splits {
         if n == 0 {
             continue;
@@ -128,15 +128,18 @@ pub fn synth(cfg: &Config, out: &Path) -> Result<Manifest> {
                     c
                 })
                 .collect();
-            any_camera |= clips.iter().any(|c| c.cameras.is_some());
+            if camera.is_none() {
+                camera = clips.iter().find_map(|c| c.cameras.as_ref()).map(CameraShape::of);
+            }
             writer.write(&clips).with_context(|| format!("writing {split} shard at clip {start}"))?;
         }
         let (name, info) = writer.finish();
         manifest.splits.insert(name, info);
     }
     bar.finish_and_clear();
-    if any_camera {
+    if camera.is_some() {
         manifest.camera_names = CameraKind::ALL.iter().map(|c| c.name().to_string()).collect();
+        manifest.camera = camera;
     }
     manifest.write(out)?;
     Ok(manifest)
@@ -178,6 +181,29 @@ mod tests {
         for s in &Scenario::ALL[1..] {
             assert_eq!(p.iter().filter(|&&x| x == *s).count(), 50, "{s}");
         }
+    }
+}
+
+#[cfg(test)]
+mod manifest_tests {
+    use super::*;
+
+    /// `data synth` records the camera geometry in the manifest, and the reader accepts what it wrote.
+    #[test]
+    fn synth_records_the_camera_shape() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::load(
+            Some(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")),
+            &["data.train_clips=4".into(), "data.val_clips=2".into()],
+        )
+        .unwrap();
+        let m = synth(&cfg, d.path()).unwrap();
+        let want = CameraShape { cameras: 2, frames: 1, height: 20, width: 32 };
+        assert_eq!(m.camera, Some(want));
+        let ds = crate::data::Dataset::open(d.path()).unwrap();
+        assert_eq!(ds.manifest.camera, Some(want));
+        assert_eq!(ds.load_split("train").unwrap().len(), 4);
+        assert_eq!(ds.load_split("val").unwrap().len(), 2);
     }
 }
 
