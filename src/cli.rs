@@ -219,8 +219,11 @@ pub enum DataCommand {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Print counts per split and scenario, and validate every shard and clip.
+    /// Print counts per split and scenario, and validate every shard and clip (against
+    /// `[data.limits]` of the config, or its defaults).
     Inspect {
+        #[command(flatten)]
+        cfg: ConfigArgs,
         /// Dataset directory (holds manifest.json).
         dir: PathBuf,
     },
@@ -356,8 +359,9 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("wrote {n} clips to {} in {:.1} s", out.display(), t.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Data(DataCommand::Inspect { dir }) => {
-            let report = crate::data::inspect::inspect(&dir)?;
+        Command::Data(DataCommand::Inspect { cfg, dir }) => {
+            let cfg = cfg.load()?;
+            let report = crate::data::inspect::inspect(&dir, &cfg.data.limits)?;
             print!("{report}");
             Ok(())
         }

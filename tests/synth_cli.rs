@@ -60,3 +60,31 @@ fn synth_then_inspect_and_determinism() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("refusing to overwrite"));
 }
+
+#[test]
+fn inspect_refuses_implausible_values_and_takes_the_limits_from_the_config() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("ds");
+    // A finite, positive, but impossible agent length (a unit or encoding error).
+    let mut clip = lcdrive::data::fixtures::toy_clip("long", 8.0, 0.0, None);
+    clip.agents[0].states[20][3] = 4e19;
+    let mut m = lcdrive::data::Manifest::new("test", 0, serde_json::json!({}), vec![]);
+    let mut w = lcdrive::data::ShardWriter::new(&dir, "val");
+    w.write(&[clip]).unwrap();
+    let (s, info) = w.finish();
+    m.splits.insert(s, info);
+    m.write(&dir).unwrap();
+    let out = lcdrive().args(["data", "inspect"]).arg(&dir).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "accepted an agent 4e19 m long");
+    assert!(
+        err.contains("clip long")
+            && err.contains("agent_states")
+            && err.contains("4e19")
+            && err.contains("data.limits.max_size"),
+        "{err}"
+    );
+    let out =
+        lcdrive().args(["data", "inspect", "--set", "data.limits.max_size=1e20"]).arg(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}

@@ -229,7 +229,7 @@ pub fn npy_bytes(rows: &[[f64; 3]]) -> Vec<u8> {
 /// val (or train when there is no val split). `export_points` writes the scaled Δ-poses that
 /// were clustered as `.npy`, for the scikit-learn comparison.
 pub fn run_fit(cfg: &Config, data: &Path, out: &Path, export_points: Option<&Path>) -> Result<String> {
-    let ds = crate::data::Dataset::open(data)?;
+    let ds = crate::data::Dataset::open_with(data, &cfg.data.limits)?;
     let train = ds.load_split("train")?;
     let deltas = training_deltas(&train);
     if let Some(p) = export_points {

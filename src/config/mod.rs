@@ -276,11 +276,53 @@ pub struct DataConfig {
     pub shard_size: usize,
     /// Agent tracks stored per clip (nearest first); the LWM encoder selects its N from these.
     pub max_agents: usize,
+    /// What the shard reader accepts (`[data.limits]`).
+    pub limits: DataLimits,
 }
 
 impl Default for DataConfig {
     fn default() -> Self {
-        Self { train_clips: 256, val_clips: 64, shard_size: 64, max_agents: 32 }
+        Self {
+            train_clips: 256,
+            val_clips: 64,
+            shard_size: 64,
+            max_agents: 32,
+            limits: DataLimits::default(),
+        }
+    }
+}
+
+/// Plausibility limits the shard reader checks every clip against, besides finiteness: a unit
+/// mix-up or a corrupt value is refused, naming clip, field and value, before it reaches training
+/// or the metrics. Generous on purpose (they refuse the impossible, not the rare); all are
+/// magnitudes in the rig(t0) frame.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataLimits {
+    /// |x| and |y| of every ego pose, agent state and map vertex (m).
+    pub max_coordinate: f64,
+    /// Length and width of agents and of the ego, and the ego's rear-axle-to-centre offset (m).
+    pub max_size: f64,
+    /// Ego speed and agent speed |(vx, vy)| (m/s).
+    pub max_speed: f64,
+    /// Ego longitudinal acceleration (m/s²).
+    pub max_accel: f64,
+    /// Ego yaw rate (rad/s).
+    pub max_yaw_rate: f64,
+    /// Yaw of ego poses and agent states (rad; unwrapped angles may pass ±π).
+    pub max_yaw: f64,
+}
+
+impl Default for DataLimits {
+    fn default() -> Self {
+        Self {
+            max_coordinate: 10_000.0,
+            max_size: 100.0,
+            max_speed: 100.0,
+            max_accel: 100.0,
+            max_yaw_rate: 100.0,
+            max_yaw: 100.0,
+        }
     }
 }
 
@@ -669,6 +711,17 @@ impl Config {
         check(d.shard_size > 0, "data.shard_size", "must be > 0")?;
         check(d.train_clips + d.val_clips > 0, "data.train_clips", "no clips requested")?;
         check(d.max_agents > 0, "data.max_agents", "must be > 0")?;
+        let lim = &d.limits;
+        for (key, v) in [
+            ("data.limits.max_coordinate", lim.max_coordinate),
+            ("data.limits.max_size", lim.max_size),
+            ("data.limits.max_speed", lim.max_speed),
+            ("data.limits.max_accel", lim.max_accel),
+            ("data.limits.max_yaw_rate", lim.max_yaw_rate),
+            ("data.limits.max_yaw", lim.max_yaw),
+        ] {
+            check(v > 0.0 && v.is_finite(), key, "must be a positive number")?;
+        }
         let w = &self.world;
         check((0.0..=1.0).contains(&w.general_fraction), "world.general_fraction", "must be in [0, 1]")?;
         check(w.sim_hz >= 10 && w.sim_hz % 10 == 0, "world.sim_hz", "must be a multiple of 10")?;
@@ -837,6 +890,15 @@ mod tests {
         assert_eq!(c.model.decoder.hidden_size, d.model.decoder.hidden_size);
         let c = Config::from_toml_str("[train.stage2]\nsteps = 5\n", "y").unwrap();
         assert_eq!((c.train.stage2.steps, c.train.stage2.lr), (5, d.train.stage2.lr));
+    }
+
+    #[test]
+    fn data_limits_are_a_section_and_must_be_positive() {
+        let c = Config::from_toml_str("[data.limits]\nmax_speed = 300.0\n", "l").unwrap();
+        assert_eq!(c.data.limits.max_speed, 300.0);
+        assert_eq!(c.data.limits.max_size, DataLimits::default().max_size);
+        let msg = format!("{:#}", Config::from_toml_str("[data.limits]\nmax_size = 0.0\n", "l").unwrap_err());
+        assert!(msg.contains("data.limits.max_size"), "{msg}");
     }
 
     #[test]

@@ -6,6 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::config::DataLimits;
 use crate::geometry::{DrivableArea, OrientedBox, Pose2};
 
 /// Seconds per step.
@@ -256,6 +257,125 @@ impl Clip {
             }
         }
         Ok(())
+    }
+}
+
+/// One limit of `[data.limits]`.
+#[derive(Clone, Copy)]
+enum Limit {
+    Coordinate,
+    Size,
+    Speed,
+    Accel,
+    YawRate,
+    Yaw,
+}
+
+impl Limit {
+    /// The key under `data.limits`, the limit and its unit.
+    fn of(self, l: &DataLimits) -> (&'static str, f64, &'static str) {
+        match self {
+            Limit::Coordinate => ("max_coordinate", l.max_coordinate, "m"),
+            Limit::Size => ("max_size", l.max_size, "m"),
+            Limit::Speed => ("max_speed", l.max_speed, "m/s"),
+            Limit::Accel => ("max_accel", l.max_accel, "m/s²"),
+            Limit::YawRate => ("max_yaw_rate", l.max_yaw_rate, "rad/s"),
+            Limit::Yaw => ("max_yaw", l.max_yaw, "rad"),
+        }
+    }
+}
+
+impl Clip {
+    /// Check every value against the plausibility limits of `[data.limits]` (the reader calls
+    /// this for each clip it decodes). The error names the field, where in it, the value and the
+    /// limit's key.
+    pub fn check_limits(&self, l: &DataLimits) -> Result<(), String> {
+        use Limit::*;
+        // The first of `vals` (name, value, limit) whose magnitude is beyond its limit.
+        let check = |field: &str, at: &dyn Fn() -> String, vals: &[(&str, f32, Limit)]| {
+            for &(what, v, limit) in vals {
+                let (key, max, unit) = limit.of(l);
+                if v.abs() as f64 > max {
+                    return Err(format!(
+                        "{field}: {}{what} {} {unit} is beyond `data.limits.{key}` = {max} {unit}",
+                        at(),
+                        show(v)
+                    ));
+                }
+            }
+            Ok(())
+        };
+        for (t, r) in self.ego_hist.iter().enumerate() {
+            check(
+                "ego_hist",
+                &|| format!("step {t} "),
+                &[
+                    ("x", r[0], Coordinate),
+                    ("y", r[1], Coordinate),
+                    ("yaw", r[2], Yaw),
+                    ("speed", r[3], Speed),
+                    ("yaw rate", r[4], YawRate),
+                    ("acceleration", r[5], Accel),
+                ],
+            )?;
+        }
+        for (t, r) in self.ego_future.iter().enumerate() {
+            check(
+                "ego_future",
+                &|| format!("step {t} "),
+                &[("x", r[0], Coordinate), ("y", r[1], Coordinate), ("yaw", r[2], Yaw)],
+            )?;
+        }
+        for (i, a) in self.agents.iter().enumerate() {
+            for (t, s) in a.states.iter().enumerate() {
+                check(
+                    "agent_states",
+                    &|| format!("agent {i} step {t} "),
+                    &[
+                        ("x", s[0], Coordinate),
+                        ("y", s[1], Coordinate),
+                        ("yaw", s[2], Yaw),
+                        ("length", s[3], Size),
+                        ("width", s[4], Size),
+                        ("speed |(vx, vy)|", s[5].hypot(s[6]), Speed),
+                    ],
+                )?;
+            }
+        }
+        let d = &self.ego_dims;
+        check(
+            "ego_dims",
+            &String::new,
+            &[
+                ("length", d.length, Size),
+                ("width", d.width, Size),
+                ("rear_axle_to_center", d.rear_axle_to_center, Size),
+            ],
+        )?;
+        if let Some(m) = &self.map {
+            for (pi, p) in m.polygons.iter().enumerate() {
+                for (ri, ring) in std::iter::once(&p.exterior).chain(p.holes.iter()).enumerate() {
+                    for (vi, &(x, y)) in ring.iter().enumerate() {
+                        // Shards store vertices as f32.
+                        check(
+                            "map_vertices",
+                            &|| format!("polygon {pi} ring {ri} vertex {vi} "),
+                            &[("x", x as f32, Coordinate), ("y", y as f32, Coordinate)],
+                        )?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A value for an error message: plain when it reads well, scientific when it is huge or tiny.
+fn show(v: f32) -> String {
+    if v != 0.0 && (v.abs() >= 1e6 || v.abs() < 1e-3) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
     }
 }
 

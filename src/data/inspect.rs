@@ -7,10 +7,12 @@ use anyhow::Result;
 
 use super::shard::Dataset;
 use super::Scenario;
+use crate::config::DataLimits;
 
-/// Read every shard of every split (verifying checksums and every tensor) and summarise.
-pub fn inspect(dir: &Path) -> Result<String> {
-    let ds = Dataset::open(dir)?;
+/// Read every shard of every split (verifying checksums, every tensor, and every value against
+/// `limits`) and summarise.
+pub fn inspect(dir: &Path, limits: &DataLimits) -> Result<String> {
+    let ds = Dataset::open_with(dir, limits)?;
     let m = &ds.manifest;
     let mut out = String::new();
     writeln!(

@@ -14,6 +14,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::clip::*;
+use crate::config::DataLimits;
 use crate::fsutil::sha256_hex;
 use crate::geometry::{DrivableArea, Polygon};
 
@@ -473,11 +474,18 @@ pub fn decode_shard(bytes: &[u8], label: &str) -> Result<(String, Vec<Clip>)> {
 pub struct Dataset {
     pub dir: PathBuf,
     pub manifest: Manifest,
+    /// The plausibility limits every clip read is checked against (`[data.limits]`).
+    pub limits: DataLimits,
 }
 
 impl Dataset {
+    /// Open with the default `[data.limits]`; commands that have a config use [`Self::open_with`].
     pub fn open(dir: &Path) -> Result<Self> {
-        Ok(Dataset { dir: dir.to_path_buf(), manifest: Manifest::read(dir)? })
+        Self::open_with(dir, &DataLimits::default())
+    }
+
+    pub fn open_with(dir: &Path, limits: &DataLimits) -> Result<Self> {
+        Ok(Dataset { dir: dir.to_path_buf(), manifest: Manifest::read(dir)?, limits: limits.clone() })
     }
 
     pub fn split_info(&self, split: &str) -> Result<&SplitInfo> {
@@ -514,6 +522,10 @@ impl Dataset {
         }
         if clips.len() != info.clips {
             bail!("shard {label}: {} clips, manifest says {}", clips.len(), info.clips);
+        }
+        for c in &clips {
+            c.check_limits(&self.limits)
+                .map_err(|e| anyhow::anyhow!("shard {label}: clip {}: field {e}", c.id))?;
         }
         if let Some(want) = &self.manifest.camera {
             for c in &clips {
@@ -767,6 +779,50 @@ mod tests {
         m.write(d.path()).unwrap();
         let msg = format!("{:#}", Dataset::open(d.path()).unwrap().load_split("val").unwrap_err());
         assert!(msg.contains("shard_00000") && msg.contains("`train`") && msg.contains("`val`"), "{msg}");
+    }
+
+    #[test]
+    fn rejects_implausible_values_naming_clip_field_and_value() {
+        let d = fresh();
+        let msg = tamper(d.path(), |ts| {
+            let t = ts.iter_mut().find(|t| t.0 == "c00000.agent_states").unwrap();
+            t.3[12..16].copy_from_slice(&4e19f32.to_le_bytes());
+        });
+        assert!(
+            msg.contains("shard_00000")
+                && msg.contains("clip a")
+                && msg.contains("agent_states")
+                && msg.contains("length 4e19")
+                && msg.contains("data.limits.max_size"),
+            "{msg}"
+        );
+        // The limit is the config's: raised, the same shard reads.
+        let limits = DataLimits { max_size: 1e20, ..Default::default() };
+        Dataset::open_with(d.path(), &limits).unwrap().load_split("val").unwrap();
+        let d = fresh();
+        let msg = tamper(d.path(), |ts| {
+            let t = ts.iter_mut().find(|t| t.0 == "c00000.map_vertices").unwrap();
+            t.3[0..4].copy_from_slice(&4.6e10f32.to_le_bytes());
+        });
+        assert!(
+            msg.contains("clip a")
+                && msg.contains("map_vertices")
+                && msg.contains("4.6e10")
+                && msg.contains("data.limits.max_coordinate"),
+            "{msg}"
+        );
+        let d = fresh();
+        let msg = tamper(d.path(), |ts| {
+            let t = ts.iter_mut().find(|t| t.0 == "c00001.ego_hist").unwrap();
+            t.3[(15 * 6 + 3) * 4..(15 * 6 + 4) * 4].copy_from_slice(&900f32.to_le_bytes());
+        });
+        assert!(
+            msg.contains("clip b")
+                && msg.contains("ego_hist")
+                && msg.contains("speed 900")
+                && msg.contains("data.limits.max_speed"),
+            "{msg}"
+        );
     }
 
     #[test]

@@ -428,7 +428,7 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
         (None, Some(b)) => b.as_ref(),
         (None, None) => unreachable!("one planner is built"),
     };
-    let ds = crate::data::Dataset::open(a.data)?;
+    let ds = crate::data::Dataset::open_with(a.data, &cfg.data.limits)?;
     let mut clips = ds.load_split(a.split.name())?;
     if let Some(n) = a.limit {
         clips.truncate(n);

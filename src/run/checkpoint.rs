@@ -150,8 +150,13 @@ pub fn load_latest(run: &Path, device: &Device) -> Result<Option<Loaded>> {
 /// user asked for by extending it).
 const RESUMABLE_KEYS: &[&str] = &["steps", "log_every", "val_every", "checkpoint_every", "keep_checkpoints"];
 
+/// Sections that may change too: `[data.limits]` only decides which data the reader refuses (a
+/// run whose data was read computes the same steps), and runs started before it existed lack it.
+const RESUMABLE_SECTIONS: &[&str] = &["data.limits."];
+
 fn resumable(key: &str) -> bool {
     RESUMABLE_KEYS.contains(&key.rsplit('.').next().unwrap_or(key))
+        || RESUMABLE_SECTIONS.iter().any(|s| key.starts_with(s))
 }
 
 fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
@@ -258,6 +263,19 @@ mod tests {
         other.data.max_agents += 1;
         let msg = format!("{:#}", check_compatible(&st, &other, Path::new("ck")).unwrap_err());
         assert!(msg.contains("data.max_agents") && msg.contains("ck"), "{msg}");
+    }
+
+    /// A checkpoint written before `[data.limits]` existed (or with other limits) still resumes.
+    #[test]
+    fn data_limits_do_not_block_a_resume() {
+        let cfg = Config::default();
+        let mut old: toml::Value = toml::Value::try_from(&cfg).unwrap();
+        old["data"].as_table_mut().unwrap().remove("limits");
+        let st = TrainState { config: toml::to_string(&old).unwrap(), ..state(1, &cfg) };
+        check_compatible(&st, &cfg, Path::new("ck")).unwrap();
+        let mut wider = cfg.clone();
+        wider.data.limits.max_speed *= 2.0;
+        check_compatible(&state(1, &cfg), &wider, Path::new("ck")).unwrap();
     }
 
     #[test]

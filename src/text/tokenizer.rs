@@ -181,7 +181,7 @@ pub fn text_rows(
 /// `lcdrive text-tokenizer fit`: fit on the train split's rationales, write `out`, report the
 /// token statistics of both splits.
 pub fn run_fit(cfg: &crate::config::Config, data: &Path, out: &Path) -> Result<String> {
-    let ds = crate::data::Dataset::open(data)?;
+    let ds = crate::data::Dataset::open_with(data, &cfg.data.limits)?;
     let train = ds.load_split("train")?;
     let texts: Vec<&str> =
         train.iter().filter_map(|c| c.rationale.as_deref()).filter(|t| !t.trim().is_empty()).collect();

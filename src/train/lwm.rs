@@ -91,7 +91,7 @@ impl runner::Objective for Objective<'_> {
 pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<PretrainReport> {
     let c = &cfg.lwm;
     let dev = Device::cuda_if_available(0)?;
-    let ds = crate::data::Dataset::open(data)?;
+    let ds = crate::data::Dataset::open_with(data, &cfg.data.limits)?;
     let train = ds.load_split("train")?;
     let val = ds.load_split("val")?;
     if train.is_empty() || val.is_empty() {

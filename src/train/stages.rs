@@ -38,7 +38,7 @@ pub struct SftArgs<'a> {
 
 /// Load train and val clips (val truncated to `train.val_clips` when > 0).
 pub fn load_data(cfg: &Config, data: &Path) -> Result<(Vec<Clip>, Vec<Clip>)> {
-    let ds = Dataset::open(data)?;
+    let ds = Dataset::open_with(data, &cfg.data.limits)?;
     let train = ds.load_split("train")?;
     let mut val = ds.load_split("val")?;
     if cfg.train.val_clips > 0 {

@@ -185,6 +185,30 @@ mod tests {
 }
 
 #[cfg(test)]
+mod limit_tests {
+    use super::*;
+    use crate::config::DataLimits;
+
+    /// The default `[data.limits]` accept everything the synthetic world produces: every scenario,
+    /// many seeds, at the defaults and the shipped configs' world settings.
+    #[test]
+    fn synthetic_clips_stay_within_the_default_limits() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let limits = DataLimits::default();
+        for name in ["tiny.toml", "demo.toml", "paper.toml"] {
+            let mut cfg = Config::load(Some(&dir.join(name)), &[]).unwrap();
+            cfg.camera.enabled = false;
+            for (k, &sc) in Scenario::ALL.iter().enumerate() {
+                for seed in 0..12u64 {
+                    let c = synth_clip(&cfg, sc, seed * 15 + k as u64, format!("{name}-{k}-{seed}"));
+                    c.check_limits(&limits).unwrap_or_else(|e| panic!("{name} {sc} seed {seed}: {e}"));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
 mod manifest_tests {
     use super::*;
 
