@@ -6,7 +6,8 @@ authority that validates what this writes. Per clip `cNNNNN` a shard holds
   agent_valid [N,80] u8, ego_dims [3] f32, optional map_vertices [V,2] f32 / map_ring_len [R] i32 /
   map_poly_rings [P] i32, optional camera [cams,frames,H,W,3] u8,
 and the metadata entry `lcdrive` = JSON {format_version, split, clips:[{id, scenario, rationale,
-agents, has_map, has_camera}]}.
+agents, has_map, has_camera}]}. The manifest records, as `camera`, the {cameras, frames, height,
+width} of the clips' frames.
 """
 
 from __future__ import annotations
@@ -175,9 +176,15 @@ class DatasetWriter:
         self.shard_size = int(shard_size)
         self.pending: dict[str, list[Clip]] = {}
         self.splits: dict[str, dict] = {}
+        # The manifest's `camera`: the geometry of the first clip with frames (the reader checks
+        # every clip against it).
+        self.camera: dict | None = None
 
     def add(self, split: str, clip: Clip) -> None:
         clip.validate()
+        if clip.camera is not None and self.camera is None:
+            cameras, frames, height, width = (int(x) for x in clip.camera.shape[:4])
+            self.camera = {"cameras": cameras, "frames": frames, "height": height, "width": width}
         self.pending.setdefault(split, []).append(clip)
         if len(self.pending[split]) >= self.shard_size:
             self._flush(split)
@@ -206,6 +213,7 @@ class DatasetWriter:
             "seed": self.seed,
             "generator_config": self.generator_config,
             "camera_names": self.camera_names,
+            **({"camera": self.camera} if self.camera is not None else {}),
             "splits": {
                 s: {**i, "scenarios": dict(sorted(i["scenarios"].items()))} for s, i in sorted(self.splits.items())
             },
