@@ -197,6 +197,10 @@ fn a_refused_resume_leaves_the_run_as_it_was() {
     let sft = Sft { data: &data, codebook: &codebook };
     let run0 = root.path().join("s0");
     sft.run(&cfg, 0, Variant::None, &run0, None, false).unwrap();
+    // A line past the last checkpoint, as a killed run leaves it (a resume that goes ahead drops it).
+    let mut log = std::fs::read_to_string(run0.join("metrics.jsonl")).unwrap();
+    log.push_str("{\"stage\":\"0-none\",\"step\":13,\"loss\":1.0}\n");
+    std::fs::write(run0.join("metrics.jsonl"), log).unwrap();
     let before = snapshot(&run0);
     // --resume with another model size: refused, naming the key.
     let wide = tiny(&["model.decoder.hidden_size=96"]);

@@ -45,6 +45,8 @@ pub struct Runner {
     pub step: u64,
     /// Stop after this step even if `cfg.steps` is larger (tests kill a run this way).
     pub stop_at: Option<u64>,
+    /// Resumed from a checkpoint: `run` first drops the log lines written after it.
+    trim_log: bool,
 }
 
 fn metrics_path(run: &Path) -> PathBuf {
@@ -77,6 +79,7 @@ impl Runner {
             rng: crate::rng::rng_for(seed, &format!("train/{stage}"), 0),
             step: 0,
             stop_at: None,
+            trim_log: false,
         };
         if resume {
             r.resume()?;
@@ -118,7 +121,15 @@ impl Runner {
         self.step = l.state.step;
         self.batches = self.batches.clone().at(l.state.cursor);
         self.rng = l.state.rng.restore()?;
-        // Drop log lines a killed run wrote after its last checkpoint.
+        // The log is trimmed when the run starts, not here: the caller may still refuse the
+        // command, and a refused command leaves every file as it was.
+        self.trim_log = true;
+        eprintln!("resumed {} from {} (step {})", self.stage, l.dir.display(), self.step);
+        Ok(())
+    }
+
+    /// Drop log lines a killed run wrote after the checkpoint this run resumes from.
+    fn drop_log_after_checkpoint(&self) -> Result<()> {
         let mp = metrics_path(&self.run_dir);
         if let Ok(text) = std::fs::read_to_string(&mp) {
             let kept: String = text
@@ -133,7 +144,6 @@ impl Runner {
                 .collect();
             crate::fsutil::atomic_write(&mp, kept.as_bytes())?;
         }
-        eprintln!("resumed {} from {} (step {})", self.stage, l.dir.display(), self.step);
         Ok(())
     }
 
@@ -189,6 +199,9 @@ impl Runner {
 
     /// Run to `cfg.steps` (or `stop_at`). Returns the last validation numbers.
     pub fn run(&mut self, obj: &mut dyn Objective) -> Result<BTreeMap<String, f64>> {
+        if std::mem::take(&mut self.trim_log) {
+            self.drop_log_after_checkpoint()?;
+        }
         let total = self.cfg.steps as u64;
         let sched = CosineSchedule {
             base_lr: self.cfg.lr,
