@@ -238,7 +238,7 @@ fn structure(bytes: &[u8]) -> Option<Structure> {
 fn shard_reader_survives_mutations() {
     let clips = fixture_clips();
     let orig = encode_shard("val", &clips).unwrap();
-    assert_eq!(decode_shard(&orig, "orig").unwrap(), clips);
+    assert_eq!(decode_shard(&orig, "orig").unwrap().1, clips);
     let header_end = 8 + u64::from_le_bytes(orig[..8].try_into().unwrap()) as usize;
     // Shards decode fastest and have the most structure: three times the cases.
     let n = 3 * cases();
@@ -249,7 +249,7 @@ fn shard_reader_survives_mutations() {
         if bytes == orig {
             return Ok(Outcome::Unchanged);
         }
-        let Ok(got) = decode_shard(&bytes, "mutated") else { return Ok(Outcome::Rejected) };
+        let Ok((_, got)) = decode_shard(&bytes, "mutated") else { return Ok(Outcome::Rejected) };
         // Equal clips could still hide a byte the decoder skipped: the structural check covers
         // accepted files whether or not their clips changed.
         let s = structure(&bytes).ok_or("accepted bytes that safetensors itself rejects")?;
@@ -312,7 +312,7 @@ fn manifest_and_checksummed_shards_survive_mutations() {
                 "the accepted manifest is not what the JSON says (a field dropped or defaulted)".into()
             );
         }
-        let ds = Dataset { dir: dir2.clone(), manifest: m };
+        let ds = Dataset { dir: dir2.clone(), manifest: m, limits: Default::default() };
         let mut same = true;
         for (split, want) in &splits2 {
             if let Ok(got) = ds.load_split(split) {

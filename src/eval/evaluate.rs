@@ -455,7 +455,7 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
         cfg.eval.samples = f.samples();
     }
     let cfg = &cfg;
-    let ds = crate::data::Dataset::open(a.data)?;
+    let ds = crate::data::Dataset::open_with(a.data, &cfg.data.limits)?;
     let mut clips = ds.load_split(a.split.name())?;
     let split_ids: Vec<String> = match &file {
         Some(_) => clips.iter().map(|c| c.id.clone()).collect(),

@@ -50,18 +50,29 @@ pub fn save(run: &Path, state: &TrainState, tensors: &[(String, Tensor)], keep: 
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
-    std::fs::create_dir_all(&tmp)?;
     let map: std::collections::HashMap<String, Tensor> = tensors.iter().cloned().collect();
     anyhow::ensure!(map.len() == tensors.len(), "checkpoint: duplicate tensor names");
-    let wpath = tmp.join("weights.safetensors");
-    candle_core::safetensors::save(&map, &wpath).with_context(|| format!("writing {}", wpath.display()))?;
-    std::fs::File::open(&wpath)?.sync_all()?;
-    crate::fsutil::atomic_write(&tmp.join("state.json"), serde_json::to_string_pretty(state)?.as_bytes())?;
-    if final_dir.exists() {
-        std::fs::remove_dir_all(&final_dir)?;
+    let staged = (|| -> Result<()> {
+        std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        let wpath = tmp.join("weights.safetensors");
+        write_weights(&map, &wpath)?;
+        std::fs::File::open(&wpath)?.sync_all()?;
+        crate::fsutil::atomic_write(
+            &tmp.join("state.json"),
+            serde_json::to_string_pretty(state)?.as_bytes(),
+        )?;
+        if final_dir.exists() {
+            std::fs::remove_dir_all(&final_dir)
+                .with_context(|| format!("removing the old {}", final_dir.display()))?;
+        }
+        std::fs::rename(&tmp, &final_dir)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), final_dir.display()))
+    })();
+    if staged.is_err() {
+        // A failed save (a full disk, a path in the way) leaves no temporary directory behind.
+        let _ = std::fs::remove_dir_all(&tmp);
     }
-    std::fs::rename(&tmp, &final_dir)
-        .with_context(|| format!("renaming {} to {}", tmp.display(), final_dir.display()))?;
+    staged?;
     if let Ok(d) = std::fs::File::open(&root) {
         let _ = d.sync_all();
     }
@@ -71,6 +82,12 @@ pub fn save(run: &Path, state: &TrainState, tensors: &[(String, Tensor)], keep: 
         std::fs::remove_dir_all(step_dir(run, s))?;
     }
     Ok(final_dir)
+}
+
+/// Write tensors as safetensors to `path`. The safetensors error spells out its I/O cause and
+/// also returns it as its source, so the error chain would print it twice: keep the message.
+fn write_weights(map: &std::collections::HashMap<String, Tensor>, path: &Path) -> Result<()> {
+    candle_core::safetensors::save(map, path).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
 }
 
 /// Completed checkpoint steps, oldest first (temp dirs of killed writes are ignored).
@@ -133,8 +150,13 @@ pub fn load_latest(run: &Path, device: &Device) -> Result<Option<Loaded>> {
 /// user asked for by extending it).
 const RESUMABLE_KEYS: &[&str] = &["steps", "log_every", "val_every", "checkpoint_every", "keep_checkpoints"];
 
+/// Sections that may change too: `[data.limits]` only decides which data the reader refuses (a
+/// run whose data was read computes the same steps), and runs started before it existed lack it.
+const RESUMABLE_SECTIONS: &[&str] = &["data.limits."];
+
 fn resumable(key: &str) -> bool {
     RESUMABLE_KEYS.contains(&key.rsplit('.').next().unwrap_or(key))
+        || RESUMABLE_SECTIONS.iter().any(|s| key.starts_with(s))
 }
 
 fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
@@ -151,25 +173,48 @@ fn flatten(prefix: &str, v: &toml::Value, out: &mut BTreeMap<String, String>) {
     }
 }
 
+/// One config key whose value differs between two configs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyDiff {
+    /// Dotted key, e.g. `model.decoder.hidden_size`.
+    pub key: String,
+    /// Both values as TOML, `<absent>` where a config lacks the key.
+    pub old: String,
+    pub new: String,
+}
+
+impl KeyDiff {
+    /// "`key`: `then` OLD vs now NEW", e.g. then = "checkpoint" or "init run".
+    pub fn describe(&self, then: &str) -> String {
+        format!("`{}`: {then} {} vs now {}", self.key, self.old, self.new)
+    }
+}
+
+/// Every key (flattened, sorted) whose value differs between `old` and `new`.
+pub fn config_diff(old: &toml::Value, new: &toml::Value) -> Vec<KeyDiff> {
+    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
+    flatten("", old, &mut a);
+    flatten("", new, &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    keys.into_iter()
+        .filter(|k| a.get(*k) != b.get(*k))
+        .map(|k| KeyDiff {
+            key: k.clone(),
+            old: a.get(k).cloned().unwrap_or_else(|| "<absent>".into()),
+            new: b.get(k).cloned().unwrap_or_else(|| "<absent>".into()),
+        })
+        .collect()
+}
+
 /// Refuse a checkpoint written under a different config, naming every differing key.
 pub fn check_compatible(state: &TrainState, cfg: &Config, source: &Path) -> Result<()> {
     let old: toml::Value =
         toml::from_str(&state.config).with_context(|| format!("{}: stored config", source.display()))?;
     let new = toml::Value::try_from(cfg)?;
-    let (mut a, mut b) = (BTreeMap::new(), BTreeMap::new());
-    flatten("", &old, &mut a);
-    flatten("", &new, &mut b);
-    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    let diffs: Vec<String> = keys
+    let diffs: Vec<String> = config_diff(&old, &new)
         .into_iter()
-        .filter(|k| !resumable(k) && a.get(*k) != b.get(*k))
-        .map(|k| {
-            format!(
-                "`{k}`: checkpoint {} vs now {}",
-                a.get(k).map(String::as_str).unwrap_or("<absent>"),
-                b.get(k).map(String::as_str).unwrap_or("<absent>")
-            )
-        })
+        .filter(|d| !resumable(&d.key))
+        .map(|d| d.describe("checkpoint"))
         .collect();
     if !diffs.is_empty() {
         bail!("checkpoint {} was written with a different config: {}", source.display(), diffs.join("; "));
@@ -218,6 +263,49 @@ mod tests {
         other.data.max_agents += 1;
         let msg = format!("{:#}", check_compatible(&st, &other, Path::new("ck")).unwrap_err());
         assert!(msg.contains("data.max_agents") && msg.contains("ck"), "{msg}");
+    }
+
+    /// A checkpoint written before `[data.limits]` existed (or with other limits) still resumes.
+    #[test]
+    fn data_limits_do_not_block_a_resume() {
+        let cfg = Config::default();
+        let mut old: toml::Value = toml::Value::try_from(&cfg).unwrap();
+        old["data"].as_table_mut().unwrap().remove("limits");
+        let st = TrainState { config: toml::to_string(&old).unwrap(), ..state(1, &cfg) };
+        check_compatible(&st, &cfg, Path::new("ck")).unwrap();
+        let mut wider = cfg.clone();
+        wider.data.limits.max_speed *= 2.0;
+        check_compatible(&state(1, &cfg), &wider, Path::new("ck")).unwrap();
+    }
+
+    #[test]
+    fn a_failed_save_leaves_no_temporary() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::default();
+        let t = Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap();
+        save(d.path(), &state(1, &cfg), &[("model/w".into(), t.clone())], 2).unwrap();
+        // A regular file where step 2's directory goes: the save fails after writing its temp dir.
+        std::fs::write(step_dir(d.path(), 2), b"in the way").unwrap();
+        assert!(save(d.path(), &state(2, &cfg), &[("model/w".into(), t)], 2).is_err());
+        let names: Vec<String> = std::fs::read_dir(checkpoints_dir(d.path()))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into())
+            .collect();
+        assert!(names.iter().all(|n| !n.starts_with(".tmp")), "{names:?}");
+    }
+
+    /// An I/O failure of the weights file reads once, not once per error in the chain (the
+    /// safetensors error repeats its source's message). A missing directory triggers the same
+    /// error path as a full disk.
+    #[test]
+    fn a_failed_weights_write_names_the_cause_once() {
+        let d = tempfile::tempdir().unwrap();
+        let t = Tensor::zeros(16, candle_core::DType::F32, &Device::Cpu).unwrap();
+        let map = std::collections::HashMap::from([("model/w".to_string(), t)]);
+        let path = d.path().join("missing").join("weights.safetensors");
+        let msg = format!("{:#}", write_weights(&map, &path).unwrap_err());
+        assert_eq!(msg.matches("No such file or directory").count(), 1, "{msg}");
+        assert!(msg.contains("weights.safetensors"), "{msg}");
     }
 
     #[test]
