@@ -1,48 +1,9 @@
 //! End-to-end runs of the built binary: `codebook fit` then `eval` with every baseline planner.
+mod common;
+
+use common::{eval_dataset, lcdrive, ok};
+
 use std::path::Path;
-use std::process::Command;
-
-use lcdrive::data::fixtures::toy_clip;
-use lcdrive::data::{Manifest, ShardWriter};
-
-fn write_dataset(dir: &Path) {
-    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
-    for (split, n) in [("train", 40), ("val", 12)] {
-        let clips: Vec<_> = (0..n)
-            .map(|i| {
-                let mut c = toy_clip(
-                    &format!("{split}{i}"),
-                    2.0 + (i % 7) as f32 * 2.0,
-                    (i % 5) as f32 * 0.04 - 0.08,
-                    None,
-                );
-                if i % 4 == 0 {
-                    c.map = None;
-                }
-                c.scenario = lcdrive::data::Scenario::ALL[i % 3];
-                c
-            })
-            .collect();
-        let mut w = ShardWriter::new(dir, split);
-        for ch in clips.chunks(8) {
-            w.write(ch).unwrap();
-        }
-        let (s, info) = w.finish();
-        m.splits.insert(s, info);
-    }
-    m.write(dir).unwrap();
-}
-
-fn lcdrive(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_lcdrive")).args(args).output().unwrap()
-}
-
-fn ok(args: &[&str]) -> String {
-    let o = lcdrive(args);
-    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    assert!(o.status.success(), "lcdrive {args:?} failed:\n{out}\n{err}");
-    out.into_owned()
-}
 
 fn overall(dir: &Path) -> serde_json::Value {
     let v: serde_json::Value =
@@ -54,7 +15,7 @@ fn overall(dir: &Path) -> serde_json::Value {
 fn fit_then_eval_every_baseline() {
     let t = tempfile::tempdir().unwrap();
     let (data, runs) = (t.path().join("data"), t.path().join("runs"));
-    write_dataset(&data);
+    eval_dataset(&data);
     let d = data.to_str().unwrap();
     let cb = runs.join("cb.safetensors");
     let cbs = cb.to_str().unwrap();

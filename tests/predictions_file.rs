@@ -2,57 +2,20 @@
 //! output of a planner (references through the binary, a trained latent-CoT run through the
 //! library), converted by `predictions from-export`, scores to exactly the planner's own rows; the
 //! report tables it beside them; bad files and flags are clear errors.
+mod common;
+
+use common::{eval_dataset, lcdrive, ok};
+
 use std::path::Path;
-use std::process::Command;
 
 use lcdrive::config::{Config, LwmSource};
-use lcdrive::data::fixtures::toy_clip;
-use lcdrive::data::{Manifest, ShardWriter, Split};
+use lcdrive::data::Split;
 use lcdrive::eval::evaluate::{run, EvalArgs, EvalFile, EvalPlanner};
 use lcdrive::eval::predictions::Predictions;
 use lcdrive::eval::ClipMetrics;
 use lcdrive::model::sequence::Variant;
 use lcdrive::train::stages::{run_sft, SftArgs};
 use safetensors::tensor::Dtype;
-
-fn write_dataset(dir: &Path) {
-    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
-    for (split, n) in [("train", 40), ("val", 12)] {
-        let clips: Vec<_> = (0..n)
-            .map(|i| {
-                let mut c = toy_clip(
-                    &format!("{split}{i}"),
-                    2.0 + (i % 7) as f32 * 2.0,
-                    (i % 5) as f32 * 0.04 - 0.08,
-                    None,
-                );
-                if i % 4 == 0 {
-                    c.map = None;
-                }
-                c.scenario = lcdrive::data::Scenario::ALL[i % 3];
-                c
-            })
-            .collect();
-        let mut w = ShardWriter::new(dir, split);
-        for ch in clips.chunks(8) {
-            w.write(ch).unwrap();
-        }
-        let (s, info) = w.finish();
-        m.splits.insert(s, info);
-    }
-    m.write(dir).unwrap();
-}
-
-fn lcdrive(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_lcdrive")).args(args).output().unwrap()
-}
-
-fn ok(args: &[&str]) -> String {
-    let o = lcdrive(args);
-    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
-    assert!(o.status.success(), "lcdrive {args:?} failed:\n{out}\n{err}");
-    out.into_owned()
-}
 
 fn fails(args: &[&str]) -> String {
     let o = lcdrive(args);
@@ -82,7 +45,7 @@ fn same_rows(a: &[ClipMetrics], b: &[ClipMetrics]) {
 fn exports_of_reference_planners_score_the_same_through_the_binary() {
     let t = tempfile::tempdir().unwrap();
     let (data, runs) = (t.path().join("data"), t.path().join("runs"));
-    write_dataset(&data);
+    eval_dataset(&data);
     let d = data.to_str().unwrap();
     let p = |name: &str| runs.join(name).to_str().unwrap().to_string();
     let cb = p("cb.safetensors");

@@ -1,10 +1,13 @@
-//! The toy dataset the end-to-end training tests share: 24 train / 8 val clips with cameras whose
-//! pixels depend on the motion, and a rationale per clip (for Text CoT).
+//! What the end-to-end tests share: the toy training dataset (24 train / 8 val clips with cameras
+//! whose pixels depend on the motion, and a rationale per clip, for Text CoT), the evaluation
+//! dataset, and running the built binary.
 use std::path::Path;
+use std::process::Command;
 
 use lcdrive::data::fixtures::toy_clip;
 use lcdrive::data::{Clip, Manifest, ShardWriter};
 
+#[allow(dead_code)]
 pub fn clips(prefix: &str, n: usize) -> Vec<Clip> {
     (0..n)
         .map(|i| {
@@ -29,6 +32,7 @@ pub fn clips(prefix: &str, n: usize) -> Vec<Clip> {
 }
 
 /// Train and val shards plus a manifest under `dir`.
+#[allow(dead_code)]
 pub fn dataset(dir: &Path) {
     let mut m = Manifest::new("test", 0, serde_json::json!({}), vec!["wide".into(), "tele".into()]);
     for (split, n) in [("train", 24), ("val", 8)] {
@@ -41,6 +45,7 @@ pub fn dataset(dir: &Path) {
 }
 
 /// Every value of `key` in the run's metrics.jsonl, in order.
+#[allow(dead_code)]
 pub fn losses(run: &Path, key: &str) -> Vec<f64> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
@@ -49,4 +54,50 @@ pub fn losses(run: &Path, key: &str) -> Vec<f64> {
             serde_json::from_str::<serde_json::Value>(l).unwrap().get(key).and_then(|v| v.as_f64())
         })
         .collect()
+}
+
+/// 40 train / 12 val toy clips without cameras (a quarter without a map), 3 scenarios: what the
+/// binary's codebook and evaluation tests run on.
+#[allow(dead_code)]
+pub fn eval_dataset(dir: &Path) {
+    let mut m = Manifest::new("test", 0, serde_json::json!({}), vec![]);
+    for (split, n) in [("train", 40), ("val", 12)] {
+        let clips: Vec<_> = (0..n)
+            .map(|i| {
+                let mut c = toy_clip(
+                    &format!("{split}{i}"),
+                    2.0 + (i % 7) as f32 * 2.0,
+                    (i % 5) as f32 * 0.04 - 0.08,
+                    None,
+                );
+                if i % 4 == 0 {
+                    c.map = None;
+                }
+                c.scenario = lcdrive::data::Scenario::ALL[i % 3];
+                c
+            })
+            .collect();
+        let mut w = ShardWriter::new(dir, split);
+        for ch in clips.chunks(8) {
+            w.write(ch).unwrap();
+        }
+        let (s, info) = w.finish();
+        m.splits.insert(s, info);
+    }
+    m.write(dir).unwrap();
+}
+
+/// Run the built binary.
+#[allow(dead_code)]
+pub fn lcdrive(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_lcdrive")).args(args).output().unwrap()
+}
+
+/// Run the built binary and require success; its stdout.
+#[allow(dead_code)]
+pub fn ok(args: &[&str]) -> String {
+    let o = lcdrive(args);
+    let (out, err) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "lcdrive {args:?} failed:\n{out}\n{err}");
+    out.into_owned()
 }
