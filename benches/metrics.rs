@@ -6,7 +6,7 @@
 use std::process::Command;
 use std::time::Instant;
 
-use lcdrive::config::{EgoConfig, EvalConfig};
+use lcdrive::config::{EgoBox, EvalConfig};
 use lcdrive::eval::export::Export;
 use lcdrive::eval::planner::ConstantVelocity;
 use lcdrive::eval::{evaluate, ClipTruth, Planner};
@@ -28,8 +28,8 @@ fn main() -> anyhow::Result<()> {
     let n: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(300);
     let mut clips = lcdrive::data::Dataset::open(dir.as_ref())?.load_split("val")?;
     clips.truncate(n);
-    let ego = EgoConfig::default();
-    let cfg = EvalConfig { samples: 6, batch_size: 64 };
+    let ego = EgoBox::default();
+    let cfg = EvalConfig { samples: 6, batch_size: 64, ..Default::default() };
     let planner = ConstantVelocity;
     let mut rng = lcdrive::rng::rng_for(0, "bench", 0);
     let plans: Vec<_> =

@@ -95,11 +95,12 @@ class Clip:
 
 
 def compute(data):
-    ego, t0 = data["ego"], data["t0_step"]
+    # Each clip names the ego box its metrics used (older exports: one box for all).
+    ego, t0 = data.get("ego"), data["t0_step"]
     w25, w50 = data["windows"]
     out = []
     for c in data["clips"]:
-        ref = Clip(c, ego, t0, w50)
+        ref = Clip(c, c.get("ego", ego), t0, w50)
         out.append((ref.area is not None, [ref.sample(s) for s in c["samples"]]))
     return out
 

@@ -109,13 +109,54 @@ pub struct OrientedBox {
     pub width: f64,
 }
 
-impl OrientedBox {
-    /// The ego footprint of a rear-axle pose: a box whose centre is `rear_axle_to_center` ahead.
-    pub fn ego_footprint(pose: &Pose2, length: f64, width: f64, rear_axle_to_center: f64) -> Self {
-        let (cx, cy) = pose.to_world(rear_axle_to_center, 0.0);
-        OrientedBox { cx, cy, yaw: pose.yaw, length, width }
+/// The ego vehicle's footprint relative to its rear axle, which is where its pose is. Defaults
+/// follow NAVSIM's ego box: 5.176 × 2.297 m, centre 1.461 m ahead of the rear axle.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EgoBox {
+    pub length: f64,
+    pub width: f64,
+    pub rear_axle_to_center: f64,
+}
+
+impl Default for EgoBox {
+    fn default() -> Self {
+        Self { length: 5.176, width: 2.297, rear_axle_to_center: 1.461 }
+    }
+}
+
+impl EgoBox {
+    /// The footprint at a rear-axle pose.
+    pub fn footprint(&self, pose: &Pose2) -> OrientedBox {
+        let (cx, cy) = pose.to_world(self.rear_axle_to_center, 0.0);
+        OrientedBox { cx, cy, yaw: pose.yaw, length: self.length, width: self.width }
     }
 
+    /// Distance from the rear axle to the front bumper.
+    pub fn front(&self) -> f64 {
+        self.rear_axle_to_center + self.length / 2.0
+    }
+
+    /// Whether two boxes agree to within 1 mm in every dimension (boxes read from f32 shards
+    /// carry rounding that is not a real difference).
+    pub fn same_as(&self, o: &EgoBox) -> bool {
+        (self.length - o.length).abs() <= 1e-3
+            && (self.width - o.width).abs() <= 1e-3
+            && (self.rear_axle_to_center - o.rear_axle_to_center).abs() <= 1e-3
+    }
+}
+
+impl std::fmt::Display for EgoBox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{:.3} × {:.3} m, centre {:.3} m ahead of the rear axle",
+            self.length, self.width, self.rear_axle_to_center
+        )
+    }
+}
+
+impl OrientedBox {
     /// Corners in order front-left, rear-left, rear-right, front-right (counter-clockwise).
     pub fn corners(&self) -> [(f64, f64); 4] {
         let (s, c) = self.yaw.sin_cos();
@@ -327,7 +368,11 @@ mod tests {
 
     #[test]
     fn ego_footprint_corners() {
-        let b = OrientedBox::ego_footprint(&Pose2::new(0.0, 0.0, PI / 2.0), 4.0, 2.0, 1.0);
+        let b = EgoBox { length: 4.0, width: 2.0, rear_axle_to_center: 1.0 }.footprint(&Pose2::new(
+            0.0,
+            0.0,
+            PI / 2.0,
+        ));
         let c = b.corners();
         // Centre at (0, 1); front-left corner at (−1, 3).
         assert!((b.cx).abs() < 1e-12 && (b.cy - 1.0).abs() < 1e-12);

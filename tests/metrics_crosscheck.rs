@@ -9,7 +9,7 @@
 use std::f64::consts::PI;
 use std::process::Command;
 
-use lcdrive::config::{EgoConfig, EvalConfig};
+use lcdrive::config::{EgoBox, EgoBoxRule, EvalConfig};
 use lcdrive::data::clip::*;
 use lcdrive::eval::export::Export;
 use lcdrive::eval::{evaluate, Plan, Planner};
@@ -67,7 +67,7 @@ fn f32_ring(r: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
     r.into_iter().map(|(x, y)| (x as f32 as f64, y as f32 as f64)).collect()
 }
 
-fn gen_clip(i: usize, ego: &EgoConfig) -> Clip {
+fn gen_clip(i: usize, ego: &EgoBox) -> Clip {
     let mut r = rng_for(11, "crosscheck", i as u64);
     let straight = r.random::<f64>() < 0.35;
     let v0 = r.random::<f64>() * 20.0;
@@ -188,7 +188,7 @@ fn gen_clip(i: usize, ego: &EgoConfig) -> Clip {
             // A road strip whose half-width is the expert's largest |corner y| over 5 s ± 0.1 mm
             // on straight clips (the expert itself grazes the edge), with a median hole.
             let reach = (0..WINDOW)
-                .flat_map(|k| OrientedBox::ego_footprint(&gt[k], el, ew, rac).corners())
+                .flat_map(|k| ego.footprint(&gt[k]).corners())
                 .map(|c| c.1.abs())
                 .fold(0.0, f64::max);
             let hw = if straight {
@@ -257,7 +257,7 @@ fn gen_clip(i: usize, ego: &EgoConfig) -> Clip {
         agents,
         map,
         cameras: None,
-        ego_dims: EgoDims { length: el as f32, width: ew as f32, rear_axle_to_center: rac as f32 },
+        ego_dims: *ego,
         rationale: None,
     }
 }
@@ -306,16 +306,19 @@ fn metrics_agree_with_shapely_reference() {
         eprintln!("SKIPPED: python3 with shapely + numpy not found (pip install shapely numpy)");
         return;
     }
-    // Dyadic dimensions so the exactly-touching cases are exact in floating point.
-    let ego = EgoConfig { length: 4.5, width: 2.0, rear_axle_to_center: 1.25 };
-    let clips: Vec<Clip> = (0..300).map(|i| gen_clip(i, &ego)).collect();
+    // Dyadic dimensions so the exactly-touching cases are exact in floating point. Every third
+    // clip was recorded by a larger vehicle: the metrics must use each clip's own box (the
+    // reference reads it from the export's clip).
+    let ego = EgoBox { length: 4.5, width: 2.0, rear_axle_to_center: 1.25 };
+    let truck = EgoBox { length: 6.0, width: 2.5, rear_axle_to_center: 2.0 };
+    let clips: Vec<Clip> = (0..300).map(|i| gen_clip(i, if i % 3 == 2 { &truck } else { &ego })).collect();
     for c in &clips {
         c.validate().unwrap();
     }
     let mut export = Export::default();
-    let ev =
-        evaluate(&clips, &Wander, &ego, &EvalConfig { samples: 6, batch_size: 32 }, 5, Some(&mut export))
-            .unwrap();
+    let cfg = EvalConfig { samples: 6, batch_size: 32, ego_box: EgoBoxRule::Clip };
+    let ev = evaluate(&clips, &Wander, &ego, &cfg, 5, Some(&mut export)).unwrap();
+    assert_eq!(ev.ego_box.clips_differing, 100);
     // The generated set must actually exercise what it claims to.
     let o = &ev.overall;
     assert!(o.no_map_clips > 20 && o.offroad_clips > 150, "{o:?}");

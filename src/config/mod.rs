@@ -12,6 +12,8 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+pub use crate::geometry::EgoBox;
+
 pub use backbone::{Dinov2Config, Qwen3Config, RopeParameters};
 
 /// The whole run configuration. Sections that a pipeline stage does not use keep their defaults.
@@ -27,8 +29,10 @@ pub struct Config {
     pub world: WorldConfig,
     #[serde(default)]
     pub camera: CameraConfig,
+    /// The synthetic ego's box, and the metrics' box where `eval.ego_box = "config"` (by
+    /// default the metrics use each clip's own `ego_dims`).
     #[serde(default)]
-    pub ego: EgoConfig,
+    pub ego: EgoBox,
     #[serde(default)]
     pub lwm: LwmConfig,
     #[serde(default)]
@@ -377,22 +381,6 @@ impl Default for CameraConfig {
     }
 }
 
-/// The ego footprint used by the metrics (OffRoad, Coll, Corner Dist) and by the synthetic ego.
-/// Defaults follow NAVSIM's ego box: 5.176 × 2.297 m, centre 1.461 m ahead of the rear axle.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct EgoConfig {
-    pub length: f64,
-    pub width: f64,
-    pub rear_axle_to_center: f64,
-}
-
-impl Default for EgoConfig {
-    fn default() -> Self {
-        Self { length: 5.176, width: 2.297, rear_axle_to_center: 1.461 }
-    }
-}
-
 /// The latent world model (paper App. A.1) and its encoder pretraining (`train --stage lwm`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -559,12 +547,25 @@ pub struct EvalConfig {
     pub samples: usize,
     /// Clips handed to a planner at once (model planners batch them).
     pub batch_size: usize,
+    /// Whose ego box OffRoad, Coll and Corner Dist use.
+    pub ego_box: EgoBoxRule,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { samples: 6, batch_size: 32 }
+        Self { samples: 6, batch_size: 32, ego_box: EgoBoxRule::Clip }
     }
+}
+
+/// Which ego footprint the metrics put on the predicted and logged poses.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum EgoBoxRule {
+    /// Each clip's own `ego_dims` (the vehicle that recorded it; the importer writes the real
+    /// one), so ground truth never collides because of a box that is not the car's.
+    Clip,
+    /// The `[ego]` box for every clip, e.g. to score foreign data with NAVSIM's box.
+    Config,
 }
 
 /// The Text-CoT baseline (`text` variant): its tokenizer, the rationale length, the loss weight.
@@ -632,7 +633,7 @@ impl Default for Config {
             data: DataConfig::default(),
             world: WorldConfig::default(),
             camera: CameraConfig::default(),
-            ego: EgoConfig::default(),
+            ego: EgoBox::default(),
             lwm: LwmConfig::default(),
             model: ModelConfig::default(),
             grpo: GrpoConfig::default(),
@@ -911,6 +912,16 @@ mod tests {
         let msg = format!("{err:#}");
         assert!(msg.contains("data.train_clipz"), "{msg}");
         assert!(msg.contains("t.toml"), "{msg}");
+    }
+
+    #[test]
+    fn ego_box_rule_parses_and_names_the_key() {
+        assert_eq!(Config::default().eval.ego_box, EgoBoxRule::Clip);
+        let c = Config::from_toml_str("[eval]\nego_box = \"config\"\n", "t.toml").unwrap();
+        assert_eq!(c.eval.ego_box, EgoBoxRule::Config);
+        let msg =
+            format!("{:#}", Config::from_toml_str("[eval]\nego_box = \"navsim\"\n", "t.toml").unwrap_err());
+        assert!(msg.contains("eval.ego_box") && msg.contains("clip"), "{msg}");
     }
 
     #[test]

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::DataLimits;
-use crate::geometry::{DrivableArea, OrientedBox, Pose2};
+use crate::geometry::{DrivableArea, EgoBox, OrientedBox, Pose2};
 
 /// Seconds per step.
 pub const DT: f64 = 0.1;
@@ -154,14 +154,6 @@ impl AgentTrack {
     }
 }
 
-/// Ego vehicle dimensions (m); the pose is the rear axle.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct EgoDims {
-    pub length: f32,
-    pub width: f32,
-    pub rear_axle_to_center: f32,
-}
-
 /// Camera frames, row-major `[camera, frame, height, width, rgb]`, frames oldest first.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CameraFrames {
@@ -193,7 +185,8 @@ pub struct Clip {
     /// Drivable area in rig(t0); `None` when the source has no map (OffRoad not computable).
     pub map: Option<DrivableArea>,
     pub cameras: Option<CameraFrames>,
-    pub ego_dims: EgoDims,
+    /// The recording vehicle's box (shards store it as f32).
+    pub ego_dims: EgoBox,
     /// A short English rationale naming the decisive interaction (Text-CoT baseline).
     pub rationale: Option<String>,
 }
@@ -234,7 +227,9 @@ impl Clip {
             }
         }
         let d = &self.ego_dims;
-        finite("ego_dims", [d.length, d.width, d.rear_axle_to_center].iter())?;
+        if let Some(v) = [d.length, d.width, d.rear_axle_to_center].into_iter().find(|v| !v.is_finite()) {
+            return Err(format!("ego_dims: non-finite value {v}"));
+        }
         if d.length <= 0.0 || d.width <= 0.0 {
             return Err("ego_dims: non-positive size".into());
         }
@@ -347,9 +342,9 @@ impl Clip {
             "ego_dims",
             &String::new,
             &[
-                ("length", d.length, Size),
-                ("width", d.width, Size),
-                ("rear_axle_to_center", d.rear_axle_to_center, Size),
+                ("length", d.length as f32, Size),
+                ("width", d.width as f32, Size),
+                ("rear_axle_to_center", d.rear_axle_to_center as f32, Size),
             ],
         )?;
         if let Some(m) = &self.map {

@@ -1,6 +1,6 @@
 //! Small hand-made clips for tests in every module (no simulator needed).
 use super::clip::*;
-use crate::geometry::{DrivableArea, Polygon};
+use crate::geometry::{DrivableArea, EgoBox, Polygon};
 
 /// A clip on a straight 3-lane road (y ∈ [−5.25, 5.25]) with the ego at `speed` m/s, turning
 /// at `yaw_rate` rad/s, a lead vehicle 20 m ahead and a pedestrian on the kerb.
@@ -61,7 +61,7 @@ pub fn toy_clip(id: &str, speed: f32, yaw_rate: f32, cams: Option<(usize, usize,
         agents: vec![lead, ped],
         map: Some(DrivableArea { polygons: vec![Polygon::rect(-100.0, -5.25, 300.0, 5.25)] }),
         cameras,
-        ego_dims: EgoDims { length: 5.176, width: 2.297, rear_axle_to_center: 1.461 },
+        ego_dims: EgoBox::default(),
         rationale: Some("lead vehicle 20 m ahead at the same speed, keep distance".into()),
     }
 }

@@ -8,7 +8,7 @@ pub mod inspect;
 pub mod loader;
 pub mod shard;
 
-pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, EgoDims, Scenario};
+pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, Scenario};
 pub use shard::{CameraShape, Dataset, Manifest, ShardWriter};
 
 /// The dataset splits a command reads.

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use super::clip::*;
 use crate::config::DataLimits;
 use crate::fsutil::sha256_hex;
-use crate::geometry::{DrivableArea, Polygon};
+use crate::geometry::{DrivableArea, EgoBox, Polygon};
 
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -199,7 +199,7 @@ pub fn encode_shard(split: &str, clips: &[Clip]) -> Result<Vec<u8>> {
             format!("{k}.ego_dims"),
             Dtype::F32,
             vec![3],
-            f32_bytes([d.length, d.width, d.rear_axle_to_center]),
+            f32_bytes([d.length as f32, d.width as f32, d.rear_axle_to_center as f32]),
         ));
         if let Some(m) = &c.map {
             let mut verts = Vec::new();
@@ -409,11 +409,21 @@ fn decode_clip(st: &SafeTensors, key: &str, m: &ClipMeta) -> Result<Clip, String
         agents,
         map,
         cameras,
-        ego_dims: EgoDims { length: dims[0], width: dims[1], rear_axle_to_center: dims[2] },
+        ego_dims: EgoBox {
+            length: decimal(dims[0]),
+            width: decimal(dims[1]),
+            rear_axle_to_center: decimal(dims[2]),
+        },
         rationale: m.rationale.clone(),
     };
     clip.validate()?;
     Ok(clip)
+}
+
+/// An f32 size as the f64 whose shortest decimal it is: a box written from the config's 5.176 m
+/// reads back as 5.176, not 5.1760001182556, so it equals the box it was written from.
+fn decimal(v: f32) -> f64 {
+    v.to_string().parse().expect("an f32's decimal form parses as f64")
 }
 
 /// The tensors a clip stores: always, with a map, with camera frames.
@@ -573,6 +583,8 @@ mod tests {
         b.map = None;
         b.rationale = None;
         b.agents.clear();
+        // Recorded by another car: its box must read back as written, not f32-rounded.
+        b.ego_dims = EgoBox { length: 4.8, width: 1.95, rear_axle_to_center: 1.35 };
         let c = toy_clip("c", 0.0, 0.0, Some((1, 8, 8)));
         vec![a, b, c]
     }

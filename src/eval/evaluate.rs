@@ -21,7 +21,7 @@ use super::planner::{Plan, Planner};
 use super::predictions::{FilePlanner, PredictionsSource};
 use super::reasoning::{self, Reasoning, ReasoningSummary};
 use crate::config::LwmSource;
-use crate::config::{Config, EgoConfig, EvalConfig};
+use crate::config::{Config, EgoBox, EgoBoxRule, EvalConfig};
 use crate::data::clip::{Clip, Scenario, FUT};
 use crate::data::Split;
 use crate::eval::planner::PlannerKind;
@@ -51,6 +51,36 @@ pub struct ClipMetrics {
     pub reasoning: Option<Reasoning>,
     #[serde(default, skip_serializing_if = "serde_json::Map::is_empty")]
     pub extras: serde_json::Map<String, serde_json::Value>,
+    /// The clip's own ego box differs from `[ego]` (by more than 1 mm).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub ego_box_differs: bool,
+}
+
+/// Which ego box the metrics put on the poses, and how many clips' own boxes differ from `[ego]`.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct EgoBoxUse {
+    pub rule: EgoBoxRule,
+    /// The `[ego]` box: the metrics' box for every clip when `rule` is `config`.
+    pub config: EgoBox,
+    /// Clips whose own `ego_dims` differ from `[ego]`.
+    pub clips_differing: usize,
+}
+
+impl EgoBoxUse {
+    /// One sentence for the tables' notes, over `clips` clips.
+    pub fn describe(&self, clips: usize) -> String {
+        let (k, c) = (self.clips_differing, self.config);
+        match (self.rule, k) {
+            (EgoBoxRule::Clip, 0) => format!("ego box: each clip's own, all equal to `[ego]` ({c})"),
+            (EgoBoxRule::Clip, _) => {
+                format!("ego box: each clip's own; {k} of {clips} clips differ from `[ego]` ({c})")
+            }
+            (EgoBoxRule::Config, _) => format!(
+                "ego box: `[ego]` ({c}) for every clip (`eval.ego_box = \"config\"`); {k} of {clips} \
+                 clips' own boxes differ from it"
+            ),
+        }
+    }
 }
 
 impl ClipMetrics {
@@ -74,6 +104,7 @@ impl ClipMetrics {
             sample_ade: s.iter().map(|m| m.ade).collect(),
             reasoning: None,
             extras: Default::default(),
+            ego_box_differs: false,
         }
     }
 }
@@ -136,7 +167,7 @@ pub struct Evaluation {
     pub planner: String,
     pub samples: usize,
     pub seed: u64,
-    pub ego: EgoConfig,
+    pub ego_box: EgoBoxUse,
     pub overall: Summary,
     /// In the paper's Table 2 row order; scenarios without clips are left out.
     pub per_scenario: Vec<ScenarioSummary>,
@@ -147,12 +178,12 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
-    /// Summaries (overall, per scenario, reasoning) recomputed from `clips`.
+    /// Summaries (overall, per scenario, reasoning, the ego-box count) recomputed from `rows`.
     pub fn from_rows(
         planner: String,
         samples: usize,
         seed: u64,
-        ego: EgoConfig,
+        ego_box: EgoBoxUse,
         rows: Vec<ClipMetrics>,
     ) -> Result<Self> {
         let per_scenario = Scenario::ALL
@@ -168,7 +199,10 @@ impl Evaluation {
             planner,
             samples,
             seed,
-            ego,
+            ego_box: EgoBoxUse {
+                clips_differing: rows.iter().filter(|r| r.ego_box_differs).count(),
+                ..ego_box
+            },
             overall: Summary::of(&rows),
             per_scenario,
             reasoning,
@@ -196,12 +230,14 @@ fn check_plan(plan: &Plan, samples: usize, planner: &str, clip: &Clip) -> Result
     Ok(())
 }
 
-/// Evaluate `planner` on `clips`. Clip i's RNG is `rng_for(seed, "eval", i)`. When `export` is
-/// given, every clip, its plan and its per-sample metrics are added to it (the cross-check input).
+/// Evaluate `planner` on `clips`. Clip i's RNG is `rng_for(seed, "eval", i)`. `ego` is the
+/// `[ego]` box; `cfg.ego_box` says whether the metrics use it or each clip's own. When `export`
+/// is given, every clip, its plan and its per-sample metrics are added to it (the cross-check
+/// input).
 pub fn evaluate(
     clips: &[Clip],
     planner: &dyn Planner,
-    ego: &EgoConfig,
+    ego: &EgoBox,
     cfg: &EvalConfig,
     seed: u64,
     export: Option<&mut Export>,
@@ -216,7 +252,7 @@ pub fn evaluate_at(
     clips: &[Clip],
     index: &[usize],
     planner: &dyn Planner,
-    ego: &EgoConfig,
+    ego: &EgoBox,
     cfg: &EvalConfig,
     seed: u64,
     mut export: Option<&mut Export>,
@@ -239,6 +275,10 @@ pub fn evaluate_at(
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     pb.set_message(format!("eval {name}"));
+    let metrics_box = |c: &Clip| match cfg.ego_box {
+        EgoBoxRule::Clip => c.ego_dims,
+        EgoBoxRule::Config => *ego,
+    };
     let mut rows = Vec::with_capacity(clips.len());
     for (chunk, idx) in clips.chunks(cfg.batch_size).zip(index.chunks(cfg.batch_size)) {
         let mut rngs: Vec<_> = idx.iter().map(|&i| crate::rng::rng_for(seed, "eval", i as u64)).collect();
@@ -255,7 +295,7 @@ pub fn evaluate_at(
             .par_iter()
             .zip(plans.par_iter())
             .map(|(c, p)| {
-                let t = ClipTruth::new(c, ego);
+                let t = ClipTruth::new(c, &metrics_box(c));
                 let s = p.trajectories.iter().map(|tr| t.sample(tr)).collect();
                 let r = clip_reasoning(p, &t.gt).with_context(|| format!("planner {name}, clip {}", c.id))?;
                 Ok((t.has_map(), s, r))
@@ -264,8 +304,9 @@ pub fn evaluate_at(
         for (((c, p), &i), sc) in chunk.iter().zip(plans).zip(idx).zip(scored) {
             let (has_map, s, r) = sc?;
             let mut row = ClipMetrics::from_samples(c, has_map, &s);
+            row.ego_box_differs = !c.ego_dims.same_as(ego);
             if let Some(e) = export.as_deref_mut() {
-                e.push(c, &p, &s, ego);
+                e.push(c, &p, &s, &metrics_box(c));
             }
             row.index = i;
             row.reasoning = r;
@@ -275,7 +316,8 @@ pub fn evaluate_at(
         pb.inc(chunk.len() as u64);
     }
     pb.finish_and_clear();
-    Evaluation::from_rows(name, cfg.samples, seed, *ego, rows)
+    let ego_box = EgoBoxUse { rule: cfg.ego_box, config: *ego, clips_differing: 0 };
+    Evaluation::from_rows(name, cfg.samples, seed, ego_box, rows)
 }
 
 /// The App.-B analysis of a plan with proposals (mean over its samples).
@@ -391,7 +433,7 @@ pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
     }
     let f0 = files.swap_remove(0);
     let text = crate::eval::text::TextEval::of(&rows)?;
-    let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, rows)?;
+    let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego_box, rows)?;
     Ok(EvalFile { shard: None, cost, text, eval, ..f0 })
 }
 
@@ -492,6 +534,9 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     let t = std::time::Instant::now();
     let ev = evaluate_at(&clips, &index, planner, &cfg.ego, &cfg.eval, cfg.seed, export.as_mut())?;
     let secs = t.elapsed().as_secs_f64();
+    if ev.ego_box.clips_differing > 0 {
+        eprintln!("warning: {}", ev.ego_box.describe(ev.overall.clips));
+    }
     if let (Some(e), Some(p)) = (export, a.export) {
         e.write(p, Some(&ev.overall))?;
     }
@@ -573,6 +618,41 @@ mod tests {
         }
     }
 
+    /// Foreign data recorded by a 5 × 2 m car passing a parked car 0.1 m away: scored with the
+    /// clip's own box the logged drive is collision-free; with NAVSIM's 2.297 m wide `[ego]` box
+    /// (`eval.ego_box = "config"`) the same drive "collides", and both say which box they used.
+    #[test]
+    fn metrics_use_the_clips_own_ego_box() {
+        let mut c = toy_clip("small", 10.0, 0.0, None);
+        c.ego_dims = EgoBox { length: 5.0, width: 2.0, rear_axle_to_center: 1.3 };
+        let parked = [30.0, 1.0 + 0.95 + 0.1, 0.0, 4.5, 1.9, 0.0, 0.0];
+        c.agents.push(crate::data::AgentTrack {
+            class: crate::data::AgentClass::Vehicle,
+            states: vec![parked; crate::data::clip::STEPS],
+            valid: vec![true; crate::data::clip::STEPS],
+        });
+        let ego = EgoBox::default();
+        let own_cfg = EvalConfig { samples: 1, batch_size: 1, ego_box: EgoBoxRule::Clip };
+        let own = evaluate(std::slice::from_ref(&c), &GroundTruth, &ego, &own_cfg, 0, None).unwrap();
+        assert_eq!((own.overall.coll_2_5, own.overall.coll_5_0), (0.0, 0.0));
+        assert_eq!(own.ego_box.clips_differing, 1);
+        assert!(own.clips[0].ego_box_differs);
+        assert!(
+            own.ego_box.describe(1).contains("each clip's own; 1 of 1 clips differ"),
+            "{}",
+            own.ego_box.describe(1)
+        );
+        let cfg = EvalConfig { ego_box: EgoBoxRule::Config, ..own_cfg };
+        let forced = evaluate(std::slice::from_ref(&c), &GroundTruth, &ego, &cfg, 0, None).unwrap();
+        assert_eq!(forced.overall.coll_5_0, 100.0);
+        assert!(forced.ego_box.describe(1).contains("for every clip"));
+        // A clip recorded with the `[ego]` box does not count as differing.
+        let navsim =
+            evaluate(&[toy_clip("n", 10.0, 0.0, None)], &GroundTruth, &ego, &own_cfg, 0, None).unwrap();
+        assert_eq!(navsim.ego_box.clips_differing, 0);
+        assert!(navsim.ego_box.describe(1).contains("all equal to `[ego]`"));
+    }
+
     fn clips() -> Vec<Clip> {
         let mut v: Vec<Clip> =
             (0..7).map(|i| toy_clip(&format!("c{i}"), 4.0 + i as f32, 0.0, None)).collect();
@@ -584,8 +664,8 @@ mod tests {
     #[test]
     fn gt_and_sample_fractions() {
         let clips = clips();
-        let cfg = EvalConfig { samples: 6, batch_size: 3 };
-        let ego = EgoConfig::default();
+        let cfg = EvalConfig { samples: 6, batch_size: 3, ..Default::default() };
+        let ego = EgoBox::default();
         let gt = evaluate(&clips, &GroundTruth, &ego, &cfg, 0, None).unwrap();
         assert_eq!(gt.overall.ade, 0.0);
         assert_eq!(gt.overall.offroad_2_5, Some(0.0));
@@ -598,7 +678,15 @@ mod tests {
         assert!(j.clips[3].offroad_2_5.is_none());
         assert!((j.overall.ade - 1.5).abs() < 1e-3 && j.overall.min_ade < 1e-3);
         // Same seed ⇒ same result regardless of batching; another seed differs.
-        let j2 = evaluate(&clips, &Jitter, &ego, &EvalConfig { samples: 6, batch_size: 7 }, 0, None).unwrap();
+        let j2 = evaluate(
+            &clips,
+            &Jitter,
+            &ego,
+            &EvalConfig { samples: 6, batch_size: 7, ..Default::default() },
+            0,
+            None,
+        )
+        .unwrap();
         assert_eq!(j, j2);
         let j3 = evaluate(&clips, &Jitter, &ego, &cfg, 1, None).unwrap();
         assert_ne!(j.overall.ade, j3.overall.ade);
@@ -620,8 +708,7 @@ mod tests {
                 })
             }
         }
-        let e =
-            evaluate(&clips(), &Short, &EgoConfig::default(), &EvalConfig::default(), 0, None).unwrap_err();
+        let e = evaluate(&clips(), &Short, &EgoBox::default(), &EvalConfig::default(), 0, None).unwrap_err();
         assert!(e.to_string().contains("clip c0") && e.to_string().contains("10 poses"), "{e}");
     }
 }

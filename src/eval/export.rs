@@ -13,14 +13,13 @@ use serde_json::{json, Value};
 
 use super::metrics::SampleMetrics;
 use super::planner::Plan;
-use crate::config::EgoConfig;
+use crate::config::EgoBox;
 use crate::data::clip::Clip;
 
 pub const FORMAT: &str = "lcdrive-metrics-export/1";
 
 #[derive(Debug, Default)]
 pub struct Export {
-    ego: Option<EgoConfig>,
     planner: Option<String>,
     clips: Vec<Value>,
 }
@@ -31,8 +30,8 @@ impl Export {
         self.planner = Some(name.to_string());
     }
 
-    pub fn push(&mut self, clip: &Clip, plan: &Plan, s: &[SampleMetrics], ego: &EgoConfig) {
-        self.ego = Some(*ego);
+    /// Add a clip scored with the ego box `ego`.
+    pub fn push(&mut self, clip: &Clip, plan: &Plan, s: &[SampleMetrics], ego: &EgoBox) {
         let agents: Vec<Value> = clip
             .agents
             .iter()
@@ -54,6 +53,7 @@ impl Export {
         let mut v = json!({
             "id": clip.id,
             "scenario": clip.scenario.name(),
+            "ego": {"length": ego.length, "width": ego.width, "rear_axle_to_center": ego.rear_axle_to_center},
             "gt": traj(&clip.future_poses()),
             "agents": agents,
             "map": map,
@@ -86,11 +86,9 @@ impl Export {
 
     /// Write the export, with `overall` (this crate's summary) for the reference to compare.
     pub fn write(&self, path: &Path, overall: Option<&super::Summary>) -> Result<()> {
-        let e = self.ego.unwrap_or_default();
         let v = json!({
             "format": FORMAT,
             "planner": self.planner,
-            "ego": {"length": e.length, "width": e.width, "rear_axle_to_center": e.rear_axle_to_center},
             "t0_step": crate::data::clip::T0,
             "windows": [super::metrics::WINDOW_2_5, super::metrics::WINDOW_5_0],
             "overall": overall,

@@ -14,8 +14,8 @@
 //! Each check is computed once as the first violating step, so both windows come from one pass.
 use serde::{Deserialize, Serialize};
 
-use crate::config::EgoConfig;
 use crate::data::clip::{Clip, FUT, T0};
+use crate::geometry::EgoBox;
 use crate::geometry::{DrivableArea, OrientedBox, Polygon, Pose2};
 
 /// Future steps in the 2.5 s and 5.0 s windows.
@@ -66,15 +66,15 @@ pub struct ClipTruth<'a> {
     /// Counted agent boxes at future steps 1..=50 (index step − 1).
     agents: Vec<Vec<OrientedBox>>,
     map: Option<AreaIndex<'a>>,
-    ego: EgoConfig,
+    ego: EgoBox,
     /// Agents ignored because they overlap the ego at t0.
     pub ignored_agents: Vec<usize>,
 }
 
 impl<'a> ClipTruth<'a> {
-    pub fn new(clip: &'a Clip, ego: &EgoConfig) -> Self {
+    pub fn new(clip: &'a Clip, ego: &EgoBox) -> Self {
         let gt = clip.future_poses();
-        let fp = |p: &Pose2| OrientedBox::ego_footprint(p, ego.length, ego.width, ego.rear_axle_to_center);
+        let fp = |p: &Pose2| ego.footprint(p);
         let gt_corners = gt.iter().map(|p| fp(p).corners()).collect();
         let ego_t0 = fp(&Pose2::IDENTITY);
         let ignored_agents: Vec<usize> = clip
@@ -111,8 +111,7 @@ impl<'a> ClipTruth<'a> {
     /// Metrics of one predicted trajectory (64 poses in rig(t0)).
     pub fn sample(&self, pred: &[Pose2]) -> SampleMetrics {
         debug_assert_eq!(pred.len(), FUT);
-        let e = &self.ego;
-        let fp = |p: &Pose2| OrientedBox::ego_footprint(p, e.length, e.width, e.rear_axle_to_center);
+        let fp = |p: &Pose2| self.ego.footprint(p);
         let ade = crate::geometry::ade(pred, &self.gt);
         let mut corner = 0.0;
         for (i, p) in pred.iter().enumerate() {
@@ -151,8 +150,8 @@ mod tests {
     use super::*;
     use crate::data::fixtures::toy_clip;
 
-    fn ego() -> EgoConfig {
-        EgoConfig::default()
+    fn ego() -> EgoBox {
+        EgoBox::default()
     }
 
     #[test]

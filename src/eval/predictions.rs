@@ -492,7 +492,7 @@ pub fn run_from_export(export: &Path, out: &Path, name: Option<&str>) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{EgoConfig, EvalConfig};
+    use crate::config::{EgoBox, EvalConfig};
     use crate::data::fixtures::toy_clip;
     use crate::eval::evaluate::evaluate;
     use crate::eval::export::Export;
@@ -626,8 +626,8 @@ mod tests {
 
     #[test]
     fn export_round_trips_to_the_same_rows() {
-        let (cs, ego) = (clips(), EgoConfig::default());
-        let cfg = EvalConfig { samples: 4, batch_size: 2 };
+        let (cs, ego) = (clips(), EgoBox::default());
+        let cfg = EvalConfig { samples: 4, batch_size: 2, ..Default::default() };
         let mut ex = Export::default();
         let ev = evaluate(&cs, &Wobble, &ego, &cfg, 3, Some(&mut ex)).unwrap();
         let d = tempfile::tempdir().unwrap();

@@ -77,13 +77,13 @@ pub fn table2(cols: &[&Evaluation]) -> String {
 pub fn tables(evals: &[&Evaluation]) -> String {
     let rows: Vec<(&str, &Summary)> = evals.iter().map(|e| (e.planner.as_str(), &e.overall)).collect();
     let mut s = String::new();
-    let first = evals.first().map(|e| (e.samples, e.overall.clips, e.ego));
+    let first = evals.first().map(|e| (e.samples, e.overall.clips, e.ego_box));
     if let Some((samples, clips, ego)) = first {
         let _ = writeln!(
             s,
             "Table 1 — {clips} clips × {samples} samples; rates in % (mean over clips of the fraction of samples); \
-             ego box {:.3} × {:.3} m, centre {:.3} m ahead of the rear axle; Corner Dist: LCDrive's mean over 64 steps × 4 corners.\n",
-            ego.length, ego.width, ego.rear_axle_to_center
+             {}; Corner Dist: LCDrive's mean over 64 steps × 4 corners.\n",
+            ego.describe(clips)
         );
     }
     s.push_str(&table1(&rows));

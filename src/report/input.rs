@@ -69,7 +69,7 @@ pub struct EvalInput {
     pub planner: String,
     pub samples: usize,
     pub seed: u64,
-    pub ego: crate::config::EgoConfig,
+    pub ego_box: crate::eval::EgoBoxUse,
     pub model: Option<ModelInfo>,
     shard: Option<ShardInfo>,
     pub cost: Option<CostInfo>,
@@ -123,7 +123,7 @@ impl EvalInput {
             planner: required(&v, "planner", path)?,
             samples: required(&v, "samples", path)?,
             seed: required(&v, "seed", path)?,
-            ego: required(&v, "ego", path)?,
+            ego_box: required(&v, "ego_box", path)?,
             model: field(&v, "model", path)?,
             shard: field(&v, "shard", path)?,
             cost: field(&v, "cost", path)?,
@@ -213,8 +213,14 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             cost,
             config: first.config.clone(),
             text: crate::eval::text::TextEval::of(&rows).with_context(|| names(&g))?,
-            eval: Evaluation::from_rows(first.planner.clone(), first.samples, first.seed, first.ego, rows)
-                .with_context(|| names(&g))?,
+            eval: Evaluation::from_rows(
+                first.planner.clone(),
+                first.samples,
+                first.seed,
+                first.ego_box,
+                rows,
+            )
+            .with_context(|| names(&g))?,
         });
     }
     Ok(out)

@@ -452,14 +452,13 @@ pub fn results_md(
             m.eval.overall.clips,
             m.eval.samples
         );
-        let e = m.eval.ego;
         let _ = writeln!(
             s,
-            "Ego box {:.3} × {:.3} m, centre {:.3} m ahead of the rear axle. `*`: GT LWM tokens \
+            "{}. `*`: GT LWM tokens \
              (encoded from ground-truth boxes along the model's own proposals). The paper's numbers \
              (PhysicalAI-AV, a 0.5 B model trained on 87 h) are shown for orientation only: this is the \
              embedded synthetic benchmark at laptop scale.\n",
-            e.length, e.width, e.rear_axle_to_center
+            capitalise(&m.eval.ego_box.describe(m.eval.overall.clips))
         );
     }
     if let Some(t) = timings {
@@ -547,4 +546,10 @@ mod relative_tests {
         // Outside the root: as given.
         assert_eq!(relative_to(&run, &cwd), run.display().to_string());
     }
+}
+
+/// `s` with its first letter upper-case (a sentence from a clause).
+fn capitalise(s: &str) -> String {
+    let mut c = s.chars();
+    c.next().map(|f| f.to_uppercase().chain(c).collect()).unwrap_or_default()
 }

@@ -144,13 +144,7 @@ pub fn bev_plot(clip: &Clip, overlays: &[Trajectory], w: usize, h: usize) -> (Ca
             .collect();
         c.polyline(&pts, 2.0, o.color);
     }
-    let d = &clip.ego_dims;
-    let ego = OrientedBox::ego_footprint(
-        &Pose2::IDENTITY,
-        d.length as f64,
-        d.width as f64,
-        d.rear_axle_to_center as f64,
-    );
+    let ego = clip.ego_dims.footprint(&Pose2::IDENTITY);
     draw_box(&mut c, &f, &ego, EGO);
     legend(&mut c, &f, overlays);
     (c, f)

@@ -28,12 +28,11 @@ pub fn ego_speeds(c: &Clip) -> Vec<f64> {
 }
 
 fn ego_box(c: &Clip, p: &Pose2) -> OrientedBox {
-    let d = c.ego_dims;
-    OrientedBox::ego_footprint(p, d.length as f64, d.width as f64, d.rear_axle_to_center as f64)
+    c.ego_dims.footprint(p)
 }
 
 fn front(c: &Clip) -> f64 {
-    (c.ego_dims.rear_axle_to_center + c.ego_dims.length / 2.0) as f64
+    c.ego_dims.front()
 }
 
 /// Future steps whose ego footprint is fully on the drivable area, out of those checked
@@ -206,7 +205,7 @@ pub fn defining_event(c: &Clip) -> Result<(), String> {
             let mut path: Vec<(f64, f64)> = p[T0..].iter().map(|q| (q.x, q.y)).collect();
             let last = p[STEPS - 1];
             path.push(last.to_world(40.0, 0.0));
-            let half = c.ego_dims.width as f64 / 2.0;
+            let half = c.ego_dims.width / 2.0;
             for a in
                 c.agents.iter().filter(|a| matches!(a.class, AgentClass::Pedestrian | AgentClass::Cyclist))
             {

@@ -6,8 +6,8 @@
 
 use rand::Rng as _;
 
-use crate::config::EgoConfig;
 use crate::data::AgentClass;
+use crate::geometry::EgoBox;
 use crate::geometry::Pose2;
 use crate::rng::Rng;
 use crate::world::agents::{
@@ -74,7 +74,7 @@ pub struct Ego {
     pub a: f64,
     pub style: DriverStyle,
     pub plan: Plan,
-    pub dims: EgoConfig,
+    pub dims: EgoBox,
     /// Until this time the ego rolls on at constant speed without reacting, so that scripted
     /// scenes meet it where the script placed it at t0 (the recorded window starts after).
     pub blind_until: f64,
@@ -88,7 +88,7 @@ impl Ego {
         v: f64,
         style: DriverStyle,
         plan: Plan,
-        dims: EgoConfig,
+        dims: EgoBox,
     ) -> Self {
         Ego {
             path,
@@ -124,12 +124,7 @@ impl Ego {
     /// The ego as others see it (index 0 of the snapshot).
     pub fn obs(&self, road: &Road) -> Obs {
         let p = self.pose(road);
-        let bx = crate::geometry::OrientedBox::ego_footprint(
-            &p,
-            self.dims.length,
-            self.dims.width,
-            self.dims.rear_axle_to_center,
-        );
+        let bx = self.dims.footprint(&p);
         let h = road.paths[self.path].heading(self.s);
         Obs {
             bx,

@@ -320,7 +320,7 @@ fn stop_for_vehicle(cx: &mut Ctx) -> Setup {
     let v = road.speed_limit * cx.rng.random_range(0.8..0.95);
     let mut ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
     ego.v = v;
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     cx.keep.push(Keep { d, s0: -30.0, s1: 150.0 });
     let key;
     let text;
@@ -398,7 +398,7 @@ fn speed_control(cx: &mut Ctx) -> Setup {
     let to = if lane + 1 < nf { road.lanes[0][lane + 1] } else { road.lanes[0][lane - 1] };
     let v_slow = road.speed_limit * cx.rng.random_range(0.4..0.6);
     let ego = ego_on(cx, &road, lane, 0.0, v_slow, Plan::Keep);
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let gap = 3.0 + v_slow * ego.style.headway + cx.rng.random_range(0.0..4.0);
     let mut lead = vehicle(cx.rng, 0, 0.0, d, v_slow, v_slow, false);
     let s_lead = front + gap + lead.length / 2.0;
@@ -428,7 +428,7 @@ fn nudge_static(cx: &mut Ctx) -> Setup {
     let lane = road.lanes[0].len() - 1;
     let v = road.speed_limit * 0.9;
     let ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let w = road.lane_width;
     let look = (2.6 * v).max(22.0);
     let dist = look + cx.rng.random_range(4.0..4.0 + 1.2 * v);
@@ -482,7 +482,7 @@ fn nudge_static(cx: &mut Ctx) -> Setup {
 fn ego_at_junction(cx: &mut Ctx, road: &Road, movement: Movement, lane: usize, gap: f64, v: f64) -> Ego {
     let c = road.connector(0, movement, lane).expect("connector exists");
     let stop = road.stop_lines.iter().find(|s| s.path == c.path).expect("stop line").s;
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let s_t0 = stop - front - gap;
     let style = cx.style();
     Ego::new(c.path, cx.back(s_t0, v), 0.0, v, style, Plan::Keep, cx.cfg.ego)
@@ -612,7 +612,7 @@ fn vru(cx: &mut Ctx) -> Setup {
     let lane = cx.rng.random_range(0..nf);
     let v = road.speed_limit * 0.9;
     let ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let cyclist = cx.rng.random_bool(0.3);
     let speed = if cyclist { cx.rng.random_range(3.0..5.0) } else { cx.rng.random_range(1.1..1.7) };
     // The VRU steps into our lane at t_enter, a comfortable stopping distance ahead of us.
@@ -647,7 +647,7 @@ fn lead_following(cx: &mut Ctx) -> Setup {
     let d = road.lanes[0][lane];
     let v_lead = road.speed_limit * cx.rng.random_range(0.6..0.85);
     let ego = ego_on(cx, &road, lane, 0.0, v_lead, Plan::Keep);
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let gap = 2.5 + v_lead * ego.style.headway + cx.rng.random_range(0.0..5.0);
     let mut lead = vehicle(cx.rng, 0, 0.0, d, v_lead, v_lead, true);
     let s_lead = front + gap + lead.length / 2.0;
@@ -724,7 +724,7 @@ fn nudge_moving(cx: &mut Ctx) -> Setup {
     let d = road.lanes[0][lane];
     let v = road.speed_limit * 0.9;
     let ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let w = road.lane_width;
     let cyclist = cx.rng.random_bool(0.7);
     let speed = if cyclist { cx.rng.random_range(3.0..5.5) } else { cx.rng.random_range(1.0..1.6) };
@@ -827,7 +827,7 @@ fn cut_in(cx: &mut Ctx) -> Setup {
         lane + 1
     };
     let df = road.lanes[0][from];
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let vc = v * cx.rng.random_range(0.85..1.0);
     let gap = cx.rng.random_range(7.0..18.0) + 0.3 * v;
     let mut c = vehicle(cx.rng, 0, 0.0, df, vc, vc, false);
@@ -873,7 +873,7 @@ fn lane_change(cx: &mut Ctx) -> Setup {
     let v = road.speed_limit * 0.85;
     let t_lc = cx.t0 + cx.rng.random_range(0.2..1.4);
     let ego = ego_on(cx, &road, lane, 0.0, v, Plan::LaneChange { t: t_lc, to: dt });
-    let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
+    let front = cx.cfg.ego.front();
     let overtake = cx.rng.random_bool(0.6);
     let mut key = None;
     if overtake {

@@ -221,7 +221,6 @@ pub fn to_clip(
     let map = DrivableArea {
         polygons: world.road.area.polygons.iter().map(|p| p.map(|x, y| inv.to_world(x, y))).collect(),
     };
-    let e = cfg.ego;
     Clip {
         id,
         scenario,
@@ -230,11 +229,7 @@ pub fn to_clip(
         agents,
         map: Some(map),
         cameras: None,
-        ego_dims: EgoDims {
-            length: e.length as f32,
-            width: e.width as f32,
-            rear_axle_to_center: e.rear_axle_to_center as f32,
-        },
+        ego_dims: cfg.ego,
         rationale,
     }
 }

@@ -123,7 +123,7 @@ fn fill_rationale(
     cfg: &Config,
 ) -> String {
     let f = &frames[T0];
-    let front = cfg.ego.rear_axle_to_center + cfg.ego.length / 2.0;
+    let front = cfg.ego.front();
     let mut text = template.to_string();
     if let Some(k) = key {
         let (p, _, _) = f.agents[k];
