@@ -9,8 +9,18 @@ pub(crate) const PAR_MIN: usize = 1 << 15;
 /// Query rows per attention block; causal blocks stop at their last visible key.
 pub(crate) const Q_BLOCK: usize = 64;
 
+static COMPOSITE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Send every op down its reference composition of candle ops, the path it takes off the CPU
+/// or in another dtype, so that path can be checked on a machine without a GPU.
+pub fn set_composite_only(on: bool) {
+    COMPOSITE_ONLY.store(on, std::sync::atomic::Ordering::SeqCst);
+}
+
 pub(crate) fn fused(t: &Tensor) -> bool {
-    t.device().is_cpu() && t.dtype() == DType::F32
+    t.device().is_cpu()
+        && t.dtype() == DType::F32
+        && !COMPOSITE_ONLY.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {

@@ -33,7 +33,7 @@ pub mod rope;
 mod tests;
 
 pub use attention::{attention, attention_reference, qkv_attention, qkv_attention_reference};
-pub use kernel::keep_freed_memory;
+pub use kernel::{keep_freed_memory, set_composite_only};
 pub use linear::{linear, linear_reference, Linear};
 pub use loss::{cross_entropy, cross_entropy_reference};
 pub use mlp::{gelu, silu_mul, silu_mul_reference, swiglu_mlp, swiglu_mlp_reference};
