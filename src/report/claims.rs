@@ -2,12 +2,16 @@
 //! hold, or cannot be evaluated (and why), with the figures that decide it.
 use std::fmt::Write as _;
 
-use super::{reasoning_tokens, Results, Row, RowKind, Stat, Table1Row};
+use super::bootstrap::{self, Interval};
+use super::{reasoning_tokens, Results, Row, RowKind, Table1Row};
 
+/// A claim about a difference holds when the 95 % interval of the difference excludes 0 in the
+/// claimed direction, fails when it excludes 0 in the other, and is inconclusive otherwise.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Verdict {
     Holds,
-    DoesNotHold,
+    Fails,
+    Inconclusive,
     NotEvaluated,
 }
 
@@ -15,15 +19,32 @@ impl Verdict {
     pub fn word(self) -> &'static str {
         match self {
             Verdict::Holds => "holds",
-            Verdict::DoesNotHold => "does not hold",
+            Verdict::Fails => "fails",
+            Verdict::Inconclusive => "inconclusive",
             Verdict::NotEvaluated => "not evaluated",
         }
     }
-    fn of(b: bool) -> Self {
-        if b {
+
+    /// The verdict on "the difference `d` is negative".
+    fn negative(d: &Interval) -> Self {
+        if d.hi < 0.0 {
+            Verdict::Holds
+        } else if d.lo > 0.0 {
+            Verdict::Fails
+        } else {
+            Verdict::Inconclusive
+        }
+    }
+
+    /// Several differences claimed together: all hold → holds, any fails → fails.
+    fn all(vs: impl IntoIterator<Item = Verdict>) -> Self {
+        let vs: Vec<Verdict> = vs.into_iter().collect();
+        if vs.contains(&Verdict::Fails) {
+            Verdict::Fails
+        } else if !vs.is_empty() && vs.iter().all(|v| *v == Verdict::Holds) {
             Verdict::Holds
         } else {
-            Verdict::DoesNotHold
+            Verdict::Inconclusive
         }
     }
 }
@@ -43,43 +64,33 @@ fn missing(res: &Results, rows: &[Table1Row]) -> Option<String> {
     (!m.is_empty()).then(|| format!("rows not evaluated: {}", m.join(", ")))
 }
 
-/// Whether `a` < `b` is beyond the seeds' spread: the gap exceeds the larger s.d. (only
-/// meaningful with ≥ 2 seeds on a side).
-fn spread_note(a: &Stat, b: &Stat) -> String {
-    match (a.sd(), b.sd()) {
-        (None, None) => " (one seed each: no spread to compare against)".into(),
-        (sa, sb) => {
-            let s = sa.unwrap_or(0.0).max(sb.unwrap_or(0.0));
-            let gap = (b.mean() - a.mean()).abs();
-            if gap > s {
-                format!(" (gap {gap:.3} m exceeds the seed s.d. {s:.3} m)")
-            } else {
-                format!(" (gap {gap:.3} m is within the seed s.d. {s:.3} m)")
-            }
-        }
-    }
+fn not_evaluated(claim: &'static str, paper: &'static str, why: impl Into<String>) -> Claim {
+    Claim { claim, paper, verdict: Verdict::NotEvaluated, evidence: why.into() }
 }
 
-fn ade(res: &Results, r: Table1Row) -> Stat {
-    res.table1(r).expect("checked present").ade()
+fn row_ade(row: &Row) -> String {
+    bootstrap::ade(row).map(|i| i.fmt(3)).unwrap_or_else(|| "n/a".into())
 }
 
+/// "`a` has the lower ADE", from the paired interval of ADE(a) − ADE(b).
 fn less(res: &Results, a: Table1Row, b: Table1Row, claim: &'static str, paper: &'static str) -> Claim {
-    if let Some(why) = missing(res, &[a, b]) {
-        return Claim { claim, paper, verdict: Verdict::NotEvaluated, evidence: why };
-    }
-    let (x, y) = (ade(res, a), ade(res, b));
+    let (Some(x), Some(y)) = (res.table1(a), res.table1(b)) else {
+        return not_evaluated(claim, paper, missing(res, &[a, b]).unwrap_or_default());
+    };
+    let Some(d) = bootstrap::ade_difference(x, y) else {
+        return not_evaluated(claim, paper, "the rows share no clips");
+    };
     Claim {
         claim,
         paper,
-        verdict: Verdict::of(x.mean() < y.mean()),
+        verdict: Verdict::negative(&d),
         evidence: format!(
-            "ADE {} {} vs {} {}{}",
+            "ADE {} {} vs {} {}; difference {} m",
             a.short(),
-            x.fmt(3),
+            row_ade(x),
             b.short(),
-            y.fmt(3),
-            spread_note(&x, &y)
+            row_ade(y),
+            d.fmt_signed(3)
         ),
     }
 }
@@ -87,35 +98,38 @@ fn less(res: &Results, a: Table1Row, b: Table1Row, claim: &'static str, paper: &
 fn rl_gain(res: &Results) -> Claim {
     let claim = "RL helps Latent CoT more than it helps the LWM0-only baseline";
     let paper = "Table 1: Latent CoT* 1.268 → 1.197 with RL (−0.071); LWM0-only* 1.393 → 1.397 (+0.004)";
-    let pair = |a, b| -> Option<f64> { Some(res.table1(b)?.ade().mean() - res.table1(a)?.ade().mean()) };
-    let lwm0 = pair(Table1Row::Lwm0Star, Table1Row::Lwm0StarRl);
-    let star = pair(Table1Row::LatentStar, Table1Row::LatentStarRl);
-    let pred = pair(Table1Row::Latent, Table1Row::LcDrive);
-    let Some(d0) = lwm0 else {
-        return Claim {
+    let (Some(l0), Some(l0rl)) = (res.table1(Table1Row::Lwm0Star), res.table1(Table1Row::Lwm0StarRl)) else {
+        return not_evaluated(
             claim,
             paper,
-            verdict: Verdict::NotEvaluated,
-            evidence: missing(res, &[Table1Row::Lwm0Star, Table1Row::Lwm0StarRl]).unwrap_or_default(),
-        };
+            missing(res, &[Table1Row::Lwm0Star, Table1Row::Lwm0StarRl]).unwrap_or_default(),
+        );
     };
-    let (dl, which) = match (star, pred) {
-        (Some(d), _) => (d, "Latent CoT* (GT LWM)"),
-        (None, Some(d)) => (d, "Latent CoT (pred LWM)"),
-        (None, None) => {
-            return Claim {
-                claim,
-                paper,
-                verdict: Verdict::NotEvaluated,
-                evidence: "no latent row with and without RL".into(),
-            }
+    let star = res.table1(Table1Row::LatentStar).zip(res.table1(Table1Row::LatentStarRl));
+    let pred = res.table1(Table1Row::Latent).zip(res.table1(Table1Row::LcDrive));
+    let ((lat, latrl), which) = match (star, pred) {
+        (Some(p), _) => (p, "Latent CoT* (GT LWM)"),
+        (None, Some(p)) => (p, "Latent CoT (pred LWM)"),
+        (None, None) => return not_evaluated(claim, paper, "no latent row with and without RL"),
+    };
+    let ade = |c: &crate::eval::ClipMetrics| c.ade;
+    let gain = |before: &Row, after: &Row| bootstrap::contrast(&[(after, 1.0), (before, -1.0)], ade, 0);
+    let dd = bootstrap::contrast(&[(latrl, 1.0), (lat, -1.0), (l0rl, -1.0), (l0, 1.0)], ade, 0);
+    let (Some(dl), Some(d0), Some(dd)) = (gain(lat, latrl), gain(l0, l0rl), dd) else {
+        return not_evaluated(claim, paper, "the rows share no clips");
+    };
+    let mut ev = format!(
+        "ΔADE from RL: {which} {} m, LWM0-only* {} m; difference of the two {} m",
+        dl.fmt_signed(3),
+        d0.fmt_signed(3),
+        dd.fmt_signed(3)
+    );
+    if let (Some(_), Some((p, prl))) = (star, pred) {
+        if let Some(g) = gain(p, prl) {
+            let _ = write!(ev, "; with predicted LWM (Latent CoT → LCDrive) {} m", g.fmt_signed(3));
         }
-    };
-    let mut ev = format!("ΔADE from RL: {which} {dl:+.3} m, LWM0-only* {d0:+.3} m");
-    if let (Some(_), Some(p)) = (star, pred) {
-        let _ = write!(ev, "; with predicted LWM (Latent CoT → LCDrive) {p:+.3} m");
     }
-    Claim { claim, paper, verdict: Verdict::of(dl < d0), evidence: ev }
+    Claim { claim, paper, verdict: Verdict::negative(&dd), evidence: ev }
 }
 
 /// Spearman rank correlation of (x, y) (average ranks for ties).
@@ -175,15 +189,20 @@ fn deeper(res: &Results) -> Claim {
     let ades: Vec<f64> = pts.iter().map(|r| r.ade().mean()).collect();
     let (first, last) = (pts[0], pts[pts.len() - 1]);
     let rho = spearman(&ks, &ades);
-    let list: Vec<String> = pts.iter().map(|r| format!("K={} {:.3}", kb(r).0, r.ade().mean())).collect();
-    let holds = last.ade().mean() < first.ade().mean() && rho.is_none_or(|r| r < 0.0);
+    let list: Vec<String> = pts.iter().map(|r| format!("K={} {}", kb(r).0, row_ade(r))).collect();
+    let Some(d) = bootstrap::ade_difference(last, first) else {
+        return not_evaluated(claim, paper, "the sweep points share no clips");
+    };
     Claim {
         claim,
         paper,
-        verdict: Verdict::of(holds),
+        verdict: Verdict::negative(&d),
         evidence: format!(
-            "B = {b}: {}; Spearman ρ(K, ADE) = {}",
+            "B = {b}: {}; K={} − K={}: {} m; Spearman ρ(K, ADE) = {}",
             list.join(", "),
+            kb(last).0,
+            kb(first).0,
+            d.fmt_signed(3),
             rho.map(|r| format!("{r:+.2}")).unwrap_or_else(|| "n/a (< 3 points)".into())
         ),
     }
@@ -198,7 +217,7 @@ fn wider(res: &Results) -> Claim {
         for b in &sweep {
             let ((ka, ba), (kb_, bb)) = (kb(a), kb(b));
             if ka == kb_ && ba < bb {
-                pairs.push((ka, ba, bb, a.ade(), b.ade()));
+                pairs.push((ka, ba, bb, *a, *b));
             }
         }
     }
@@ -210,12 +229,21 @@ fn wider(res: &Results) -> Claim {
             evidence: "no two sweep points share K with different B".into(),
         };
     }
-    let holds = pairs.iter().all(|p| p.4.mean() < p.3.mean());
+    let mut verdicts = Vec::new();
     let ev: Vec<String> = pairs
         .iter()
-        .map(|(k, b1, b2, a1, a2)| format!("K={k}: B={b1} {} vs B={b2} {}", a1.fmt(3), a2.fmt(3)))
+        .map(|(k, b1, b2, narrow, wide)| {
+            let d = bootstrap::ade_difference(wide, narrow);
+            verdicts.push(d.map(|d| Verdict::negative(&d)).unwrap_or(Verdict::Inconclusive));
+            format!(
+                "K={k}: B={b1} {} vs B={b2} {}, difference {} m",
+                row_ade(narrow),
+                row_ade(wide),
+                d.map(|d| d.fmt_signed(3)).unwrap_or_else(|| "n/a".into())
+            )
+        })
         .collect();
-    Claim { claim, paper, verdict: Verdict::of(holds), evidence: ev.join("; ") }
+    Claim { claim, paper, verdict: Verdict::all(verdicts), evidence: ev.join("; ") }
 }
 
 fn any_reasoning_beats_baseline(res: &Results) -> Claim {
@@ -232,19 +260,29 @@ fn any_reasoning_beats_baseline(res: &Results) -> Claim {
     if sweep.is_empty() {
         return Claim { claim, paper, verdict: Verdict::NotEvaluated, evidence: "no sweep points".into() };
     }
-    let b = base.ade().mean();
+    let mut verdicts = Vec::new();
     let ev: Vec<String> = sweep
         .iter()
         .map(|r| {
             let (k, bb) = kb(r);
-            format!("({k},{bb}) {} tok {:.3}", reasoning_tokens(r), r.ade().mean())
+            let d = bootstrap::ade_difference(r, base);
+            verdicts.push(d.map(|d| Verdict::negative(&d)).unwrap_or(Verdict::Inconclusive));
+            format!(
+                "({k},{bb}) {} tok: {} m",
+                reasoning_tokens(r),
+                d.map(|d| d.fmt_signed(3)).unwrap_or_else(|| "n/a".into())
+            )
         })
         .collect();
     Claim {
         claim,
         paper,
-        verdict: Verdict::of(sweep.iter().all(|r| r.ade().mean() < b)),
-        evidence: format!("LWM0-only* {b:.3}; {}", ev.join(", ")),
+        verdict: Verdict::all(verdicts),
+        evidence: format!(
+            "LWM0-only* {}; ADE difference of each point from it: {}",
+            row_ade(base),
+            ev.join(", ")
+        ),
     }
 }
 
@@ -265,19 +303,31 @@ fn final_beats_proposals(res: &Results) -> Claim {
             evidence: "no latent row carries the reasoning analysis".into(),
         };
     }
+    // Per clip: Final-Action Quality − Reasoning Quality (clips without the analysis count 0,
+    // and there are none in a row that carries it: every clip of a latent row has proposals).
+    fn gap(c: &crate::eval::ClipMetrics) -> f64 {
+        c.reasoning.as_ref().map(|r| r.final_action - r.quality).unwrap_or(0.0)
+    }
     let stat = |row: &Row, f: fn(&crate::eval::reasoning::Reasoning) -> f64| {
         row.stat(|m| m.eval.reasoning.as_ref().map(|r| f(&r.mean))).expect("filtered")
     };
-    let mut holds = true;
+    let mut verdicts = Vec::new();
     let ev: Vec<String> = rows
         .iter()
         .map(|(r, row)| {
             let (fa, q) = (stat(row, |x| x.final_action), stat(row, |x| x.quality));
-            holds &= fa.mean() < q.mean();
-            format!("{}: final {} vs proposals {}", r.short(), fa.fmt(3), q.fmt(3))
+            let d = bootstrap::contrast(&[(row, 1.0)], gap, 0);
+            verdicts.push(d.map(|d| Verdict::negative(&d)).unwrap_or(Verdict::Inconclusive));
+            format!(
+                "{}: final {} vs proposals {}, difference {} m",
+                r.short(),
+                fa.fmt(3),
+                q.fmt(3),
+                d.map(|d| d.fmt_signed(3)).unwrap_or_else(|| "n/a".into())
+            )
         })
         .collect();
-    Claim { claim, paper, verdict: Verdict::of(holds), evidence: ev.join("; ") }
+    Claim { claim, paper, verdict: Verdict::all(verdicts), evidence: ev.join("; ") }
 }
 
 /// Every paper claim this report checks, in the order RESULTS.md lists them.
@@ -320,11 +370,17 @@ pub fn markdown(claims: &[Claim]) -> String {
     let n = |v| claims.iter().filter(|c| c.verdict == v).count();
     let _ = writeln!(
         s,
-        "\n{} of {} claims hold, {} do not, {} could not be evaluated on these rows.",
+        "\n{} of {} claims hold, {} fail, {} are inconclusive, {} could not be evaluated on these rows. \
+         Intervals are 95 % from a bootstrap over seeds and clips ({} replicates), paired where rows share \
+         their seeds and clips; a claim holds when the interval of its difference excludes 0 in the \
+         claimed direction, fails when it excludes 0 in the other, and is inconclusive otherwise. A row \
+         trained with one seed has no seed level to resample: its interval covers the clips only.",
         n(Verdict::Holds),
         claims.len(),
-        n(Verdict::DoesNotHold),
-        n(Verdict::NotEvaluated)
+        n(Verdict::Fails),
+        n(Verdict::Inconclusive),
+        n(Verdict::NotEvaluated),
+        bootstrap::REPS
     );
     s
 }

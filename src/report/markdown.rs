@@ -53,8 +53,8 @@ pub fn table1(res: &Results) -> String {
     for (name, _) in METRICS {
         let _ = write!(s, " {name} |");
     }
-    s.push_str(" seeds | paper ADE |\n|---|:-:|:-:|");
-    s.push_str(&"---|".repeat(METRICS.len() + 2));
+    s.push_str(" ADE 95 % interval | seeds | paper ADE |\n|---|:-:|:-:|");
+    s.push_str(&"---|".repeat(METRICS.len() + 3));
     s.push('\n');
     let best: Vec<f64> = METRICS
         .iter()
@@ -76,10 +76,11 @@ pub fn table1(res: &Results) -> String {
                     let is_best = st.as_ref().is_some_and(|x| x.mean() <= *b);
                     let _ = write!(s, " {} |", cell(st, is_best));
                 }
-                let _ = writeln!(s, " {} | {:.3} |", seeds(row), r.paper_ade());
+                let ci = super::bootstrap::ade(row).map(|i| format!("[{:.3}, {:.3}]", i.lo, i.hi));
+                let _ = writeln!(s, " {} | {} | {:.3} |", ci.unwrap_or_default(), seeds(row), r.paper_ade());
             }
             None => {
-                s.push_str(&" – |".repeat(METRICS.len()));
+                s.push_str(&" – |".repeat(METRICS.len() + 1));
                 let _ = writeln!(s, " not run | {:.3} |", r.paper_ade());
             }
         }
@@ -442,7 +443,8 @@ pub fn results_md(
             "Written by `lcdrive report` from {} evaluations (config `{}`, main (K, B) = ({}, {})). \
              Split `{}` of `{}`: {} clips × {} samples per clip. Every number is a mean over clips of \
              the per-clip mean over samples (paper §4.1); rates are in %. Rows with several training \
-             seeds show mean ± s.d. over the seeds.\n",
+             seeds show mean ± s.d. over the seeds; the ADE interval is 95 % from a bootstrap over \
+             seeds and clips.\n",
             res.rows.iter().map(|r| r.members.len()).sum::<usize>(),
             a.config_name,
             res.main_kb.0,

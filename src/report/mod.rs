@@ -7,6 +7,7 @@
 //! by `eval --shard i/n` are merged back into one (rows ordered by clip index, every summary
 //! recomputed from the per-clip rows); evaluations of the same row from different training seeds
 //! become that row's seeds and are reported as mean ± s.d.
+pub mod bootstrap;
 pub mod claims;
 pub mod input;
 pub mod markdown;

@@ -121,7 +121,7 @@ fn rows_seeds_tables_claims_and_figure() {
     let d = tempfile::tempdir().unwrap();
     let e = d.path().join("eval");
     // Seeds 0 and 1 of the headline rows; everything else once. LCDrive loses to None on
-    // purpose (so that claim must come out "does not hold").
+    // purpose (so that claim must come out "fails").
     for (seed, off) in [(0u64, 0.0), (1, 0.1)] {
         write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.0 + off, None);
         write_row(&e, &format!("lat{seed}"), "latent", false, Some("pred"), (5, 2), seed, 0.8 + off, None);
@@ -168,14 +168,17 @@ fn rows_seeds_tables_claims_and_figure() {
     use claims::Verdict::*;
     assert_eq!(verdict("Latent CoT* beats LWM0-only*"), Holds);
     assert_eq!(verdict("RL helps"), Holds); // −0.1 vs +0.05
-    assert_eq!(verdict("LCDrive beats None"), DoesNotHold);
+    assert_eq!(verdict("LCDrive beats None"), Fails);
     assert_eq!(verdict("no RL) beats None"), Holds);
     assert_eq!(verdict("Deeper"), Holds); // 0.8, 0.6, 0.5 over K = 1, 3, 5
     assert_eq!(verdict("Wider"), Holds); // (5,1) 0.55 > (5,2) 0.5
     assert_eq!(verdict("Every latent-CoT budget"), Holds); // all < 0.9
     assert_eq!(verdict("final action beats"), Holds);
     let lcd = claims.iter().find(|c| c.claim.contains("LCDrive beats None")).unwrap();
-    assert!(lcd.evidence.contains("1.250 ± 0.071") && lcd.evidence.contains("exceeds"), "{}", lcd.evidence);
+    // Seeds 0 and 1 resampled: the row's interval spans the two seeds; the paired difference is
+    // the same 0.2 m at both seeds, so its interval is that point.
+    assert!(lcd.evidence.contains("LCDrive 1.250 [1.200, 1.300]"), "{}", lcd.evidence);
+    assert!(lcd.evidence.contains("difference +0.200 [+0.200, +0.200] m"), "{}", lcd.evidence);
     // The efficiency curve is written and linked.
     assert!(figs.join("efficiency.png").is_file());
     assert!(md.contains("](results/efficiency.png)"), "{md}");
