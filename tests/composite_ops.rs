@@ -4,6 +4,9 @@
 //! with every op forced down its composite path — and requires every logged loss, gradient norm,
 //! reward and metric to agree within 1e-4 (relative above 1). Evaluation is greedy (see below).
 //!
+//! With `LCDRIVE_TEST_DEVICE=cuda:0` (scripts/gpu_check.sh sets it) the second run is the same
+//! pipeline on that device instead, where the composite path is the only one.
+//!
 //! One test in its own binary: the switch is process-wide.
 mod common;
 
@@ -87,15 +90,26 @@ fn pipeline(root: &Path, cfg: &Config) -> Vec<(String, f64)> {
 fn composite_path_matches_the_fused_kernels() {
     // Greedy evaluation: with sampling, a logit that moves by 1e-7 may pick another token and
     // the trajectory then differs by metres, which says nothing about the ops.
-    let sets = ["sampling.temperature=0".to_string()];
-    let cfg =
-        Config::load(Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")), &sets).unwrap();
+    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml");
+    let mut sets = vec!["sampling.temperature=0".to_string()];
+    let cfg = Config::load(Some(&tiny), &sets).unwrap();
     let fused_dir = tempfile::tempdir().unwrap();
     let fused = pipeline(fused_dir.path(), &cfg);
-    lcdrive::nn::set_composite_only(true);
+    let device = std::env::var("LCDRIVE_TEST_DEVICE").ok().filter(|d| !d.is_empty());
     let composite_dir = tempfile::tempdir().unwrap();
-    let composite = pipeline(composite_dir.path(), &cfg);
-    lcdrive::nn::set_composite_only(false);
+    let composite = match &device {
+        Some(d) => {
+            sets.push(format!("model.device={d}"));
+            pipeline(composite_dir.path(), &Config::load(Some(&tiny), &sets).unwrap())
+        }
+        None => {
+            lcdrive::nn::set_composite_only(true);
+            let c = pipeline(composite_dir.path(), &cfg);
+            lcdrive::nn::set_composite_only(false);
+            c
+        }
+    };
+    println!("second run: {}", device.as_deref().unwrap_or("CPU, composite ops"));
 
     let names = |v: &[(String, f64)]| v.iter().map(|x| x.0.clone()).collect::<Vec<_>>();
     assert_eq!(names(&fused), names(&composite), "the two runs logged different things");
