@@ -266,6 +266,7 @@ impl Bench {
                 stop_grad_targets: self.cfg.train.stop_grad_targets,
             },
             val_batch: 16,
+            val_ade_clips: 0,
         }
     }
 

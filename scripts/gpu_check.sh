@@ -79,6 +79,13 @@ for run in "cpu cpu" "device $device"; do
         --set train.stage0.val_every=1000 --set train.stage0.checkpoint_every=1000
 done
 
+# Peak device memory of the paper-scale steps: nvidia-smi sampled every 200 ms.
+if command -v nvidia-smi > /dev/null; then
+    nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -lms 200 > "$out/memory.txt" 2>> "$log" &
+    smi=$!
+    trap 'kill $smi 2> /dev/null || true' EXIT
+fi
+
 # (3) Paper-scale training steps.
 p="$out/paper"
 rm -rf "$p"

@@ -148,6 +148,12 @@ def main():
             "completions_per_s": [m.get("completions_per_s") for m in g],
         }
 
+    mem = os.path.join(out, "memory.txt")
+    if os.path.exists(mem):
+        used = [int(l) for l in open(mem) if l.strip().isdigit()]
+        if used:
+            res["paper_peak_memory_mib"] = max(used)
+
     with open(os.path.join(out, "gpu_check.json"), "w") as f:
         json.dump(res, f, indent=2)
     print(json.dumps(res, indent=2))

@@ -89,6 +89,9 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "## Claims check",
         "## Wall time",
         "](results/efficiency.png)",
+        "## Learning curves",
+        "](results/learning_curves.png)",
+        "| Latent CoT | 4 |",
     ] {
         assert!(md.contains(row), "RESULTS.md lacks `{row}`:\n{md}");
     }
@@ -103,6 +106,7 @@ fn main_job_runs_resumes_and_reports_every_row() {
     // Sharded evaluations were merged: each model row's eval dir has two shard files.
     assert!(out.join("eval/seed0/none/shard1/eval.json").is_file());
     assert!(out.join("results/efficiency.png").is_file());
+    assert!(out.join("results/learning_curves.png").is_file());
     assert!(out.join("results/fig4/index.md").is_file());
 
     // A rerun skips every step.

@@ -237,6 +237,9 @@ pub struct TrainConfig {
     /// Validation clips (0: the whole val split) and batch.
     pub val_clips: usize,
     pub val_batch: usize,
+    /// Stage 0/1 validation also decodes a greedy plan (f_phi's LWM) for the first this many
+    /// validation clips and logs its ADE (`val_ade`, the learning curve); 0: off.
+    pub val_ade_clips: usize,
 }
 
 impl Default for TrainConfig {
@@ -251,6 +254,7 @@ impl Default for TrainConfig {
             train_lwm: true,
             val_clips: 0,
             val_batch: 16,
+            val_ade_clips: 32,
         }
     }
 }

@@ -431,6 +431,7 @@ pub fn results_md(
     res: &Results,
     a: &ReportArgs,
     figures: &[(&str, PathBuf)],
+    curves: Option<&(PathBuf, String)>,
     timings: Option<&Timings>,
 ) -> Result<String> {
     let root = a.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
@@ -501,6 +502,17 @@ pub fn results_md(
     s.push_str(&sweep(res));
     for (name, p) in figures {
         let _ = writeln!(s, "\n![{name}]({})", rel(p));
+    }
+    if let Some((png, table)) = curves {
+        let _ = write!(
+            s,
+            "\n## Learning curves\n\nGreedy validation ADE on the first `train.val_ade_clips` val clips, every \
+             `val_every` steps of Stage 0 and of the Stage-1 run that continues it (first seed of each row). \
+             A row has plateaued when the last {:.0} % of its steps improved this ADE by less than {:.0} %.\n\n{table}\n![learning curves]({})\n",
+            100.0 * super::curves::PLATEAU_TAIL,
+            100.0 * super::curves::PLATEAU_GAIN,
+            rel(png)
+        );
     }
     s.push_str("\n## Claims check\n\n");
     s.push_str(&claims::markdown(&claims::check(res)));

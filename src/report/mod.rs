@@ -9,6 +9,7 @@
 //! become that row's seeds and are reported as mean ± s.d.
 pub mod bootstrap;
 pub mod claims;
+pub mod curves;
 pub mod input;
 pub mod markdown;
 pub mod plot;
@@ -327,13 +328,18 @@ pub fn run(a: &ReportArgs) -> Result<String> {
     let res = Results::new(members, (a.config.vla.k, a.config.vla.b));
     std::fs::create_dir_all(a.figures).with_context(|| format!("creating {}", a.figures.display()))?;
     let mut figures = Vec::new();
+    let mut figures_written: Vec<PathBuf> = Vec::new();
     if let Some(png) = plot::efficiency_curve(&res)? {
         let p = a.figures.join("efficiency.png");
         png.write_png(&p)?;
         figures.push(("efficiency", p));
     }
     let timings = a.timings.filter(|p| p.exists()).map(crate::report::input::Timings::read).transpose()?;
-    let md = markdown::results_md(&res, a, &figures, timings.as_ref())?;
+    let curves = curves::write(&res, a.figures)?;
+    if let Some((p, _)) = &curves {
+        figures_written.push(p.clone());
+    }
+    let md = markdown::results_md(&res, a, &figures, curves.as_ref(), timings.as_ref())?;
     crate::fsutil::atomic_write(a.out, md.as_bytes())?;
     let claims = claims::check(&res);
     let mut s = format!(
@@ -343,7 +349,7 @@ pub fn run(a: &ReportArgs) -> Result<String> {
         res.rows.len(),
         a.out.display()
     );
-    for (_, p) in &figures {
+    for p in figures.iter().map(|f| &f.1).chain(&figures_written) {
         s.push_str(&format!("wrote {}\n", p.display()));
     }
     for c in &claims {

@@ -51,6 +51,8 @@ pub struct Sft<'a> {
     pub bank: Option<Vec<Vec<Vec<u32>>>>,
     pub stage1: Stage1Opts,
     pub val_batch: usize,
+    /// Validation also reports the ADE of greedy plans on the first this many val clips.
+    pub val_ade_clips: usize,
 }
 
 /// Per-batch loss parts.
@@ -232,6 +234,38 @@ impl<'a> Sft<'a> {
     }
 }
 
+impl<'a> Sft<'a> {
+    /// Mean ADE of the greedy plan (LWM from f_phi, as deployed) over the first
+    /// `val_ade_clips` val clips: what the model would drive now, cheaply.
+    fn greedy_ade(&self) -> Result<f64> {
+        let clips: Vec<&Clip> = self.val.iter().take(self.val_ade_clips).collect();
+        anyhow::ensure!(!clips.is_empty(), "validation ADE: no validation clips");
+        let mut sampler = crate::model::sampling::Sampler::greedy();
+        let mut sum = 0.0;
+        for chunk in clips.chunks(self.val_batch.max(1)) {
+            let images = image_batch(chunk, self.device())?;
+            let ego = ego_batch(chunk, self.vla.spec.vla.ego_tokens, self.device())?;
+            let inputs = crate::model::generate::GenInputs {
+                layout: &self.layout,
+                clips: chunk,
+                images: &images,
+                ego: &ego,
+                samples: 1,
+                source: crate::config::LwmSource::Pred,
+                lwm: self.lwm,
+                code_deltas: &self.codebook.deltas,
+            };
+            for r in crate::model::generate::generate(self.vla, &inputs, &mut sampler)? {
+                let clip = chunk[r.clip];
+                let plan = crate::codebook::decode_with(&self.codebook.deltas, &Pose2::IDENTITY, &r.codes)
+                    .with_context(|| format!("validation ADE, clip {}", clip.id))?;
+                sum += crate::geometry::ade(&plan, &clip.future_poses());
+            }
+        }
+        Ok(sum / clips.len() as f64)
+    }
+}
+
 impl<'a> Objective for Sft<'a> {
     fn loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
         let (clips, codes, bank) = self.rows(self.train, &self.train_codes, batch);
@@ -260,7 +294,12 @@ impl<'a> Objective for Sft<'a> {
             }
             batches += 1;
         }
-        Ok(sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect())
+        let mut m: BTreeMap<String, f64> =
+            sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect();
+        if self.val_ade_clips > 0 {
+            m.insert("ade".into(), self.greedy_ade()?);
+        }
+        Ok(m)
     }
 
     fn tokens_per_clip(&self) -> usize {

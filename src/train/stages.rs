@@ -185,6 +185,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
                     stop_grad_targets: cfg.train.stop_grad_targets,
                 },
                 val_batch: cfg.train.val_batch,
+                val_ade_clips: cfg.train.val_ade_clips,
             })
         }
     };
