@@ -6,6 +6,7 @@ use candle_nn::VarBuilder;
 
 use super::layers::{CrossAttention, Mlp, Norm, EMB_INIT};
 use crate::config::LwmConfig;
+use crate::nn::broadcast_add;
 
 /// The one layer whose weights every application shares.
 struct CompressorLayer {
@@ -56,14 +57,11 @@ impl Compressor {
         let l = &self.layer;
         // Agent tokens are not updated across layers, so their keys/values are computed once.
         // Padding slots become exact zeros (positional embedding included) before projection.
-        let kv = l
-            .norm_kv
-            .forward(agents)?
-            .broadcast_add(&agent_pos)?
+        let kv = broadcast_add(&l.norm_kv.forward(agents)?, &agent_pos)?
             .broadcast_mul(&agent_valid.unsqueeze(2)?)?;
         let mut x = self.queries.broadcast_as((b, m, d))?.contiguous()?;
         for _ in 0..self.layers {
-            let q = l.norm_q.forward(&x)?.broadcast_add(&self.query_pos)?;
+            let q = broadcast_add(&l.norm_q.forward(&x)?, &self.query_pos)?;
             x = (&x + l.attn.forward(&q, &kv, agent_valid)?)?;
             x = (&x + l.ffn.forward(&x)?)?;
         }

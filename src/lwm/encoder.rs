@@ -7,7 +7,7 @@ use super::features::{WindowBatch, FEATS, WINDOW};
 use super::layers::{CrossAttention, Mlp, Norm, EMB_INIT};
 use crate::config::LwmConfig;
 use crate::data::AgentClass;
-use crate::nn::Linear;
+use crate::nn::{broadcast_add, Linear};
 
 pub struct AgentEncoder {
     input: Linear,
@@ -47,7 +47,7 @@ impl AgentEncoder {
         let (b, n, t, _) = w.feats.dims4()?;
         let d = self.d;
         let typ = self.agent_type.forward(&w.class)?.unsqueeze(2)?;
-        let mut x = self.input.forward(&w.feats)?.broadcast_add(&self.time)?.broadcast_add(&typ)?;
+        let mut x = broadcast_add(&broadcast_add(&self.input.forward(&w.feats)?, &self.time)?, &typ)?;
         for blk in &self.blocks {
             x = (&x + blk.forward(&x)?)?;
         }

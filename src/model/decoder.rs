@@ -127,7 +127,7 @@ impl SelfAttention {
             let wo = self.o_proj.weight();
             let y = nn::qkv_attention(&qkv, &nw, &rope.cs, wo, self.heads, self.kv_heads, eps, scale)?;
             return match self.o_proj.bias() {
-                Some(bias) => y.broadcast_add(bias),
+                Some(bias) => nn::broadcast_add(&y, bias),
                 None => Ok(y),
             };
         };

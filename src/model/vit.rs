@@ -81,9 +81,9 @@ impl Module for Block {
             1.0 / (hd as f64).sqrt(),
         )?;
         let a = self.dense.forward(&a.reshape((b, t, d))?)?;
-        let x = (x + a.broadcast_mul(&self.scale1)?)?;
+        let x = (x + nn::broadcast_mul(&a, &self.scale1)?)?;
         let h = self.fc2.forward(&nn::gelu(&self.fc1.forward(&self.norm2.forward(&x)?)?)?)?;
-        x + h.broadcast_mul(&self.scale2)?
+        x + nn::broadcast_mul(&h, &self.scale2)?
     }
 }
 
@@ -203,9 +203,9 @@ impl Vit {
         let x = x.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?;
         let x = x.reshape((b * gh * gw, c * p * p))?;
         let wt = self.patch_w.reshape((d, c * p * p))?;
-        let x = x.matmul(&wt.t()?)?.broadcast_add(&self.patch_b)?.reshape((b, gh * gw, d))?;
+        let x = nn::broadcast_add(&x.matmul(&wt.t()?)?, &self.patch_b)?.reshape((b, gh * gw, d))?;
         let cls = self.cls_token.broadcast_as((b, 1, d))?;
-        let x = Tensor::cat(&[cls, x], 1)?.broadcast_add(&self.positions(gh, gw)?)?;
+        let x = nn::broadcast_add(&Tensor::cat(&[cls, x], 1)?, &self.positions(gh, gw)?)?;
         let mut x = match &self.register_tokens {
             // Registers go after CLS and carry no position embedding (as HF with-registers).
             Some(r) => {

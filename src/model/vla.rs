@@ -21,7 +21,7 @@ use super::vit::Vit;
 use crate::config::Dinov2Config;
 use crate::config::Qwen3Config;
 use crate::config::VlaConfig;
-use crate::nn::Linear;
+use crate::nn::{self, Linear};
 
 /// Everything a [`Vla`] is built from.
 #[derive(Debug, Clone, PartialEq)]
@@ -195,19 +195,19 @@ impl Vla {
         let x = self.img_adapter.forward(&x)?; // (n, t, d)
         let d = self.d_model();
         let t = mh * mw;
-        let x = x.reshape((b, per, t, d))?.broadcast_add(&self.img_slot.unsqueeze(1)?.unsqueeze(0)?)?;
+        let x = nn::broadcast_add(&x.reshape((b, per, t, d))?, &self.img_slot.unsqueeze(1)?)?;
         x.reshape((b, per * t, d))
     }
 
     /// Ego tokens `(B, ego_tokens, d)` from features `(B, ego_tokens, F)`.
     pub fn embed_ego(&self, ego: &Tensor) -> Result<Tensor> {
-        self.ego_proj.forward(ego)?.broadcast_add(&self.ego_pos.unsqueeze(0)?)
+        nn::broadcast_add(&self.ego_proj.forward(ego)?, &self.ego_pos)
     }
 
     /// LWM input embeddings `(B, S·M, d)` from vectors `(B, S, M, d_lwm)`.
     pub fn embed_lwm(&self, lwm: &Tensor) -> Result<Tensor> {
         let (b, s, m, _) = lwm.dims4()?;
-        let x = self.lwm_in.forward(lwm)?.broadcast_add(&self.lwm_slot.unsqueeze(0)?.unsqueeze(0)?)?;
+        let x = nn::broadcast_add(&self.lwm_in.forward(lwm)?, &self.lwm_slot)?;
         x.reshape((b, s * m, self.d_model()))
     }
 

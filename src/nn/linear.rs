@@ -5,6 +5,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use candle_core::Module;
 use candle_nn::{Init, VarBuilder};
 
+use super::broadcast::broadcast_add;
 use super::kernel::*;
 
 // ---------------------------------------------------------------------------------------------
@@ -163,7 +164,7 @@ impl Linear {
         let w = Tensor::cat(&parts.iter().map(|l| &l.weight).collect::<Vec<_>>(), 0)?;
         let y = linear(x, &w)?;
         match parts.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
-            Some(b) if !b.is_empty() => y.broadcast_add(&Tensor::cat(&b, 0)?),
+            Some(b) if !b.is_empty() => broadcast_add(&y, &Tensor::cat(&b, 0)?),
             _ => Ok(y),
         }
     }
@@ -173,7 +174,7 @@ impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = linear(x, &self.weight)?;
         match &self.bias {
-            Some(b) => y.broadcast_add(b),
+            Some(b) => broadcast_add(&y, b),
             None => Ok(y),
         }
     }

@@ -14,14 +14,16 @@
 //! a preallocated buffer) is used in place.
 //!
 //! One file per concern: [`norm`] (RMSNorm, LayerNorm), [`rope`], [`mlp`] (SiLU-gate, the
-//! whole SwiGLU MLP, GELU), [`linear`] (the one `Linear` layer), [`attention`] (masked and
-//! packed q/k/v attention), [`loss`] (cross-entropy); [`simd`] and [`kernel`] hold what the
+//! whole SwiGLU MLP, GELU), [`linear`] (the one `Linear` layer), [`broadcast`] (adding or
+//! scaling by a tensor repeated over leading dims: biases, layer scales, embeddings),
+//! [`attention`] (masked and packed q/k/v attention), [`loss`] (cross-entropy); [`simd`] and [`kernel`] hold what the
 //! CPU kernels share (vectorised exp, row maps, strided gemm). [`params`] is the parameter store.
 
 // First: its `simd_fn!` macro is used by the kernels below.
 #[macro_use]
 mod simd;
 pub mod attention;
+pub mod broadcast;
 mod kernel;
 pub mod linear;
 pub mod loss;
@@ -33,6 +35,7 @@ pub mod rope;
 mod tests;
 
 pub use attention::{attention, attention_reference, qkv_attention, qkv_attention_reference};
+pub use broadcast::{broadcast_add, broadcast_add_reference, broadcast_mul, broadcast_mul_reference};
 pub use kernel::keep_freed_memory;
 pub use linear::{linear, linear_reference, Linear};
 pub use loss::{cross_entropy, cross_entropy_reference};

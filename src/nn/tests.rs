@@ -176,3 +176,50 @@ fn attention_reads_strided_cache_views() {
     let b = attention_reference(&q, &k.contiguous().unwrap(), &v, true, 0.35).unwrap();
     assert!(max_diff(&a, &b) < 1e-5);
 }
+
+#[test]
+fn broadcast_add_and_mul_match_reference() {
+    // A bias, a (T, d) table over leading dims, a per-(B, N) embedding over T, a per-row scalar,
+    // two repeated runs (a slot embedding over batch and tokens), no repeat at all; rows past one
+    // summation block and past the parallel threshold.
+    let cases: &[(&[usize], &[usize])] = &[
+        (&[3, 5, 16], &[16]),
+        (&[4, 3, 10, 8], &[10, 8]),
+        (&[4, 3, 10, 8], &[4, 3, 1, 8]),
+        (&[6, 7], &[6, 1]),
+        (&[2, 3, 4, 5], &[1, 3, 1, 5]),
+        (&[2, 1, 4], &[1, 1, 4]),
+        (&[3, 4], &[3, 4]),
+        (&[300, 8], &[8]),
+        (&[5000, 8], &[8]),
+        (&[40, 130, 8], &[40, 1, 8]),
+    ];
+    for (i, &(xs, ys)) in cases.iter().enumerate() {
+        let x = randn(xs, 70 + i as u64);
+        let y = (randn(ys, 80 + i as u64) + 0.5).unwrap();
+        check(
+            &[x.clone(), y.clone()],
+            |t| broadcast_add(&t[0], &t[1]).unwrap(),
+            |t| broadcast_add_reference(&t[0], &t[1]).unwrap(),
+        );
+        check(
+            &[x, y],
+            |t| broadcast_mul(&t[0], &t[1]).unwrap(),
+            |t| broadcast_mul_reference(&t[0], &t[1]).unwrap(),
+        );
+    }
+}
+
+#[test]
+fn broadcast_forward_is_candles_op() {
+    // The forward is the same elementwise add / multiply: equal to the bit.
+    let x = randn(&[4, 3, 10, 8], 90);
+    let y = randn(&[4, 3, 1, 8], 91);
+    assert_eq!(max_diff(&broadcast_add(&x, &y).unwrap(), &x.broadcast_add(&y).unwrap()), 0.0);
+    assert_eq!(max_diff(&broadcast_mul(&x, &y).unwrap(), &x.broadcast_mul(&y).unwrap()), 0.0);
+    // Shapes that do not broadcast into x's go to candle (which broadcasts both sides or fails).
+    let z = randn(&[1, 8], 92);
+    let w = randn(&[5, 1], 93);
+    assert_eq!(broadcast_add(&z, &w).unwrap().dims(), &[5, 8]);
+    assert!(broadcast_add(&z, &randn(&[3], 94)).is_err());
+}
