@@ -2,7 +2,7 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
-use crate::nn::Linear;
+use crate::nn::{self, Linear};
 
 /// Small-normal init for embeddings, queries and positional tables (candle's default is N(0, 1)).
 pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
@@ -11,7 +11,7 @@ pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
 /// key, and stays finite (no NaN) when a row is fully masked.
 const MASKED: f64 = -1e9;
 
-/// LayerNorm through `layer_norm_slow` (the fused `LayerNorm::forward` has no backward).
+/// LayerNorm with gain and bias (the fused `nn` op: candle's own fused one has no backward).
 #[derive(Debug, Clone)]
 pub struct Norm {
     weight: Tensor,
@@ -29,7 +29,7 @@ impl Norm {
 
 impl Module for Norm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, 1e-5)
+        nn::layer_norm(x, &self.weight, &self.bias, 1e-5)
     }
 }
 
