@@ -107,10 +107,12 @@ pub fn rms_norm_reference(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
 }
 
 // ---------------------------------------------------------------------------------------------
-// LayerNorm (the ViT's)
+// LayerNorm (the ViT's and the LWM's)
 
 struct LayerNorm {
     eps: f32,
+    /// Each row's (mean, 1/σ) from the forward pass, read by backward.
+    saved: std::sync::Mutex<Option<Vec<(f32, f32)>>>,
 }
 
 fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
@@ -118,6 +120,44 @@ fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
     let mean = xr.iter().sum::<f32>() / d;
     let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+fn ln_all_stats(x: &[f32], d: usize, eps: f32) -> Vec<(f32, f32)> {
+    x.chunks(d).map(|xr| ln_stats(xr, eps)).collect()
+}
+
+simd_fn! {
+    /// One row of LayerNorm's backward: `dx` for the row, its `g · x̂` and `g` added to `dw`, `db`.
+    /// The two row sums run in 8 lanes (a serial float sum does not vectorise).
+    fn ln_bwd_row(xr: &[f32], gr: &[f32], w: &[f32], stats: (f32, f32), dxr: &mut [f32], dw: &mut [f32], db: &mut [f32]) {
+        const L: usize = 8;
+        let (mean, r) = stats;
+        let d = xr.len();
+        let (mut s1, mut s2) = ([0f32; L], [0f32; L]);
+        let (xc, gc, wc) = (xr.chunks_exact(L), gr.chunks_exact(L), w.chunks_exact(L));
+        let (xt, gt, wt) = (xc.remainder(), gc.remainder(), wc.remainder());
+        for ((xs, gs), ws) in xc.zip(gc).zip(wc) {
+            for l in 0..L {
+                let gw = gs[l] * ws[l];
+                s1[l] += gw;
+                s2[l] += gw * ((xs[l] - mean) * r);
+            }
+        }
+        let (mut t1, mut t2) = (s1.iter().sum::<f32>(), s2.iter().sum::<f32>());
+        for ((&xv, &gv), &wv) in xt.iter().zip(gt).zip(wt) {
+            let gw = gv * wv;
+            t1 += gw;
+            t2 += gw * ((xv - mean) * r);
+        }
+        let (m1, m2) = (t1 / d as f32, t2 / d as f32);
+        let rows = dxr.iter_mut().zip(xr).zip(gr).zip(w).zip(dw.iter_mut()).zip(db.iter_mut());
+        for (((((dx, &xv), &gv), &wv), dw), db) in rows {
+            let xh = (xv - mean) * r;
+            *dw += gv * xh;
+            *db += gv;
+            *dx = r * (gv * wv - m1 - xh * m2);
+        }
+    }
 }
 
 impl CustomOp3 for LayerNorm {
@@ -139,13 +179,24 @@ impl CustomOp3 for LayerNorm {
         let b = contiguous_f32(s3, l3, "layer_norm bias")?;
         let d = w.len();
         let mut out = alloc(x.len());
-        rows_map(&mut out, d, |i, o| {
+        let mut stats = vec![(0f32, 0f32); x.len() / d.max(1)];
+        let row = |i: usize, o: &mut [f32], st: &mut (f32, f32)| {
             let xr = &x[i * d..(i + 1) * d];
             let (mean, r) = ln_stats(xr, self.eps);
             for j in 0..d {
                 o[j] = (xr[j] - mean) * r * w[j] + b[j];
             }
-        });
+            *st = (mean, r);
+        };
+        if out.len() >= PAR_MIN {
+            out.par_chunks_mut(d)
+                .zip(stats.par_iter_mut())
+                .enumerate()
+                .for_each(|(i, (o, st))| row(i, o, st));
+        } else {
+            out.chunks_mut(d).zip(stats.iter_mut()).enumerate().for_each(|(i, (o, st))| row(i, o, st));
+        }
+        *self.saved.lock().expect("layer_norm state") = Some(stats);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -161,6 +212,8 @@ impl CustomOp3 for LayerNorm {
         let (dx, dw, db) = with_data(x, |x| {
             with_data(w, |w| {
                 with_data(g, |g| {
+                    let mut saved = self.saved.lock().expect("layer_norm state");
+                    let stats = saved.get_or_insert_with(|| ln_all_stats(x, d, self.eps));
                     let rows = x.len() / d;
                     let mut dx = alloc(x.len());
                     let chunk = rows.div_ceil(rayon::current_num_threads().max(1)).max(1);
@@ -172,23 +225,8 @@ impl CustomOp3 for LayerNorm {
                             let mut db = vec![0f32; d];
                             for (k, dxr) in dxc.chunks_mut(d).enumerate() {
                                 let i = c * chunk + k;
-                                let xr = &x[i * d..(i + 1) * d];
-                                let gr = &g[i * d..(i + 1) * d];
-                                let (mean, r) = ln_stats(xr, self.eps);
-                                let (mut s1, mut s2) = (0f32, 0f32);
-                                for j in 0..d {
-                                    let xh = (xr[j] - mean) * r;
-                                    let gw = gr[j] * w[j];
-                                    dw[j] += gr[j] * xh;
-                                    db[j] += gr[j];
-                                    s1 += gw;
-                                    s2 += gw * xh;
-                                }
-                                let (m1, m2) = (s1 / d as f32, s2 / d as f32);
-                                for j in 0..d {
-                                    let xh = (xr[j] - mean) * r;
-                                    dxr[j] = r * (gr[j] * w[j] - m1 - xh * m2);
-                                }
+                                let (xr, gr) = (&x[i * d..(i + 1) * d], &g[i * d..(i + 1) * d]);
+                                ln_bwd_row(xr, gr, w, stats[i], dxr, &mut dw, &mut db);
                             }
                             (dw, db)
                         })
@@ -215,7 +253,7 @@ impl CustomOp3 for LayerNorm {
 /// LayerNorm over the last dimension with weight and bias.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
     if fused(x) && fused(w) && fused(b) {
-        x.contiguous()?.apply_op3(w, b, LayerNorm { eps: eps as f32 })
+        x.contiguous()?.apply_op3(w, b, LayerNorm { eps: eps as f32, saved: std::sync::Mutex::new(None) })
     } else {
         layer_norm_reference(x, w, b, eps)
     }
