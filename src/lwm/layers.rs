@@ -54,7 +54,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(&self.norm.forward(x)?)?.relu()?)
+        self.fc2.forward(&nn::relu(&self.fc1.forward(&self.norm.forward(x)?)?)?)
     }
 }
 

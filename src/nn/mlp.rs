@@ -331,3 +331,43 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
         x.gelu_erf()
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// ReLU (the LWM's MLPs): candle's backward of `relu` is four passes over the input (zeros, `ge`,
+// a dtype cast, a multiply); this is one.
+
+struct Relu;
+
+impl candle_core::CustomOp1 for Relu {
+    fn name(&self) -> &'static str {
+        "lcdrive-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "relu x")?;
+        let mut out = alloc(x.len());
+        for (o, &v) in out.iter_mut().zip(x) {
+            *o = v.max(0.0);
+        }
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let dx = with_data(x, |x| {
+            with_data(g, |g| {
+                // Gradient 1 where x ≥ 0, as candle's (x = 0 included).
+                Ok(x.iter().zip(g).map(|(&v, &g)| if v >= 0.0 { g } else { 0.0 }).collect::<Vec<f32>>())
+            })
+        })?;
+        Ok(Some(cpu_tensor(dx, x.shape())?))
+    }
+}
+
+/// `max(x, 0)`.
+pub fn relu(x: &Tensor) -> Result<Tensor> {
+    if fused(x) {
+        x.contiguous()?.apply_op1(Relu)
+    } else {
+        x.relu()
+    }
+}

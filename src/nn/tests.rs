@@ -2,7 +2,7 @@
 use super::simd::*;
 use super::*;
 use candle_core::Tensor;
-use candle_core::{Device, Var};
+use candle_core::{DType, Device, Var};
 
 fn randn(shape: &[usize], seed: u64) -> Tensor {
     use rand::Rng;
@@ -72,6 +72,14 @@ fn rope_matches_reference() {
 fn gelu_matches_candle_erf_gelu() {
     let x = (randn(&[6, 50], 12) * 4.0).unwrap();
     check(&[x], |t| gelu(&t[0]).unwrap(), |t| t[0].gelu_erf().unwrap());
+}
+
+#[test]
+fn relu_matches_candle_relu() {
+    // Exact zeros included: candle's gradient there is 1.
+    let x = Tensor::cat(&[randn(&[6, 50], 13), Tensor::zeros((1, 50), DType::F32, &Device::Cpu).unwrap()], 0)
+        .unwrap();
+    check(&[x], |t| relu(&t[0]).unwrap(), |t| t[0].relu().unwrap());
 }
 
 #[test]
