@@ -172,6 +172,24 @@ fn sum_repeated(g: &[f32], w: Option<&[f32]>, p: &Pattern) -> Vec<f32> {
     out
 }
 
+/// `b` added to every row of `y` (a bias add, in place).
+pub(crate) fn add_row_to_rows(y: &mut [f32], b: &[f32]) {
+    if y.len() >= PAR_MIN {
+        y.par_chunks_mut(b.len()).for_each(|r| acc_row(r, b));
+    } else {
+        y.chunks_mut(b.len()).for_each(|r| acc_row(r, b));
+    }
+}
+
+/// The column sums of `g: (rows, d)` (a bias gradient), summed as the broadcast backward does.
+pub(crate) fn sum_rows(g: &[f32], d: usize) -> Vec<f32> {
+    let rows = g.len() / d.max(1);
+    if rows == 0 {
+        return vec![0.0; d];
+    }
+    sum_repeated(g, None, &Pattern { outer: if rows > 1 { vec![(rows, true)] } else { vec![] }, d })
+}
+
 struct Broadcast {
     mul: bool,
 }

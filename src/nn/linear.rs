@@ -1,15 +1,80 @@
 //! `y = x Wᵀ (+ b)` as one graph node, and [`Linear`], the one linear layer of the backbones and
 //! the LWM.
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use candle_core::Module;
 use candle_nn::{Init, VarBuilder};
 
-use super::broadcast::broadcast_add;
+use super::broadcast::{add_row_to_rows, sum_rows};
 use super::kernel::*;
 
 // ---------------------------------------------------------------------------------------------
-// Linear: y = x Wᵀ as one graph node
+// Linear: y = x Wᵀ (+ b) as one graph node
+
+/// `x Wᵀ` for `x: (…, in)`, `w: (out, in)`, and the output's shape.
+fn forward(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(Vec<f32>, Shape)> {
+    let x = contiguous_f32(s1, l1, "linear x")?;
+    let w = contiguous_f32(s2, l2, "linear weight")?;
+    let (n_out, n_in) = l2.shape().dims2()?;
+    let dims = l1.shape().dims();
+    if dims.last() != Some(&n_in) {
+        bail!("linear: input {:?} does not end in the weight's {n_in} inputs", l1.shape());
+    }
+    let rows = x.len() / n_in;
+    let mut y = alloc(rows * n_out);
+    // y (rows × out) = x (rows × in) · Wᵀ, Wᵀ read through strides: no transposed copy.
+    unsafe {
+        gemm_into(
+            rows,
+            n_out,
+            n_in,
+            Dst { ptr: y.as_mut_ptr(), rs: n_out },
+            false,
+            Src { ptr: x.as_ptr(), rs: n_in, cs: 1 },
+            Src { ptr: w.as_ptr(), rs: 1, cs: n_in },
+        )
+    };
+    let mut out = dims.to_vec();
+    *out.last_mut().expect("rank ≥ 1") = n_out;
+    Ok((y, Shape::from(out)))
+}
+
+/// `(dx, dW)` of `y = x Wᵀ`, and with `bias` also `db` (the column sums of `g`).
+fn backward(x: &Tensor, w: &Tensor, g: &Tensor, bias: bool) -> Result<(Tensor, Tensor, Option<Vec<f32>>)> {
+    let (n_out, n_in) = w.dims2()?;
+    let rows = x.elem_count() / n_in;
+    let (dx, dw, db) = with_data(x, |x| {
+        with_data(w, |w| {
+            with_data(g, |g| {
+                let mut dx = alloc(rows * n_in);
+                let mut dw = alloc(n_out * n_in);
+                unsafe {
+                    // dx = g W; dW = gᵀ x (gᵀ through strides).
+                    gemm_into(
+                        rows,
+                        n_in,
+                        n_out,
+                        Dst { ptr: dx.as_mut_ptr(), rs: n_in },
+                        false,
+                        Src { ptr: g.as_ptr(), rs: n_out, cs: 1 },
+                        Src { ptr: w.as_ptr(), rs: n_in, cs: 1 },
+                    );
+                    gemm_into(
+                        n_out,
+                        n_in,
+                        rows,
+                        Dst { ptr: dw.as_mut_ptr(), rs: n_in },
+                        false,
+                        Src { ptr: g.as_ptr(), rs: 1, cs: n_out },
+                        Src { ptr: x.as_ptr(), rs: n_in, cs: 1 },
+                    );
+                }
+                Ok((dx, dw, bias.then(|| sum_rows(g, n_out))))
+            })
+        })
+    })?;
+    Ok((cpu_tensor(dx, x.shape())?, cpu_tensor(dw, w.shape())?, db))
+}
 
 struct LinearOp;
 
@@ -25,30 +90,8 @@ impl CustomOp2 for LinearOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s1, l1, "linear x")?;
-        let w = contiguous_f32(s2, l2, "linear weight")?;
-        let (n_out, n_in) = l2.shape().dims2()?;
-        let dims = l1.shape().dims();
-        if dims.last() != Some(&n_in) {
-            bail!("linear: input {:?} does not end in the weight's {n_in} inputs", l1.shape());
-        }
-        let rows = x.len() / n_in;
-        let mut y = alloc(rows * n_out);
-        // y (rows × out) = x (rows × in) · Wᵀ, Wᵀ read through strides: no transposed copy.
-        unsafe {
-            gemm_into(
-                rows,
-                n_out,
-                n_in,
-                Dst { ptr: y.as_mut_ptr(), rs: n_out },
-                false,
-                Src { ptr: x.as_ptr(), rs: n_in, cs: 1 },
-                Src { ptr: w.as_ptr(), rs: 1, cs: n_in },
-            )
-        };
-        let mut out = dims.to_vec();
-        *out.last_mut().expect("rank ≥ 1") = n_out;
-        Ok((CpuStorage::F32(y), Shape::from(out)))
+        let (y, shape) = forward(s1, l1, s2, l2)?;
+        Ok((CpuStorage::F32(y), shape))
     }
 
     fn bwd(
@@ -58,39 +101,50 @@ impl CustomOp2 for LinearOp {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (n_out, n_in) = w.dims2()?;
-        let rows = x.elem_count() / n_in;
-        let (dx, dw) = with_data(x, |x| {
-            with_data(w, |w| {
-                with_data(g, |g| {
-                    let mut dx = alloc(rows * n_in);
-                    let mut dw = alloc(n_out * n_in);
-                    unsafe {
-                        // dx = g W; dW = gᵀ x (gᵀ through strides).
-                        gemm_into(
-                            rows,
-                            n_in,
-                            n_out,
-                            Dst { ptr: dx.as_mut_ptr(), rs: n_in },
-                            false,
-                            Src { ptr: g.as_ptr(), rs: n_out, cs: 1 },
-                            Src { ptr: w.as_ptr(), rs: n_in, cs: 1 },
-                        );
-                        gemm_into(
-                            n_out,
-                            n_in,
-                            rows,
-                            Dst { ptr: dw.as_mut_ptr(), rs: n_in },
-                            false,
-                            Src { ptr: g.as_ptr(), rs: 1, cs: n_out },
-                            Src { ptr: x.as_ptr(), rs: n_in, cs: 1 },
-                        );
-                    }
-                    Ok((dx, dw))
-                })
-            })
-        })?;
-        Ok((Some(cpu_tensor(dx, x.shape())?), Some(cpu_tensor(dw, w.shape())?)))
+        let (dx, dw, _) = backward(x, w, g, false)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// With the bias in the same node: a separate bias add costs backward a gradient buffer (and
+/// a pass over it) for the product.
+struct LinearBiasOp;
+
+impl CustomOp3 for LinearBiasOp {
+    fn name(&self) -> &'static str {
+        "lcdrive-linear-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (mut y, shape) = forward(s1, l1, s2, l2)?;
+        let b = contiguous_f32(s3, l3, "linear bias")?;
+        if b.len() != l2.shape().dims2()?.0 {
+            bail!("linear: bias {:?} does not match the weight {:?}", l3.shape(), l2.shape());
+        }
+        // After the product, as the separate add did: the same rounding.
+        add_row_to_rows(&mut y, b);
+        Ok((CpuStorage::F32(y), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, db) = backward(x, w, g, true)?;
+        let db = cpu_tensor(db.expect("asked for the bias gradient"), b.shape())?;
+        Ok((Some(dx), Some(dw), Some(db)))
     }
 }
 
@@ -111,6 +165,19 @@ pub fn linear_reference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let mut out = dims;
     *out.last_mut().expect("rank ≥ 1") = w.dim(0)?;
     y.reshape(out)
+}
+
+/// `x Wᵀ + b` (`b: (out)`) as one graph node.
+pub fn linear_bias(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if fused(x) && fused(w) && fused(b) {
+        x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, LinearBiasOp)
+    } else {
+        linear_bias_reference(x, w, b)
+    }
+}
+
+pub fn linear_bias_reference(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    linear_reference(x, w)?.broadcast_add(b)
 }
 
 /// `y = x Wᵀ (+ b)` over the last dimension, for `(…, in)` inputs.
@@ -162,20 +229,18 @@ impl Linear {
     /// the outputs, so the result is `[a | b | …]` along the last dimension.
     pub fn forward_stacked(parts: &[&Linear], x: &Tensor) -> Result<Tensor> {
         let w = Tensor::cat(&parts.iter().map(|l| &l.weight).collect::<Vec<_>>(), 0)?;
-        let y = linear(x, &w)?;
         match parts.iter().map(|l| l.bias.as_ref()).collect::<Option<Vec<_>>>() {
-            Some(b) if !b.is_empty() => broadcast_add(&y, &Tensor::cat(&b, 0)?),
-            _ => Ok(y),
+            Some(b) if !b.is_empty() => linear_bias(x, &w, &Tensor::cat(&b, 0)?),
+            _ => linear(x, &w),
         }
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = linear(x, &self.weight)?;
         match &self.bias {
-            Some(b) => broadcast_add(&y, b),
-            None => Ok(y),
+            Some(b) => linear_bias(x, &self.weight, b),
+            None => linear(x, &self.weight),
         }
     }
 }

@@ -37,7 +37,7 @@ mod tests;
 pub use attention::{attention, attention_reference, qkv_attention, qkv_attention_reference};
 pub use broadcast::{broadcast_add, broadcast_add_reference, broadcast_mul, broadcast_mul_reference};
 pub use kernel::keep_freed_memory;
-pub use linear::{linear, linear_reference, Linear};
+pub use linear::{linear, linear_bias, linear_bias_reference, linear_reference, Linear};
 pub use loss::{cross_entropy, cross_entropy_reference};
 pub use mlp::{gelu, relu, silu_mul, silu_mul_reference, swiglu_mlp, swiglu_mlp_reference};
 pub use norm::{layer_norm, layer_norm_reference, rms_norm, rms_norm_reference};

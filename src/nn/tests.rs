@@ -158,6 +158,21 @@ fn linear_matches_reference() {
 }
 
 #[test]
+fn linear_bias_matches_reference() {
+    let x = randn(&[3, 5, 16], 61);
+    let w = randn(&[7, 16], 62);
+    let b = randn(&[7], 63);
+    check(
+        &[x.clone(), w.clone(), b.clone()],
+        |t| linear_bias(&t[0], &t[1], &t[2]).unwrap(),
+        |t| linear_bias_reference(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    // The same numbers as the product and a separate bias add.
+    let sep = broadcast_add(&linear(&x, &w).unwrap(), &b).unwrap();
+    assert_eq!(max_diff(&linear_bias(&x, &w, &b).unwrap(), &sep), 0.0);
+}
+
+#[test]
 fn qkv_attention_matches_reference() {
     // T > Q_BLOCK (causal block split), 4 q heads over 2 kv heads of 8.
     let (t, hq, hkv, d) = (70usize, 4usize, 2usize, 8usize);
