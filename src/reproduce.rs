@@ -289,6 +289,8 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         );
     }
     let (k, b) = (cfg.vla.k, cfg.vla.b);
+    // The baselines at the reasoning rows' budget: as many Stage-0 steps as Stage 0 + Stage 1.
+    let matched = [format!("train.stage0.steps={}", cfg.train.stage0.steps + cfg.train.stage1.steps)];
     for i in 0..cfg.reproduce.seeds as u64 {
         let seed = base + i;
         let first = i == 0;
@@ -302,6 +304,10 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         p.eval_model(&r("none"), &r("s0-none"), LwmSource::Pred, seed, &[]);
         p.eval_model(&r("latent-pred"), &r("s1-latent"), LwmSource::Pred, seed, &[]);
         p.eval_model(&r("lcdrive-pred"), &r("s2-latent"), LwmSource::Pred, seed, &[]);
+        if cfg.reproduce.matched_baselines {
+            p.train(&r("s0-none-matched"), 0, Variant::None, seed, None, &matched, pre)?;
+            p.eval_model(&r("none-matched"), &r("s0-none-matched"), LwmSource::Pred, seed, &matched);
+        }
         if !first {
             continue;
         }
@@ -310,6 +316,10 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         p.train(&r("s2-lwm0"), 2, Variant::Lwm0, seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
         p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), LwmSource::Gt, seed, &[]);
         p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), LwmSource::Gt, seed, &[]);
+        if cfg.reproduce.matched_baselines {
+            p.train(&r("s0-lwm0-matched"), 0, Variant::Lwm0, seed, None, &matched, pre)?;
+            p.eval_model(&r("lwm0-matched-gt"), &r("s0-lwm0-matched"), LwmSource::Gt, seed, &matched);
+        }
         p.eval_model(&r("latent-gt"), &r("s1-latent"), LwmSource::Gt, seed, &[]);
         p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), LwmSource::Gt, seed, &[]);
         // Text CoT: a BPE on the train rationales, Stage 0 on text + actions (same backbone).

@@ -615,6 +615,9 @@ pub struct ReproduceConfig {
     /// the threads; 0: one per core. The demo's small models are bound by per-op overhead, so
     /// one thread per process and several processes use a multi-core CPU best.
     pub jobs: usize,
+    /// Also train None (every seed) and LWM0-only* (first seed) for as many Stage-0 steps as the
+    /// reasoning rows' Stage 0 + Stage 1: the matched-budget rows the claims compare against.
+    pub matched_baselines: bool,
 }
 
 impl Default for ReproduceConfig {
@@ -626,6 +629,7 @@ impl Default for ReproduceConfig {
             latency_clips: 20,
             viz_per_scenario: 2,
             jobs: 0,
+            matched_baselines: true,
         }
     }
 }

@@ -53,6 +53,9 @@ pub struct ModelRow {
     pub run_seed: u64,
     pub temperature: f64,
     pub top_p: f64,
+    /// Optimiser steps of the run and the runs it was initialised from (its training budget).
+    #[serde(default)]
+    pub train_steps: Option<u64>,
 }
 
 impl ModelRow {
@@ -125,6 +128,7 @@ impl ModelPlanner {
             run_seed: run_cfg.seed,
             temperature: sampling.temperature,
             top_p: sampling.top_p,
+            train_steps: crate::run::training_steps(run),
         };
         Ok(ModelPlanner { model, info, codebook, layout, source, sampling: sampling.clone(), row, text })
     }
@@ -472,6 +476,7 @@ mod tests {
             run_seed: 0,
             temperature: 0.6,
             top_p: 0.98,
+            train_steps: Some(1),
         };
         assert_eq!(r.label(), "latent (pred LWM)");
         r.lwm = Some(LwmSource::Gt);

@@ -68,6 +68,23 @@ fn not_evaluated(claim: &'static str, paper: &'static str, why: impl Into<String
     Claim { claim, paper, verdict: Verdict::NotEvaluated, evidence: why.into() }
 }
 
+/// The row's training budget (optimiser steps along its chain of runs).
+fn steps(row: &Row) -> u64 {
+    match row.kind {
+        RowKind::Model { steps, .. } => steps,
+        RowKind::Reference(_) => 0,
+    }
+}
+
+/// The baseline a claim compares against: the matched-budget row where it was trained.
+fn baseline(res: &Results, matched: Table1Row, plain: Table1Row) -> Table1Row {
+    if res.table1(matched).is_some() {
+        matched
+    } else {
+        plain
+    }
+}
+
 fn row_ade(row: &Row) -> String {
     bootstrap::ade(row).map(|i| i.fmt(3)).unwrap_or_else(|| "n/a".into())
 }
@@ -85,12 +102,14 @@ fn less(res: &Results, a: Table1Row, b: Table1Row, claim: &'static str, paper: &
         paper,
         verdict: Verdict::negative(&d),
         evidence: format!(
-            "ADE {} {} vs {} {}; difference {} m",
+            "ADE {} {} vs {} {}; difference {} m ({} vs {} training steps)",
             a.short(),
             row_ade(x),
             b.short(),
             row_ade(y),
-            d.fmt_signed(3)
+            d.fmt_signed(3),
+            steps(x),
+            steps(y)
         ),
     }
 }
@@ -249,7 +268,8 @@ fn wider(res: &Results) -> Claim {
 fn any_reasoning_beats_baseline(res: &Results) -> Claim {
     let claim = "Every latent-CoT budget beats the non-reasoning LWM0-only* baseline";
     let paper = "App. C: even (K, B) = (1, 2) with 24 tokens clearly reduces ADE";
-    let (Some(base), sweep) = (res.table1(Table1Row::Lwm0Star), res.sweep()) else {
+    let base_row = baseline(res, Table1Row::Lwm0StarMatched, Table1Row::Lwm0Star);
+    let (Some(base), sweep) = (res.table1(base_row), res.sweep()) else {
         return Claim {
             claim,
             paper,
@@ -336,7 +356,7 @@ pub fn check(res: &Results) -> Vec<Claim> {
         less(
             res,
             Table1Row::LatentStar,
-            Table1Row::Lwm0Star,
+            baseline(res, Table1Row::Lwm0StarMatched, Table1Row::Lwm0Star),
             "Latent CoT* beats LWM0-only* in ADE",
             "Table 1: 1.268 vs 1.393",
         ),
@@ -344,14 +364,14 @@ pub fn check(res: &Results) -> Vec<Claim> {
         less(
             res,
             Table1Row::LcDrive,
-            Table1Row::None,
+            baseline(res, Table1Row::NoneMatched, Table1Row::None),
             "LCDrive beats None in ADE",
             "Table 1: 1.626 vs 1.762",
         ),
         less(
             res,
             Table1Row::Latent,
-            Table1Row::None,
+            baseline(res, Table1Row::NoneMatched, Table1Row::None),
             "Latent CoT (predicted LWM, no RL) beats None in ADE",
             "Table 1: 1.668 vs 1.762",
         ),

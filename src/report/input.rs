@@ -32,6 +32,9 @@ pub struct ModelInfo {
     pub temperature: Option<f64>,
     #[serde(default)]
     pub top_p: Option<f64>,
+    /// Optimiser steps along the run's chain (Stage 0 + 1 + 2 as it applies).
+    #[serde(default)]
+    pub train_steps: Option<u64>,
 }
 
 /// Batch-1 latency of a model row.

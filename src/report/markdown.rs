@@ -53,8 +53,8 @@ pub fn table1(res: &Results) -> String {
     for (name, _) in METRICS {
         let _ = write!(s, " {name} |");
     }
-    s.push_str(" ADE 95 % interval | seeds | paper ADE |\n|---|:-:|:-:|");
-    s.push_str(&"---|".repeat(METRICS.len() + 3));
+    s.push_str(" ADE 95 % interval | seeds | training steps | paper ADE |\n|---|:-:|:-:|");
+    s.push_str(&"---|".repeat(METRICS.len() + 4));
     s.push('\n');
     let best: Vec<f64> = METRICS
         .iter()
@@ -77,11 +77,21 @@ pub fn table1(res: &Results) -> String {
                     let _ = write!(s, " {} |", cell(st, is_best));
                 }
                 let ci = super::bootstrap::ade(row).map(|i| format!("[{:.3}, {:.3}]", i.lo, i.hi));
-                let _ = writeln!(s, " {} | {} | {:.3} |", ci.unwrap_or_default(), seeds(row), r.paper_ade());
+                let steps = match row.kind {
+                    RowKind::Model { steps, .. } => steps.to_string(),
+                    RowKind::Reference(_) => String::new(),
+                };
+                let _ = writeln!(
+                    s,
+                    " {} | {} | {steps} | {:.3} |",
+                    ci.unwrap_or_default(),
+                    seeds(row),
+                    r.paper_ade()
+                );
             }
             None => {
                 s.push_str(&" – |".repeat(METRICS.len() + 1));
-                let _ = writeln!(s, " not run | {:.3} |", r.paper_ade());
+                let _ = writeln!(s, " not run | | {:.3} |", r.paper_ade());
             }
         }
     }

@@ -32,8 +32,9 @@ use crate::model::sequence::Variant;
 pub enum RowKind {
     /// A planner without a model (gt, codebook-gt, constant-velocity): keyed by its name.
     Reference(String),
-    /// A trained model: variant, RL (stage 2), the LWM source at evaluation, (K, B) of latent rows.
-    Model { variant: VariantKey, rl: bool, gt_lwm: bool, k: usize, b: usize },
+    /// A trained model: variant, RL (stage 2), the LWM source at evaluation, (K, B) of latent
+    /// rows, and its training budget (optimiser steps along its chain of runs).
+    Model { variant: VariantKey, rl: bool, gt_lwm: bool, k: usize, b: usize, steps: u64 },
 }
 
 /// [`Variant`] with an order (Table 1's) for sorting.
@@ -67,15 +68,21 @@ pub enum Table1Row {
     TextCot,
     Latent,
     LcDrive,
+    /// The non-reasoning baselines trained for as many steps as the reasoning rows (Stage 0 +
+    /// Stage 1): the rows the claims compare against. Not in the paper.
+    NoneMatched,
+    Lwm0StarMatched,
 }
 
 impl Table1Row {
-    pub const ALL: [Table1Row; 8] = [
+    pub const ALL: [Table1Row; 10] = [
         Table1Row::Lwm0Star,
+        Table1Row::Lwm0StarMatched,
         Table1Row::Lwm0StarRl,
         Table1Row::LatentStar,
         Table1Row::LatentStarRl,
         Table1Row::None,
+        Table1Row::NoneMatched,
         Table1Row::TextCot,
         Table1Row::Latent,
         Table1Row::LcDrive,
@@ -92,6 +99,8 @@ impl Table1Row {
             Table1Row::TextCot => ("Text CoT", false, false),
             Table1Row::Latent => ("Latent CoT", false, false),
             Table1Row::LcDrive => ("**Latent CoT (LCDrive)**", false, true),
+            Table1Row::NoneMatched => ("∅ (None), matched steps", false, false),
+            Table1Row::Lwm0StarMatched => ("LWM0-only*, matched steps", true, false),
         }
     }
 
@@ -106,6 +115,8 @@ impl Table1Row {
             Table1Row::TextCot => "Text CoT",
             Table1Row::Latent => "Latent CoT",
             Table1Row::LcDrive => "LCDrive",
+            Table1Row::NoneMatched => "None (matched)",
+            Table1Row::Lwm0StarMatched => "LWM0-only* (matched)",
         }
     }
 
@@ -120,23 +131,28 @@ impl Table1Row {
             Table1Row::TextCot => 1.650,
             Table1Row::Latent => 1.668,
             Table1Row::LcDrive => 1.626,
+            Table1Row::NoneMatched => 1.762,
+            Table1Row::Lwm0StarMatched => 1.393,
         }
     }
 
-    /// The kind of evaluation this row is, given the main (K, B).
-    pub fn kind(self, main_kb: (usize, usize)) -> RowKind {
+    /// (variant, RL, GT LWM, K, B) of this row's evaluations, given the main (K, B).
+    fn key(self, main_kb: (usize, usize)) -> (VariantKey, bool, bool, usize, usize) {
         let (k, b) = main_kb;
-        let m = |variant, rl, gt_lwm, k, b| RowKind::Model { variant, rl, gt_lwm, k, b };
         match self {
-            Table1Row::Lwm0Star => m(VariantKey::Lwm0, false, true, 0, 0),
-            Table1Row::Lwm0StarRl => m(VariantKey::Lwm0, true, true, 0, 0),
-            Table1Row::LatentStar => m(VariantKey::Latent, false, true, k, b),
-            Table1Row::LatentStarRl => m(VariantKey::Latent, true, true, k, b),
-            Table1Row::None => m(VariantKey::None, false, false, 0, 0),
-            Table1Row::TextCot => m(VariantKey::Text, false, false, 0, 0),
-            Table1Row::Latent => m(VariantKey::Latent, false, false, k, b),
-            Table1Row::LcDrive => m(VariantKey::Latent, true, false, k, b),
+            Table1Row::Lwm0Star | Table1Row::Lwm0StarMatched => (VariantKey::Lwm0, false, true, 0, 0),
+            Table1Row::Lwm0StarRl => (VariantKey::Lwm0, true, true, 0, 0),
+            Table1Row::LatentStar => (VariantKey::Latent, false, true, k, b),
+            Table1Row::LatentStarRl => (VariantKey::Latent, true, true, k, b),
+            Table1Row::None | Table1Row::NoneMatched => (VariantKey::None, false, false, 0, 0),
+            Table1Row::TextCot => (VariantKey::Text, false, false, 0, 0),
+            Table1Row::Latent => (VariantKey::Latent, false, false, k, b),
+            Table1Row::LcDrive => (VariantKey::Latent, true, false, k, b),
         }
+    }
+
+    fn matched(self) -> bool {
+        matches!(self, Table1Row::NoneMatched | Table1Row::Lwm0StarMatched)
     }
 }
 
@@ -152,6 +168,7 @@ impl RowKind {
                     gt_lwm: mi.lwm == Some(LwmSource::Gt),
                     k: if latent { mi.k } else { 0 },
                     b: if latent { mi.b } else { 0 },
+                    steps: mi.train_steps.unwrap_or(mi.step),
                 }
             }
         }
@@ -161,7 +178,7 @@ impl RowKind {
     pub fn label(&self) -> String {
         match self {
             RowKind::Reference(n) => n.clone(),
-            RowKind::Model { variant, rl, gt_lwm, k, b } => {
+            RowKind::Model { variant, rl, gt_lwm, k, b, steps } => {
                 let v = match variant {
                     VariantKey::Lwm0 => "lwm0",
                     VariantKey::Latent => "latent",
@@ -171,7 +188,7 @@ impl RowKind {
                 let star = if *gt_lwm { "*" } else { "" };
                 let kb = if *k > 0 { format!(" K={k} B={b}") } else { String::new() };
                 let rl = if *rl { " + RL" } else { "" };
-                format!("{v}{star}{kb}{rl}")
+                format!("{v}{star}{kb}{rl} ({steps} steps)")
             }
         }
     }
@@ -255,8 +272,27 @@ impl Results {
         self.rows.iter().find(|r| &r.kind == kind)
     }
 
+    /// Table 1's row `r`. Where a row's evaluations come at several training budgets, the
+    /// paper's row is the one with the fewest steps and the matched row the one with the most
+    /// (absent when there is only one budget).
     pub fn table1(&self, r: Table1Row) -> Option<&Row> {
-        self.row(&r.kind(self.main_kb))
+        let key = r.key(self.main_kb);
+        let mut rows: Vec<(&Row, u64)> = self
+            .rows
+            .iter()
+            .filter_map(|row| match row.kind {
+                RowKind::Model { variant, rl, gt_lwm, k, b, steps } if (variant, rl, gt_lwm, k, b) == key => {
+                    Some((row, steps))
+                }
+                _ => None,
+            })
+            .collect();
+        rows.sort_by_key(|x| x.1);
+        match (r.matched(), rows.len()) {
+            (_, 0) | (true, 1) => None,
+            (false, _) => Some(rows[0].0),
+            (true, n) => Some(rows[n - 1].0),
+        }
     }
 
     /// The App.-C sweep: latent rows with GT LWM and no RL, by reasoning tokens.
@@ -274,7 +310,8 @@ impl Results {
 
     /// Rows that are neither in Table 1, nor reference planners, nor sweep points.
     pub fn others(&self) -> Vec<&Row> {
-        let t1: Vec<RowKind> = Table1Row::ALL.iter().map(|r| r.kind(self.main_kb)).collect();
+        let t1: Vec<RowKind> =
+            Table1Row::ALL.iter().filter_map(|r| self.table1(*r)).map(|r| r.kind.clone()).collect();
         let sweep: Vec<RowKind> = self.sweep().iter().map(|r| r.kind.clone()).collect();
         self.rows
             .iter()

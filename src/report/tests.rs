@@ -120,8 +120,7 @@ fn shards_merge_back_into_the_unsharded_evaluation() {
 fn rows_seeds_tables_claims_and_figure() {
     let d = tempfile::tempdir().unwrap();
     let e = d.path().join("eval");
-    // Seeds 0 and 1 of the headline rows; everything else once. LCDrive loses to None on
-    // purpose (so that claim must come out "fails").
+    // Seeds 0 and 1 of the headline rows; everything else once.
     for (seed, off) in [(0u64, 0.0), (1, 0.1)] {
         write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.0 + off, None);
         write_row(&e, &format!("lat{seed}"), "latent", false, Some("pred"), (5, 2), seed, 0.8 + off, None);
@@ -147,9 +146,40 @@ fn rows_seeds_tables_claims_and_figure() {
     })
     .unwrap();
     assert!(summary.contains("13 evaluations"), "{summary}");
+    // The same None rows trained for more steps (20 vs 10) become the matched-budget row, which
+    // the claims then compare against: LCDrive (1.25) loses to None (1.05) but beats the matched
+    // None (1.55).
+    for seed in [0u64, 1] {
+        let p = write_row(
+            &e,
+            &format!("nonem{seed}"),
+            "none",
+            false,
+            None,
+            (0, 0),
+            seed,
+            1.5 + 0.1 * seed as f64,
+            None,
+        );
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v["model"]["train_steps"] = json!(20);
+        std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+    }
+    let summary = run(&ReportArgs {
+        inputs: &[e.clone()],
+        out: &out,
+        figures: &figs,
+        config: &cfg,
+        config_name: "test",
+        timings: None,
+    })
+    .unwrap();
+    assert!(summary.contains("15 evaluations"), "{summary}");
     let md = std::fs::read_to_string(&out).unwrap();
     // Two-seed rows show mean ± s.d.: None 1.05 ± 0.0707.
     assert!(md.contains("| ∅ (None) |  |  | 1.050 ± 0.071 |"), "{md}");
+    assert!(md.contains("| ∅ (None), matched steps |  |  | 1.550 ± 0.071 |"), "{md}");
+    assert!(md.contains("| 0, 1 | 20 | 1.762 |"), "{md}");
     assert!(md.contains("| Latent CoT* | ✓ | ✓ | **0.400** |"), "{md}");
     assert!(md.contains("| Text CoT |  |  | – |"), "{md}");
     for row in ["LWM0-only*", "Latent CoT*", "Latent CoT (LCDrive)", "Reasoning Quality", "K=3 B=2"] {
@@ -168,7 +198,7 @@ fn rows_seeds_tables_claims_and_figure() {
     use claims::Verdict::*;
     assert_eq!(verdict("Latent CoT* beats LWM0-only*"), Holds);
     assert_eq!(verdict("RL helps"), Holds); // −0.1 vs +0.05
-    assert_eq!(verdict("LCDrive beats None"), Fails);
+    assert_eq!(verdict("LCDrive beats None"), Holds);
     assert_eq!(verdict("no RL) beats None"), Holds);
     assert_eq!(verdict("Deeper"), Holds); // 0.8, 0.6, 0.5 over K = 1, 3, 5
     assert_eq!(verdict("Wider"), Holds); // (5,1) 0.55 > (5,2) 0.5
@@ -177,8 +207,12 @@ fn rows_seeds_tables_claims_and_figure() {
     let lcd = claims.iter().find(|c| c.claim.contains("LCDrive beats None")).unwrap();
     // Seeds 0 and 1 resampled: the row's interval spans the two seeds; the paired difference is
     // the same 0.2 m at both seeds, so its interval is that point.
-    assert!(lcd.evidence.contains("LCDrive 1.250 [1.200, 1.300]"), "{}", lcd.evidence);
-    assert!(lcd.evidence.contains("difference +0.200 [+0.200, +0.200] m"), "{}", lcd.evidence);
+    assert!(lcd.evidence.contains("LCDrive 1.250 [1.200, 1.300] vs None (matched)"), "{}", lcd.evidence);
+    assert!(
+        lcd.evidence.contains("difference -0.300 [-0.300, -0.300] m (10 vs 20 training steps)"),
+        "{}",
+        lcd.evidence
+    );
     // The efficiency curve is written and linked.
     assert!(figs.join("efficiency.png").is_file());
     assert!(md.contains("](results/efficiency.png)"), "{md}");

@@ -124,6 +124,20 @@ pub fn spec(cfg: &Config, codes: usize, images_per_clip: usize, image_hw: (usize
     }
 }
 
+/// Optimiser steps along the chain of runs that made `run`: its newest checkpoint's step plus,
+/// through each `init`, those of the runs it started from (LWM pretraining, shared by every LWM
+/// row, is not counted). `None` when a run of the chain is gone.
+pub fn training_steps(run: &Path) -> Option<u64> {
+    let mut total = 0;
+    let mut cur = Some(run.to_path_buf());
+    for _ in 0..8 {
+        let Some(r) = cur else { return Some(total) };
+        total += checkpoint::list(&r).ok()?.last().copied()?;
+        cur = RunInfo::read(&r).ok()?.init;
+    }
+    None
+}
+
 /// Build a fresh model (seeded init) on `dev`.
 pub fn build(cfg: &Config, spec: &VlaSpec, dev: &Device) -> Result<Model> {
     let varmap = VarMap::new();
