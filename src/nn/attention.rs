@@ -1,7 +1,7 @@
 //! Attention as one graph node: masked (causal, grouped-query) attention over `(B, T, H, D)` with
 //! K/V read through any batch stride (KV-cache views), and the decoder's packed q/k/v attention
 //! (q/k RMSNorm, RoPE, softmax, output projection) with its analytic backward.
-use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D};
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 use std::cell::RefCell;
@@ -714,7 +714,9 @@ pub fn attention_reference(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool, sca
     let qh = q.transpose(1, 2)?.contiguous()?;
     let kh = expand(k)?.contiguous()?;
     let vh = expand(v)?.contiguous()?;
-    let mut s = (qh.matmul(&kh.t()?)? * scale)?;
+    // Scores, mask and softmax in f32 whatever the inputs' dtype; the probabilities go back to
+    // it for the product with V.
+    let mut s = (qh.matmul(&kh.t()?)?.to_dtype(DType::F32)? * scale)?;
     if causal {
         let off = tk - tq;
         let mask: Vec<f32> = (0..tq)
@@ -723,6 +725,6 @@ pub fn attention_reference(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool, sca
         let mask = Tensor::from_vec(mask, (tq, tk), q.device())?.to_dtype(s.dtype())?;
         s = s.broadcast_add(&mask)?;
     }
-    let p = candle_nn::ops::softmax(&s, D::Minus1)?;
+    let p = candle_nn::ops::softmax(&s, D::Minus1)?.to_dtype(q.dtype())?;
     p.matmul(&vh)?.transpose(1, 2)?.contiguous()
 }

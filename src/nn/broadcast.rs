@@ -254,8 +254,9 @@ pub fn broadcast_add(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `y` (a parameter, usually) is cast to `x`'s dtype.
 pub fn broadcast_add_reference(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    x.broadcast_add(y)
+    x.broadcast_add(&y.to_dtype(x.dtype())?)
 }
 
 /// `x · y`, `y` repeated to `x`'s shape (`y`'s dims right-aligned, each 1 or `x`'s).
@@ -266,6 +267,7 @@ pub fn broadcast_mul(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `y` (a parameter, usually) is cast to `x`'s dtype.
 pub fn broadcast_mul_reference(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    x.broadcast_mul(y)
+    x.broadcast_mul(&y.to_dtype(x.dtype())?)
 }

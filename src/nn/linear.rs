@@ -158,7 +158,10 @@ pub fn linear(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// The weight is cast to the input's dtype (a no-op in f32): f32 master weights serve bf16
+/// activations, and the cast's backward hands the gradient back in f32.
 pub fn linear_reference(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let w = w.to_dtype(x.dtype())?;
     let dims = x.dims().to_vec();
     let n_in = dims[dims.len() - 1];
     let y = x.reshape((x.elem_count() / n_in, n_in))?.matmul(&w.t()?)?;
@@ -177,7 +180,7 @@ pub fn linear_bias(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 
 pub fn linear_bias_reference(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
-    linear_reference(x, w)?.broadcast_add(b)
+    linear_reference(x, w)?.broadcast_add(&b.to_dtype(x.dtype())?)
 }
 
 /// `y = x Wᵀ (+ b)` over the last dimension, for `(…, in)` inputs.

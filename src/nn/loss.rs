@@ -107,7 +107,8 @@ pub fn cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// In f32 whatever the logits' dtype.
 pub fn cross_entropy_reference(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
-    let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    let lsm = candle_nn::ops::log_softmax(&logits.to_dtype(DType::F32)?, D::Minus1)?;
     lsm.gather(&targets.unsqueeze(1)?, 1)?.mean_all()?.neg()
 }

@@ -1,5 +1,5 @@
 //! RMSNorm and LayerNorm over the last axis, fused forward and analytic backward.
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
 
 use super::kernel::*;
@@ -101,9 +101,13 @@ pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
     }
 }
 
+/// Normalised in f32 whatever the input's dtype (as HF's Qwen3RMSNorm), then cast back and
+/// scaled by the weight in the input's dtype.
 pub fn rms_norm_reference(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    let dt = x.dtype();
+    let x = x.to_dtype(DType::F32)?;
     let r = (x.sqr()?.mean_keepdim(D::Minus1)? + eps)?.sqrt()?.recip()?;
-    x.broadcast_mul(&r)?.broadcast_mul(w)
+    x.broadcast_mul(&r)?.to_dtype(dt)?.broadcast_mul(&w.to_dtype(dt)?)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -259,11 +263,15 @@ pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor
     }
 }
 
+/// Computed in f32 whatever the input's dtype (as autocast runs LayerNorm), then cast back.
 pub fn layer_norm_reference(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    let dt = x.dtype();
+    let x = x.to_dtype(DType::F32)?;
     let mean = x.mean_keepdim(D::Minus1)?;
     let xc = x.broadcast_sub(&mean)?;
     let r = (xc.sqr()?.mean_keepdim(D::Minus1)? + eps)?.sqrt()?.recip()?;
-    xc.broadcast_mul(&r)?.broadcast_mul(w)?.broadcast_add(b)
+    let (w, b) = (w.to_dtype(DType::F32)?, b.to_dtype(DType::F32)?);
+    xc.broadcast_mul(&r)?.broadcast_mul(&w)?.broadcast_add(&b)?.to_dtype(dt)
 }
 
 // ---------------------------------------------------------------------------------------------

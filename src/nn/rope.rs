@@ -83,8 +83,9 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 pub fn rope_reference(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     let (_b, t, _h, d) = x.dims4()?;
     let half = d / 2;
-    let c = cos.reshape((1, t, 1, half))?;
-    let s = sin.reshape((1, t, 1, half))?;
+    // Tables computed in f32 are cast to the input's dtype (as HF).
+    let c = cos.reshape((1, t, 1, half))?.to_dtype(x.dtype())?;
+    let s = sin.reshape((1, t, 1, half))?.to_dtype(x.dtype())?;
     let x1 = x.narrow(3, 0, half)?;
     let x2 = x.narrow(3, half, half)?;
     let o1 = (x1.broadcast_mul(&c)? - x2.broadcast_mul(&s)?)?;
