@@ -204,6 +204,30 @@ impl DeviceSpec {
     }
 }
 
+/// The VLA's activation dtype (`model.dtype`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelDtype {
+    /// Everything in f32: on the CPU the fused kernels, bit-identical to a run without the key.
+    #[default]
+    F32,
+    /// bf16 activations over f32 master weights (the composite ops; meant for a GPU).
+    Bf16,
+}
+
+impl ModelDtype {
+    pub fn is_f32(&self) -> bool {
+        *self == ModelDtype::F32
+    }
+
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            ModelDtype::F32 => candle_core::DType::F32,
+            ModelDtype::Bf16 => candle_core::DType::BF16,
+        }
+    }
+}
+
 /// Where LWM tokens come from during generation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -451,6 +475,12 @@ impl Default for LwmConfig {
 pub struct ModelConfig {
     /// `cpu`, `cuda:N`, or `auto` (CUDA when built with `--features cuda` and available).
     pub device: DeviceSpec,
+    /// Activation dtype of the VLA (ViT and decoder): `f32`, or `bf16` for GPU training. With
+    /// bf16 the parameters and the optimiser state stay f32 (master weights, cast at use), and
+    /// norms, softmax, the logits and every loss are computed in f32. The LWM stays f32.
+    /// Left out of the stored config when f32, so runs from before the key resume unchanged.
+    #[serde(skip_serializing_if = "ModelDtype::is_f32")]
+    pub dtype: ModelDtype,
     pub decoder_hf_dir: Option<std::path::PathBuf>,
     pub vit_hf_dir: Option<std::path::PathBuf>,
     pub decoder: Qwen3Config,
@@ -517,7 +547,14 @@ impl Default for ModelConfig {
             "image_size": 64, "patch_size": 8
         }))
         .expect("default vit config");
-        Self { device: DeviceSpec::Cpu, decoder_hf_dir: None, vit_hf_dir: None, decoder, vit }
+        Self {
+            device: DeviceSpec::Cpu,
+            dtype: ModelDtype::F32,
+            decoder_hf_dir: None,
+            vit_hf_dir: None,
+            decoder,
+            vit,
+        }
     }
 }
 
@@ -926,6 +963,19 @@ mod tests {
         let msg =
             format!("{:#}", Config::from_toml_str("[eval]\nego_box = \"navsim\"\n", "t.toml").unwrap_err());
         assert!(msg.contains("eval.ego_box") && msg.contains("clip"), "{msg}");
+    }
+
+    #[test]
+    fn model_dtype_parses_and_f32_is_left_out_of_the_stored_config() {
+        let d = Config::default();
+        assert_eq!(d.model.dtype, ModelDtype::F32);
+        // Configs stored before the key existed hash (and resume) as before.
+        assert!(!toml::to_string(&d).unwrap().contains("dtype"));
+        let c = Config::from_toml_str("[model]\ndtype = \"bf16\"\n", "t.toml").unwrap();
+        assert_eq!(c.model.dtype.dtype(), candle_core::DType::BF16);
+        assert_eq!(Config::from_toml_str(&toml::to_string(&c).unwrap(), "u").unwrap(), c);
+        let msg = format!("{:#}", Config::from_toml_str("[model]\ndtype = \"f16\"\n", "t.toml").unwrap_err());
+        assert!(msg.contains("model.dtype") && msg.contains("bf16"), "{msg}");
     }
 
     #[test]

@@ -216,6 +216,8 @@ pub struct Decoder {
     lm_head: Tensor,
     rope: RopeTable,
     cfg: Qwen3Config,
+    /// Activation dtype (the parameters keep theirs and are cast at use).
+    dtype: DType,
 }
 
 impl Decoder {
@@ -243,7 +245,17 @@ impl Decoder {
             )?
         };
         let rope = RopeTable::new(cfg, vb.dtype(), vb.device())?;
-        Ok(Self { embed_tokens, layers, norm, lm_head, rope, cfg: cfg.clone() })
+        Ok(Self { embed_tokens, layers, norm, lm_head, rope, cfg: cfg.clone(), dtype: vb.dtype() })
+    }
+
+    /// Run the activations (embeddings, hidden states, KV cache, RoPE tables) in `dtype`; the
+    /// parameters stay as built (f32 master weights under bf16) and logits come out in f32.
+    pub fn with_dtype(mut self, dtype: DType) -> Result<Self> {
+        if dtype != self.dtype {
+            self.rope = RopeTable::new(&self.cfg, dtype, self.device())?;
+            self.dtype = dtype;
+        }
+        Ok(self)
     }
 
     pub fn config(&self) -> &Qwen3Config {
@@ -254,14 +266,17 @@ impl Decoder {
         self.embed_tokens.device()
     }
 
+    /// The activation dtype (see [`Decoder::with_dtype`]).
     pub fn dtype(&self) -> DType {
-        self.embed_tokens.dtype()
+        self.dtype
     }
 
-    /// Token embeddings of `ids: (B, T)` → `(B, T, hidden)`.
+    /// Token embeddings of `ids: (B, T)` → `(B, T, hidden)`, in the activation dtype (the rows
+    /// are cast after the lookup, not the whole table).
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
         let (b, t) = ids.dims2()?;
-        self.embed_tokens.index_select(&ids.flatten_all()?, 0)?.reshape((b, t, self.cfg.hidden_size))
+        let rows = self.embed_tokens.index_select(&ids.flatten_all()?, 0)?.to_dtype(self.dtype)?;
+        rows.reshape((b, t, self.cfg.hidden_size))
     }
 
     /// An empty KV cache for `batch` rows with room for `capacity` positions.
@@ -293,7 +308,7 @@ impl Decoder {
             }
         }
         let rope = self.rope.at(offset, t)?;
-        let mut h = x.clone();
+        let mut h = x.to_dtype(self.dtype)?;
         for (i, layer) in self.layers.iter().enumerate() {
             h = layer.forward(&h, &rope, cache.as_deref_mut().map(|c| (c, i)))?;
         }
@@ -308,9 +323,10 @@ impl Decoder {
         self.forward_embeds(&self.embed(ids)?, offset, cache)
     }
 
-    /// Logits over the vocabulary for hidden states `(…, hidden)`.
+    /// Logits over the vocabulary for hidden states `(…, hidden)`, in f32 whatever the
+    /// activation dtype: every softmax, loss and sampler reads them.
     pub fn logits(&self, h: &Tensor) -> Result<Tensor> {
-        nn::linear(h, &self.lm_head)
+        nn::linear(h, &self.lm_head)?.to_dtype(DType::F32)
     }
 
     /// Autoregressive sampling of `max_new` tokens after `prompt: (B, T)` ids, with a fresh cache.

@@ -305,7 +305,7 @@ pub(crate) mod tests {
     use crate::model::inputs::{ego_batch, image_batch};
     use crate::model::sequence::{LwmRef, TokenRef};
     use crate::model::vla::{TeacherInputs, VlaSpec};
-    use candle_core::{Device, D};
+    use candle_core::{DType, Device, D};
     use candle_nn::VarMap;
 
     pub(crate) struct Tiny {
@@ -341,6 +341,7 @@ pub(crate) mod tests {
             images_per_clip: 2,
             image_hw: (16, 16),
             text_vocab: 0,
+            dtype: DType::F32,
         };
         let vla = Vla::new(&spec, vb.clone()).unwrap();
         let lwm = LatentWorldModel::new(&lcfg, vb.pp(crate::lwm::PREFIX)).unwrap();

@@ -119,6 +119,8 @@ pub struct Vit {
     blocks: Vec<Block>,
     layernorm: LayerNorm,
     cfg: Dinov2Config,
+    /// Activation dtype (the parameters keep theirs and are cast at use).
+    dtype: DType,
 }
 
 impl Vit {
@@ -151,7 +153,14 @@ impl Vit {
             blocks,
             layernorm,
             cfg: cfg.clone(),
+            dtype: vb.dtype(),
         })
+    }
+
+    /// Run the activations in `dtype` (pixels are cast on entry); the parameters stay as built.
+    pub fn with_dtype(mut self, dtype: DType) -> Self {
+        self.dtype = dtype;
+        self
     }
 
     pub fn config(&self) -> &Dinov2Config {
@@ -199,17 +208,18 @@ impl Vit {
             );
         }
         // Patchify as a matmul: (B·gh·gw, C·p·p) × (C·p·p, d) — the conv with stride = kernel.
-        let x = pixel_values.narrow(2, 0, gh * p)?.narrow(3, 0, gw * p)?;
+        let dt = self.dtype;
+        let x = pixel_values.to_dtype(dt)?.narrow(2, 0, gh * p)?.narrow(3, 0, gw * p)?;
         let x = x.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?;
         let x = x.reshape((b * gh * gw, c * p * p))?;
-        let wt = self.patch_w.reshape((d, c * p * p))?;
+        let wt = self.patch_w.reshape((d, c * p * p))?.to_dtype(dt)?;
         let x = nn::broadcast_add(&x.matmul(&wt.t()?)?, &self.patch_b)?.reshape((b, gh * gw, d))?;
-        let cls = self.cls_token.broadcast_as((b, 1, d))?;
+        let cls = self.cls_token.to_dtype(dt)?.broadcast_as((b, 1, d))?;
         let x = nn::broadcast_add(&Tensor::cat(&[cls, x], 1)?, &self.positions(gh, gw)?)?;
         let mut x = match &self.register_tokens {
             // Registers go after CLS and carry no position embedding (as HF with-registers).
             Some(r) => {
-                let r = r.broadcast_as((b, self.cfg.num_register_tokens, d))?;
+                let r = r.to_dtype(dt)?.broadcast_as((b, self.cfg.num_register_tokens, d))?;
                 Tensor::cat(&[x.narrow(1, 0, 1)?, r, x.narrow(1, 1, gh * gw)?], 1)?
             }
             None => x,
@@ -220,7 +230,8 @@ impl Vit {
         self.layernorm.forward(&x)
     }
 
+    /// The activation dtype (see [`Vit::with_dtype`]).
     pub fn dtype(&self) -> DType {
-        self.cls_token.dtype()
+        self.dtype
     }
 }

@@ -39,6 +39,9 @@ pub struct VlaSpec {
     pub image_hw: (usize, usize),
     /// Text vocabulary (text variant only; 0 otherwise).
     pub text_vocab: usize,
+    /// Activation dtype of the ViT and the decoder (`model.dtype`); the parameters are built in
+    /// the VarBuilder's dtype (f32) and cast at use.
+    pub dtype: DType,
 }
 
 impl VlaSpec {
@@ -145,7 +148,7 @@ impl Vla {
         let init = candle_nn::Init::Randn { mean: 0.0, stdev: std };
         let ego_feat = crate::data::clip::HIST / spec.vla.ego_tokens * crate::data::clip::EGO_HIST_FEATS;
         Ok(Self {
-            vit: Vit::new(&spec.vit, vb.pp("vit"))?,
+            vit: Vit::new(&spec.vit, vb.pp("vit"))?.with_dtype(spec.dtype),
             img_adapter: Linear::new(v.pp("img_adapter"), dv * r * r, d, true, std)?,
             img_slot: v.get_with_hints((spec.images_per_clip.max(1), d), "img_slot", init)?,
             ego_proj: Linear::new(v.pp("ego_proj"), ego_feat, d, true, std)?,
@@ -160,7 +163,7 @@ impl Vla {
                 true,
                 std,
             )?,
-            decoder: Decoder::new(&dcfg, vb.pp("decoder"))?,
+            decoder: Decoder::new(&dcfg, vb.pp("decoder"))?.with_dtype(spec.dtype)?,
             spec: spec.clone(),
         })
     }
@@ -201,19 +204,19 @@ impl Vla {
 
     /// Ego tokens `(B, ego_tokens, d)` from features `(B, ego_tokens, F)`.
     pub fn embed_ego(&self, ego: &Tensor) -> Result<Tensor> {
-        nn::broadcast_add(&self.ego_proj.forward(ego)?, &self.ego_pos)
+        nn::broadcast_add(&self.ego_proj.forward(&ego.to_dtype(self.dtype())?)?, &self.ego_pos)
     }
 
     /// LWM input embeddings `(B, S·M, d)` from vectors `(B, S, M, d_lwm)`.
     pub fn embed_lwm(&self, lwm: &Tensor) -> Result<Tensor> {
         let (b, s, m, _) = lwm.dims4()?;
-        let x = nn::broadcast_add(&self.lwm_in.forward(lwm)?, &self.lwm_slot)?;
+        let x = nn::broadcast_add(&self.lwm_in.forward(&lwm.to_dtype(self.dtype())?)?, &self.lwm_slot)?;
         x.reshape((b, s * m, self.d_model()))
     }
 
-    /// f_phi: hidden states `(…, d)` → `(…, M, d_lwm)`.
+    /// f_phi: hidden states `(…, d)` → `(…, M, d_lwm)`, in f32 (the LWM's dtype, and its MSE's).
     pub fn lwm_head(&self, h: &Tensor) -> Result<Tensor> {
-        let y = self.lwm_head2.forward(&self.lwm_head1.forward(h)?.gelu_erf()?)?;
+        let y = self.lwm_head2.forward(&self.lwm_head1.forward(h)?.gelu_erf()?)?.to_dtype(DType::F32)?;
         let mut dims = h.dims().to_vec();
         dims.pop();
         dims.extend([self.spec.m, self.spec.d_lwm]);

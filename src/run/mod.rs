@@ -121,6 +121,7 @@ pub fn spec(cfg: &Config, codes: usize, images_per_clip: usize, image_hw: (usize
         images_per_clip,
         image_hw,
         text_vocab: 0,
+        dtype: cfg.model.dtype.dtype(),
     }
 }
 

@@ -49,6 +49,7 @@ pub(crate) fn tiny() -> Tiny {
         images_per_clip: 2,
         image_hw: (16, 16),
         text_vocab: TEXT_VOCAB,
+        dtype: candle_core::DType::F32,
     };
     let vla = Vla::new(&spec, vb).unwrap();
     let clips = vec![toy_clip("a", 6.0, 0.0, Some((1, 16, 16))), toy_clip("b", 3.0, 0.1, Some((1, 16, 16)))];
