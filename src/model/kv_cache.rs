@@ -53,6 +53,10 @@ impl KvCache {
     pub fn layers(&self) -> usize {
         self.k.len()
     }
+    /// The dtype keys and values are held in (the decoder's activation dtype).
+    pub fn dtype(&self) -> DType {
+        self.k.first().map_or(DType::F32, |t| t.dtype())
+    }
 
     fn grow(&mut self, need: usize) -> Result<()> {
         if need <= self.capacity {
