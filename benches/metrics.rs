@@ -29,7 +29,7 @@ fn main() -> anyhow::Result<()> {
     let mut clips = lcdrive::data::Dataset::open(dir.as_ref())?.load_split("val")?;
     clips.truncate(n);
     let ego = EgoConfig::default();
-    let cfg = EvalConfig { samples: 6, batch_size: 64 };
+    let cfg = EvalConfig { samples: 6, batch_size: 64, ..Default::default() };
     let planner = ConstantVelocity;
     let mut rng = lcdrive::rng::rng_for(0, "bench", 0);
     let plans: Vec<_> =

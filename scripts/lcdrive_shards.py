@@ -4,10 +4,13 @@ Mirrors `src/data/shard.rs` (format_version 1) exactly; `lcdrive data inspect DI
 authority that validates what this writes. Per clip `cNNNNN` a shard holds
   ego_hist [16,6] f32, ego_future [64,3] f32, agent_states [N,80,7] f32, agent_class [N] u8,
   agent_valid [N,80] u8, ego_dims [3] f32, optional map_vertices [V,2] f32 / map_ring_len [R] i32 /
-  map_poly_rings [P] i32, optional camera [cams,frames,H,W,3] u8,
+  map_poly_rings [P] i32, optional camera [cams,frames,H,W,3] u8, optional agent_dependence []
+  f32 / agent_dependence_key [] f32 (metres; unknown for data without a simulator),
 and the metadata entry `lcdrive` = JSON {format_version, split, clips:[{id, scenario, rationale,
-agents, has_map, has_camera}]}. The manifest records, as `camera`, the {cameras, frames, height,
-width} of the clips' frames.
+agents, has_map, has_camera, has_agent_dependence, has_agent_dependence_key}]}. The manifest
+records, as `camera`, the {cameras, frames, height, width} of the clips' frames and, per split
+where some clip's agent dependence is known, its distribution (`agent_dependence`, as
+`src/data/dependence.rs` computes it).
 """
 
 from __future__ import annotations
@@ -64,6 +67,9 @@ class Clip:
     # List of (exterior [[x, y], ...], [hole, ...]) in rig(t0), or None (OffRoad not computable).
     map: list | None = None
     camera: np.ndarray | None = None  # [cams, frames, H, W, 3] u8
+    # Expert ADE (m) with every other agent / only the decisive one hidden; None: unknown.
+    agent_dependence: float | None = None
+    agent_dependence_key: float | None = None
 
     def validate(self) -> None:
         """The invariants `Clip::validate` checks; raises ValueError naming clip and field."""
@@ -105,6 +111,10 @@ class Clip:
                         fail("map", f"polygon {pi} ring {ri} needs >= 3 [x, y] vertices")
                     if not np.all(np.isfinite(r)):
                         fail("map", f"polygon {pi} ring {ri} has a non-finite vertex")
+        for field in ("agent_dependence", "agent_dependence_key"):
+            v = getattr(self, field)
+            if v is not None and not (np.isfinite(np.float32(v)) and np.float32(v) >= 0):
+                fail(field, f"{v} (expected a finite distance >= 0 m)")
         if self.camera is not None:
             c = self.camera
             if c.dtype != np.uint8 or c.ndim != 5 or c.shape[4] != 3:
@@ -135,6 +145,9 @@ def encode_shard(split: str, clips: list[Clip]) -> bytes:
             tensors[f"{k}.map_poly_rings"] = np.asarray(poly_rings, dtype=np.int32)
         if c.camera is not None:
             tensors[f"{k}.camera"] = np.ascontiguousarray(c.camera, dtype=np.uint8)
+        for field in ("agent_dependence", "agent_dependence_key"):
+            if getattr(c, field) is not None:
+                tensors[f"{k}.{field}"] = np.asarray(getattr(c, field), dtype=np.float32).reshape(())
         metas.append(
             {
                 "id": c.id,
@@ -143,10 +156,53 @@ def encode_shard(split: str, clips: list[Clip]) -> bytes:
                 "agents": int(c.agent_states.shape[0]),
                 "has_map": c.map is not None,
                 "has_camera": c.camera is not None,
+                "has_agent_dependence": c.agent_dependence is not None,
+                "has_agent_dependence_key": c.agent_dependence_key is not None,
             }
         )
     meta = {"format_version": FORMAT_VERSION, "split": split, "clips": metas}
     return st_save(tensors, metadata={"lcdrive": json.dumps(meta, separators=(",", ":"))})
+
+
+def _quantile(v: list[float], q: float) -> float:
+    """Linear interpolation between order statistics of ascending `v` (numpy's default)."""
+    pos = q * (len(v) - 1)
+    lo = int(np.floor(pos))
+    hi = min(lo + 1, len(v) - 1)
+    return v[lo] + (v[hi] - v[lo]) * (pos - lo)
+
+
+def dependence_stats(values: list[tuple], threshold_m: float) -> dict:
+    """`DependenceStats::of` of (agent_dependence, agent_dependence_key) pairs, in order."""
+    # f32 values widened to f64 and summed in order, like the Rust side, so the numbers agree.
+    known = [float(np.float32(a)) for a, _ in values if a is not None]
+    keys = [float(np.float32(k)) for _, k in values if k is not None]
+    srt = sorted(known)
+    mean = lambda v: sum(v) / len(v) if v else None  # noqa: E731
+    return {
+        "clips": len(known),
+        "unknown": len(values) - len(known),
+        "mean": mean(known),
+        "median": _quantile(srt, 0.5) if srt else None,
+        "p90": _quantile(srt, 0.9) if srt else None,
+        "interactive": sum(d > threshold_m for d in known) / len(known) if known else None,
+        "key_clips": len(keys),
+        "key_mean": mean(keys),
+    }
+
+
+def dependence_table(rows: list[tuple], threshold_m: float) -> dict | None:
+    """`DependenceTable::of_values` of (scenario, agent_dependence, agent_dependence_key) rows."""
+    if all(r[1] is None for r in rows):
+        return None
+    per: dict[str, list] = {}
+    for sc, a, k in rows:
+        per.setdefault(sc, []).append((a, k))
+    return {
+        "threshold_m": float(threshold_m),
+        "overall": dependence_stats([(a, k) for _, a, k in rows], threshold_m),
+        "scenarios": {sc: dependence_stats(v, threshold_m) for sc, v in sorted(per.items())},
+    }
 
 
 def atomic_write(path: Path, data: bytes) -> None:
@@ -167,7 +223,9 @@ def atomic_write(path: Path, data: bytes) -> None:
 class DatasetWriter:
     """Collects clips per split, writes shards of `shard_size` clips and the manifest."""
 
-    def __init__(self, out: Path, generator: str, seed: int, generator_config, camera_names, shard_size):
+    def __init__(
+        self, out: Path, generator: str, seed: int, generator_config, camera_names, shard_size, interactive_threshold_m=1.0
+    ):
         self.out = Path(out)
         self.generator = generator
         self.seed = int(seed)
@@ -176,6 +234,9 @@ class DatasetWriter:
         self.shard_size = int(shard_size)
         self.pending: dict[str, list[Clip]] = {}
         self.splits: dict[str, dict] = {}
+        # Per split, every clip's (scenario, agent_dependence, agent_dependence_key) in write order.
+        self.dependence: dict[str, list] = {}
+        self.interactive_threshold_m = float(interactive_threshold_m)
         # The manifest's `camera`: the geometry of the first clip with frames (the reader checks
         # every clip against it).
         self.camera: dict | None = None
@@ -199,6 +260,7 @@ class DatasetWriter:
         atomic_write(self.out / rel, data)
         for c in clips:
             info["scenarios"][c.scenario] = info["scenarios"].get(c.scenario, 0) + 1
+            self.dependence.setdefault(split, []).append((c.scenario, c.agent_dependence, c.agent_dependence_key))
         info["clips"] += len(clips)
         info["shards"].append(
             {"file": rel, "clips": len(clips), "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
@@ -207,6 +269,10 @@ class DatasetWriter:
     def finish(self) -> dict:
         for split in list(self.pending):
             self._flush(split)
+        for split, rows in self.dependence.items():
+            table = dependence_table(rows, self.interactive_threshold_m)
+            if table is not None:
+                self.splits[split]["agent_dependence"] = table
         manifest = {
             "format_version": FORMAT_VERSION,
             "generator": self.generator,

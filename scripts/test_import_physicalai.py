@@ -376,7 +376,50 @@ def main() -> int:
         r2 = subprocess.run([str(exe), "data", "inspect", str(out)], capture_output=True, text=True)
         assert r2.returncode == 0, r2.stdout + r2.stderr
         assert r2.stdout.count("all validated") == 2 and "2 cams × 4 frames × 40×64" in r2.stdout, r2.stdout
+        # No simulator behind logged drives: the agent dependence is unknown, and said so.
+        assert r2.stdout.count("agent dependence: unknown for all") == 2, r2.stdout
+        assert all("agent_dependence" not in i for i in json.loads((out / "manifest.json").read_text())["splits"].values())
         print(r2.stdout)
+
+    @test
+    def shard_writer_mirrors_agent_dependence():
+        # The mirror's optional scalars and manifest table, read back by `lcdrive data inspect`.
+        sys.path.insert(0, str(HERE))
+        import lcdrive_shards as ls
+
+        exe = Path(a.lcdrive)
+        c0 = next(iter(load(out).values()))
+
+        def clip(i, dep, key):
+            return ls.Clip(
+                id=f"d{i}", scenario=["Cut-In", "Merging", "Cut-In", "General Driving"][i],
+                ego_hist=c0["ego_hist"], ego_future=c0["ego_future"], agent_states=c0["agent_states"],
+                agent_class=c0["agent_class"], agent_valid=c0["agent_valid"].astype(bool), ego_dims=c0["ego_dims"],
+                agent_dependence=dep, agent_dependence_key=key,
+            )
+
+        d = tmp / "dep"
+        w = ls.DatasetWriter(d, "test", 0, {}, [], 3)
+        for i, (dep, key) in enumerate([(2.5, 0.5), (0.25, None), (None, None), (1.0, None)]):
+            w.add("val", clip(i, dep, key))
+        man = w.finish()
+        t = man["splits"]["val"]["agent_dependence"]
+        o = dict(t["overall"])
+        close(o.pop("p90"), 2.2, 1e-12, "p90 of 0.25, 1, 2.5")
+        assert o == {"clips": 3, "unknown": 1, "mean": 1.25, "median": 1.0, "interactive": 1 / 3,
+                     "key_clips": 1, "key_mean": 0.5}, t["overall"]
+        assert t["scenarios"]["Cut-In"]["unknown"] == 1 and t["threshold_m"] == 1.0, t
+        with safe_open(str(d / "val/shard_00000.safetensors"), "np") as f:
+            assert f.get_tensor("c00000.agent_dependence").shape == () and "c00001.agent_dependence_key" not in f.keys()
+        r2 = subprocess.run([str(exe), "data", "inspect", str(d)], capture_output=True, text=True)
+        assert r2.returncode == 0, r2.stdout + r2.stderr
+        overall = [ln.split() for ln in r2.stdout.splitlines() if ln.strip().startswith("Overall")]
+        assert overall == [["Overall", "3", "1", "1.25", "1.00", "2.20", "33", "%", "0.50"]], r2.stdout
+        try:
+            clip(0, float("nan"), None).validate()
+            raise AssertionError("a NaN agent dependence was accepted")
+        except ValueError as e:
+            assert "agent_dependence" in str(e), e
 
     @test
     def lcdrive_eval_constant_velocity_on_imported_data():

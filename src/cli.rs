@@ -396,7 +396,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Data(DataCommand::Inspect { cfg, dir }) => {
             let cfg = cfg.load()?;
-            let report = crate::data::inspect::inspect(&dir, &cfg.data.limits)?;
+            let report =
+                crate::data::inspect::inspect(&dir, &cfg.data.limits, cfg.eval.interactive_threshold_m)?;
             print!("{report}");
             Ok(())
         }

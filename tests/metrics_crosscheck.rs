@@ -259,6 +259,8 @@ fn gen_clip(i: usize, ego: &EgoConfig) -> Clip {
         cameras: None,
         ego_dims: EgoDims { length: el as f32, width: ew as f32, rear_axle_to_center: rac as f32 },
         rationale: None,
+        agent_dependence: None,
+        agent_dependence_key: None,
     }
 }
 
@@ -313,9 +315,15 @@ fn metrics_agree_with_shapely_reference() {
         c.validate().unwrap();
     }
     let mut export = Export::default();
-    let ev =
-        evaluate(&clips, &Wander, &ego, &EvalConfig { samples: 6, batch_size: 32 }, 5, Some(&mut export))
-            .unwrap();
+    let ev = evaluate(
+        &clips,
+        &Wander,
+        &ego,
+        &EvalConfig { samples: 6, batch_size: 32, ..Default::default() },
+        5,
+        Some(&mut export),
+    )
+    .unwrap();
     // The generated set must actually exercise what it claims to.
     let o = &ev.overall;
     assert!(o.no_map_clips > 20 && o.offroad_clips > 150, "{o:?}");

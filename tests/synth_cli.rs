@@ -87,4 +87,7 @@ fn inspect_refuses_implausible_values_and_takes_the_limits_from_the_config() {
     let out =
         lcdrive().args(["data", "inspect", "--set", "data.limits.max_size=1e20"]).arg(&dir).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // A clip without a simulator behind it has no agent dependence: said so, not made up.
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("agent dependence: unknown for all 1 clips"), "{text}");
 }

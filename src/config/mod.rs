@@ -311,6 +311,8 @@ pub struct DataLimits {
     pub max_yaw_rate: f64,
     /// Yaw of ego poses and agent states (rad; unwrapped angles may pass ±π).
     pub max_yaw: f64,
+    /// A clip's agent dependence, plain and key-only (m; an ADE between two 6.4 s futures).
+    pub max_agent_dependence: f64,
 }
 
 impl Default for DataLimits {
@@ -322,6 +324,7 @@ impl Default for DataLimits {
             max_accel: 100.0,
             max_yaw_rate: 100.0,
             max_yaw: 100.0,
+            max_agent_dependence: 1_000.0,
         }
     }
 }
@@ -559,11 +562,16 @@ pub struct EvalConfig {
     pub samples: usize,
     /// Clips handed to a planner at once (model planners batch them).
     pub batch_size: usize,
+    /// A clip is *interactive* when its agent dependence (the expert's ADE, m, between the real
+    /// future and the one re-simulated with the other road users hidden) exceeds this. Every
+    /// evaluation table has an Interactive row over those clips; `data synth` records the
+    /// fraction per category in the manifest and `data inspect` prints it.
+    pub interactive_threshold_m: f64,
 }
 
 impl Default for EvalConfig {
     fn default() -> Self {
-        Self { samples: 6, batch_size: 32 }
+        Self { samples: 6, batch_size: 32, interactive_threshold_m: 1.0 }
     }
 }
 
@@ -720,6 +728,7 @@ impl Config {
             ("data.limits.max_accel", lim.max_accel),
             ("data.limits.max_yaw_rate", lim.max_yaw_rate),
             ("data.limits.max_yaw", lim.max_yaw),
+            ("data.limits.max_agent_dependence", lim.max_agent_dependence),
         ] {
             check(v > 0.0 && v.is_finite(), key, "must be a positive number")?;
         }
@@ -781,6 +790,8 @@ impl Config {
         check(k.tol.is_finite() && k.tol >= 0.0, "codebook.tol", "must be >= 0")?;
         check(self.eval.samples > 0, "eval.samples", "must be > 0")?;
         check(self.eval.batch_size > 0, "eval.batch_size", "must be > 0")?;
+        let t = self.eval.interactive_threshold_m;
+        check(t >= 0.0 && t.is_finite(), "eval.interactive_threshold_m", "must be a finite number ≥ 0")?;
         let x = &self.text;
         check(x.vocab_size >= 256, "text.vocab_size", "must be >= 256 (the byte alphabet)")?;
         check(x.max_len > 0, "text.max_len", "must be > 0")?;

@@ -196,6 +196,13 @@ pub struct Clip {
     pub ego_dims: EgoDims,
     /// A short English rationale naming the decisive interaction (Text-CoT baseline).
     pub rationale: Option<String>,
+    /// How much the other road users decide the expert's plan: the ADE (m) between the recorded
+    /// future and the expert's future re-simulated from the same t0 with every other agent
+    /// hidden. `None` when unknown (data without a simulator, e.g. imported logs).
+    pub agent_dependence: Option<f32>,
+    /// The same with only the scenario's decisive participant hidden (the cut-in car, the
+    /// braking lead, …); `None` when unknown or when the scenario has no such participant.
+    pub agent_dependence_key: Option<f32>,
 }
 
 impl Clip {
@@ -250,6 +257,15 @@ impl Clip {
                 }
             }
         }
+        for (field, v) in
+            [("agent_dependence", self.agent_dependence), ("agent_dependence_key", self.agent_dependence_key)]
+        {
+            if let Some(v) = v {
+                if !v.is_finite() || v < 0.0 {
+                    return Err(format!("{field}: {v} (expected a finite distance ≥ 0 m)"));
+                }
+            }
+        }
         if let Some(c) = &self.cameras {
             let want = c.cameras * c.frames * c.height * c.width * 3;
             if c.pixels.len() != want {
@@ -269,6 +285,7 @@ enum Limit {
     Accel,
     YawRate,
     Yaw,
+    Dependence,
 }
 
 impl Limit {
@@ -281,6 +298,7 @@ impl Limit {
             Limit::Accel => ("max_accel", l.max_accel, "m/s²"),
             Limit::YawRate => ("max_yaw_rate", l.max_yaw_rate, "rad/s"),
             Limit::Yaw => ("max_yaw", l.max_yaw, "rad"),
+            Limit::Dependence => ("max_agent_dependence", l.max_agent_dependence, "m"),
         }
     }
 }
@@ -352,6 +370,13 @@ impl Clip {
                 ("rear_axle_to_center", d.rear_axle_to_center, Size),
             ],
         )?;
+        for (field, v) in
+            [("agent_dependence", self.agent_dependence), ("agent_dependence_key", self.agent_dependence_key)]
+        {
+            if let Some(v) = v {
+                check(field, &String::new, &[("value", v, Dependence)])?;
+            }
+        }
         if let Some(m) = &self.map {
             for (pi, p) in m.polygons.iter().enumerate() {
                 for (ri, ring) in std::iter::once(&p.exterior).chain(p.holes.iter()).enumerate() {

@@ -63,5 +63,7 @@ pub fn toy_clip(id: &str, speed: f32, yaw_rate: f32, cams: Option<(usize, usize,
         cameras,
         ego_dims: EgoDims { length: 5.176, width: 2.297, rear_axle_to_center: 1.461 },
         rationale: Some("lead vehicle 20 m ahead at the same speed, keep distance".into()),
+        agent_dependence: None,
+        agent_dependence_key: None,
     }
 }

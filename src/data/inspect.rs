@@ -1,17 +1,20 @@
-//! `lcdrive data inspect`: counts per split and scenario, validating every shard and clip.
+//! `lcdrive data inspect`: counts per split and scenario and the distribution of agent
+//! dependence, validating every shard and clip.
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Result;
 
+use super::dependence::DependenceTable;
 use super::shard::Dataset;
 use super::Scenario;
 use crate::config::DataLimits;
 
 /// Read every shard of every split (verifying checksums, every tensor, and every value against
-/// `limits`) and summarise.
-pub fn inspect(dir: &Path, limits: &DataLimits) -> Result<String> {
+/// `limits`) and summarise. The agent-dependence table is computed from the clips, counting
+/// those above `threshold_m` as interactive.
+pub fn inspect(dir: &Path, limits: &DataLimits, threshold_m: f64) -> Result<String> {
     let ds = Dataset::open_with(dir, limits)?;
     let m = &ds.manifest;
     let mut out = String::new();
@@ -63,6 +66,14 @@ pub fn inspect(dir: &Path, limits: &DataLimits) -> Result<String> {
                 cnt,
                 100.0 * cnt as f64 / n
             )?;
+        }
+        match DependenceTable::of(&clips, threshold_m) {
+            Some(t) => out.push_str(&t.render()),
+            None => writeln!(
+                out,
+                "  agent dependence: unknown for all {} clips (data without a simulator)",
+                clips.len()
+            )?,
         }
     }
     Ok(out)

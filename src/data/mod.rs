@@ -1,5 +1,6 @@
 //! Driving clips: the [`Clip`] type, its on-disk shards, and importers of outside formats.
 pub mod clip;
+pub mod dependence;
 /// Hand-made clips for tests and benches: built with `cfg(test)` or the `fixtures` feature
 /// (which the integration tests and benches enable through the dev-dependency on this crate).
 #[cfg(any(test, feature = "fixtures"))]
@@ -9,6 +10,7 @@ pub mod loader;
 pub mod shard;
 
 pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, EgoDims, Scenario};
+pub use dependence::{DependenceStats, DependenceTable};
 pub use shard::{CameraShape, Dataset, Manifest, ShardWriter};
 
 /// The dataset splits a command reads.

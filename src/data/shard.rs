@@ -2,8 +2,10 @@
 //!
 //! Each shard holds up to `shard_size` clips as safetensors tensors named `cNNNNN.<field>` and one
 //! metadata entry `lcdrive` (JSON: format version, split, and each clip's id, scenario, rationale
-//! and which optional parts it has). The manifest records every shard's sha256, so the reader
-//! detects truncation and corruption before parsing. Every rejection names shard, clip and field.
+//! and which optional parts it has: map, camera, the scalar `agent_dependence` and
+//! `agent_dependence_key`). The manifest records every shard's sha256, so the reader detects
+//! truncation and corruption before parsing, and per split the distribution of the clips' agent
+//! dependence. Every rejection names shard, clip and field.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -14,6 +16,7 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use super::clip::*;
+use super::dependence::DependenceTable;
 use crate::config::DataLimits;
 use crate::fsutil::sha256_hex;
 use crate::geometry::{DrivableArea, Polygon};
@@ -38,6 +41,10 @@ pub struct SplitInfo {
     pub shards: Vec<ShardInfo>,
     /// Clips per scenario name.
     pub scenarios: BTreeMap<String, usize>,
+    /// The distribution of the clips' agent dependence, overall and per scenario; absent when no
+    /// clip's dependence is known (imported data, datasets written before it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent_dependence: Option<DependenceTable>,
 }
 
 /// The camera geometry every clip of a dataset shares: `camera [cameras, frames, height, width, 3]`.
@@ -138,6 +145,12 @@ struct ClipMeta {
     agents: usize,
     has_map: bool,
     has_camera: bool,
+    /// Whether the clip stores `agent_dependence` / `agent_dependence_key` (absent in shards
+    /// written before they existed, and for data without a simulator: unknown).
+    #[serde(default)]
+    has_agent_dependence: bool,
+    #[serde(default)]
+    has_agent_dependence_key: bool,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -229,6 +242,13 @@ pub fn encode_shard(split: &str, clips: &[Clip]) -> Result<Vec<u8>> {
                 cam.pixels.clone(),
             ));
         }
+        for (name, v) in
+            [(DEPENDENCE_FIELD, c.agent_dependence), (DEPENDENCE_KEY_FIELD, c.agent_dependence_key)]
+        {
+            if let Some(v) = v {
+                bufs.push((format!("{k}.{name}"), Dtype::F32, vec![], f32_bytes([v])));
+            }
+        }
         metas.push(ClipMeta {
             id: c.id.clone(),
             scenario: c.scenario.name().to_string(),
@@ -236,6 +256,8 @@ pub fn encode_shard(split: &str, clips: &[Clip]) -> Result<Vec<u8>> {
             agents: n,
             has_map: c.map.is_some(),
             has_camera: c.cameras.is_some(),
+            has_agent_dependence: c.agent_dependence.is_some(),
+            has_agent_dependence_key: c.agent_dependence_key.is_some(),
         });
     }
     let meta = ShardMeta { format_version: FORMAT_VERSION, split: split.to_string(), clips: metas };
@@ -253,11 +275,28 @@ pub struct ShardWriter {
     dir: PathBuf,
     split: String,
     info: SplitInfo,
+    /// Every clip's (scenario, agent dependence, key-only dependence), in write order.
+    dependence: Vec<(Scenario, Option<f32>, Option<f32>)>,
+    threshold_m: f64,
 }
 
 impl ShardWriter {
+    /// A writer whose manifest entry counts clips as interactive above the default
+    /// `eval.interactive_threshold_m` (see [`Self::interactive_threshold`]).
     pub fn new(dir: &Path, split: &str) -> Self {
-        ShardWriter { dir: dir.to_path_buf(), split: split.to_string(), info: SplitInfo::default() }
+        ShardWriter {
+            dir: dir.to_path_buf(),
+            split: split.to_string(),
+            info: SplitInfo::default(),
+            dependence: Vec::new(),
+            threshold_m: crate::config::EvalConfig::default().interactive_threshold_m,
+        }
+    }
+
+    /// Count clips as interactive above `threshold_m` in the manifest's dependence table.
+    pub fn interactive_threshold(mut self, threshold_m: f64) -> Self {
+        self.threshold_m = threshold_m;
+        self
     }
 
     /// Write the next shard (atomically).
@@ -267,6 +306,7 @@ impl ShardWriter {
         crate::fsutil::atomic_write(&self.dir.join(&rel), &bytes)?;
         for c in clips {
             *self.info.scenarios.entry(c.scenario.name().to_string()).or_default() += 1;
+            self.dependence.push((c.scenario, c.agent_dependence, c.agent_dependence_key));
         }
         self.info.clips += clips.len();
         self.info.shards.push(ShardInfo {
@@ -278,7 +318,8 @@ impl ShardWriter {
         Ok(())
     }
 
-    pub fn finish(self) -> (String, SplitInfo) {
+    pub fn finish(mut self) -> (String, SplitInfo) {
+        self.info.agent_dependence = DependenceTable::of_values(&self.dependence, self.threshold_m);
         (self.split, self.info)
     }
 }
@@ -401,6 +442,14 @@ fn decode_clip(st: &SafeTensors, key: &str, m: &ClipMeta) -> Result<Clip, String
     } else {
         None
     };
+    let scalar = |has: bool, name: &str| -> Result<Option<f32>, String> {
+        if !has {
+            return Ok(None);
+        }
+        Ok(Some(read_f32(&field(st, key, name, Dtype::F32, Some(&[]))?, name)?[0]))
+    };
+    let agent_dependence = scalar(m.has_agent_dependence, DEPENDENCE_FIELD)?;
+    let agent_dependence_key = scalar(m.has_agent_dependence_key, DEPENDENCE_KEY_FIELD)?;
     let clip = Clip {
         id: m.id.clone(),
         scenario,
@@ -411,6 +460,8 @@ fn decode_clip(st: &SafeTensors, key: &str, m: &ClipMeta) -> Result<Clip, String
         cameras,
         ego_dims: EgoDims { length: dims[0], width: dims[1], rear_axle_to_center: dims[2] },
         rationale: m.rationale.clone(),
+        agent_dependence,
+        agent_dependence_key,
     };
     clip.validate()?;
     Ok(clip)
@@ -421,6 +472,9 @@ const CLIP_FIELDS: [&str; 6] =
     ["ego_hist", "ego_future", "agent_states", "agent_class", "agent_valid", "ego_dims"];
 const MAP_FIELDS: [&str; 3] = ["map_vertices", "map_ring_len", "map_poly_rings"];
 const CAMERA_FIELD: &str = "camera";
+/// Scalar f32 tensors (shape `[]`), each present when the metadata's `has_<field>` says so.
+const DEPENDENCE_FIELD: &str = "agent_dependence";
+const DEPENDENCE_KEY_FIELD: &str = "agent_dependence_key";
 
 /// Parse shard bytes (already checksum-verified) into the split its metadata names and its
 /// clips. `label` names the shard in errors.
@@ -453,7 +507,9 @@ pub fn decode_shard(bytes: &[u8], label: &str) -> Result<(String, Vec<Clip>)> {
     for (j, m) in meta.clips.iter().enumerate() {
         let map: &[&str] = if m.has_map { &MAP_FIELDS } else { &[] };
         let cam: &[&str] = if m.has_camera { &[CAMERA_FIELD] } else { &[] };
-        for f in CLIP_FIELDS.iter().chain(map).chain(cam) {
+        let dep: &[&str] = if m.has_agent_dependence { &[DEPENDENCE_FIELD] } else { &[] };
+        let dep_key: &[&str] = if m.has_agent_dependence_key { &[DEPENDENCE_KEY_FIELD] } else { &[] };
+        for f in CLIP_FIELDS.iter().chain(map).chain(cam).chain(dep).chain(dep_key) {
             known.insert(format!("c{j:05}.{f}"));
         }
     }
@@ -823,6 +879,96 @@ mod tests {
                 && msg.contains("data.limits.max_speed"),
             "{msg}"
         );
+    }
+
+    /// Agent dependence travels as optional scalar tensors: known, key-only unknown, unknown.
+    #[test]
+    fn agent_dependence_round_trips_and_the_manifest_summarises_it() {
+        let d = tempfile::tempdir().unwrap();
+        let mut cs = clips();
+        cs[0].agent_dependence = Some(2.5);
+        cs[0].agent_dependence_key = Some(0.25);
+        cs[1].agent_dependence = Some(0.0);
+        cs[1].scenario = Scenario::CutIn;
+        let m = write_ds(d.path(), &cs);
+        let ds = Dataset::open(d.path()).unwrap();
+        let back = ds.load_split("val").unwrap();
+        assert_eq!(back, cs);
+        assert_eq!(
+            (back[0].agent_dependence, back[0].agent_dependence_key, back[2].agent_dependence),
+            (Some(2.5), Some(0.25), None)
+        );
+        let bytes = std::fs::read(d.path().join(&m.splits["val"].shards[0].file)).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let t = st.tensor("c00000.agent_dependence").unwrap();
+        assert_eq!((t.dtype(), t.shape()), (Dtype::F32, &[][..]));
+        assert!(st.tensor("c00001.agent_dependence_key").is_err());
+        // The manifest's table is the clips' (read back), at the default threshold of 1 m.
+        let table = ds.manifest.splits["val"].agent_dependence.clone().unwrap();
+        assert_eq!(Some(&table), crate::data::DependenceTable::of(&back, 1.0).as_ref());
+        assert_eq!(
+            (table.overall.clips, table.overall.unknown, table.overall.interactive),
+            (2, 1, Some(0.5))
+        );
+        assert_eq!(table.scenarios["Cut-In"].mean, Some(0.0));
+        assert_eq!(table.scenarios["Lead Vehicle Following"].unknown, 1);
+        // Without any known value the manifest says nothing.
+        let d2 = tempfile::tempdir().unwrap();
+        let m2 = write_ds(d2.path(), &clips());
+        assert!(m2.splits["val"].agent_dependence.is_none());
+        assert!(!std::fs::read_to_string(d2.path().join("manifest.json"))
+            .unwrap()
+            .contains("agent_dependence"));
+    }
+
+    fn fresh_with_dependence() -> tempfile::TempDir {
+        let d = tempfile::tempdir().unwrap();
+        let mut cs = clips();
+        cs[0].agent_dependence = Some(1.5);
+        cs[0].agent_dependence_key = Some(0.5);
+        write_ds(d.path(), &cs);
+        d
+    }
+
+    fn set_scalar(ts: &mut [(String, Dtype, Vec<usize>, Vec<u8>)], name: &str, v: f32) {
+        ts.iter_mut().find(|t| t.0 == name).unwrap().3 = v.to_le_bytes().to_vec();
+    }
+
+    #[test]
+    fn rejects_bad_agent_dependence_naming_clip_and_field() {
+        let d = fresh_with_dependence();
+        let msg = tamper(d.path(), |ts| set_scalar(ts, "c00000.agent_dependence", f32::NAN));
+        assert!(
+            msg.contains("clip a") && msg.contains("agent_dependence") && msg.contains("non-finite"),
+            "{msg}"
+        );
+        let d = fresh_with_dependence();
+        let msg = tamper(d.path(), |ts| set_scalar(ts, "c00000.agent_dependence_key", -0.5));
+        assert!(
+            msg.contains("clip a") && msg.contains("agent_dependence_key") && msg.contains("-0.5"),
+            "{msg}"
+        );
+        let d = fresh_with_dependence();
+        let msg = tamper(d.path(), |ts| set_scalar(ts, "c00000.agent_dependence", 5e6));
+        assert!(
+            msg.contains("clip a")
+                && msg.contains("agent_dependence")
+                && msg.contains("5e6")
+                && msg.contains("data.limits.max_agent_dependence"),
+            "{msg}"
+        );
+        let d = fresh_with_dependence();
+        let msg = tamper(d.path(), |ts| {
+            let t = ts.iter_mut().find(|t| t.0 == "c00000.agent_dependence").unwrap();
+            t.2 = vec![1];
+        });
+        assert!(msg.contains("agent_dependence") && msg.contains("shape"), "{msg}");
+        // A dependence tensor the metadata does not announce is an unknown tensor.
+        let d = fresh_with_dependence();
+        let msg = tamper(d.path(), |ts| {
+            ts.push(("c00001.agent_dependence".into(), Dtype::F32, vec![], 1f32.to_le_bytes().to_vec()))
+        });
+        assert!(msg.contains("`c00001.agent_dependence`"), "{msg}");
     }
 
     #[test]

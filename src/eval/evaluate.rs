@@ -584,7 +584,7 @@ mod tests {
     #[test]
     fn gt_and_sample_fractions() {
         let clips = clips();
-        let cfg = EvalConfig { samples: 6, batch_size: 3 };
+        let cfg = EvalConfig { samples: 6, batch_size: 3, ..Default::default() };
         let ego = EgoConfig::default();
         let gt = evaluate(&clips, &GroundTruth, &ego, &cfg, 0, None).unwrap();
         assert_eq!(gt.overall.ade, 0.0);
@@ -598,7 +598,15 @@ mod tests {
         assert!(j.clips[3].offroad_2_5.is_none());
         assert!((j.overall.ade - 1.5).abs() < 1e-3 && j.overall.min_ade < 1e-3);
         // Same seed ⇒ same result regardless of batching; another seed differs.
-        let j2 = evaluate(&clips, &Jitter, &ego, &EvalConfig { samples: 6, batch_size: 7 }, 0, None).unwrap();
+        let j2 = evaluate(
+            &clips,
+            &Jitter,
+            &ego,
+            &EvalConfig { samples: 6, batch_size: 7, ..Default::default() },
+            0,
+            None,
+        )
+        .unwrap();
         assert_eq!(j, j2);
         let j3 = evaluate(&clips, &Jitter, &ego, &cfg, 1, None).unwrap();
         assert_ne!(j.overall.ade, j3.overall.ade);

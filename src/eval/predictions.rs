@@ -627,7 +627,7 @@ mod tests {
     #[test]
     fn export_round_trips_to_the_same_rows() {
         let (cs, ego) = (clips(), EgoConfig::default());
-        let cfg = EvalConfig { samples: 4, batch_size: 2 };
+        let cfg = EvalConfig { samples: 4, batch_size: 2, ..Default::default() };
         let mut ex = Export::default();
         let ev = evaluate(&cs, &Wobble, &ego, &cfg, 3, Some(&mut ex)).unwrap();
         let d = tempfile::tempdir().unwrap();

@@ -236,6 +236,8 @@ pub fn to_clip(
             rear_axle_to_center: e.rear_axle_to_center as f32,
         },
         rationale,
+        agent_dependence: None,
+        agent_dependence_key: None,
     }
 }
 
