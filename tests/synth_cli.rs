@@ -42,6 +42,27 @@ fn synth_then_inspect_and_determinism() {
     println!("{text}");
     assert!(text.contains("split train: 48 clips") && text.contains("split val: 16 clips"), "{text}");
     assert!(text.contains("all validated") && text.contains("General Driving"), "{text}");
+    // The agent-dependence table of each split, as the manifest records it.
+    assert_eq!(text.matches("agent dependence (expert ADE").count(), 2, "{text}");
+    assert!(text.contains("interactive: > 1 m"), "{text}");
+    let overall: Vec<&str> = text.lines().filter(|l| l.trim_start().starts_with("Overall")).collect();
+    assert_eq!(overall.len(), 2, "{text}");
+    assert!(
+        overall[0].split_whitespace().nth(1) == Some("48")
+            && overall[1].split_whitespace().nth(1) == Some("16"),
+        "{text}"
+    );
+    let m = lcdrive::data::Manifest::read(&a).unwrap();
+    let val = m.splits["val"].agent_dependence.as_ref().expect("recorded");
+    let pct = format!("{:.0} %", 100.0 * val.overall.interactive.unwrap());
+    assert!(overall[1].contains(&pct), "{pct} in {}", overall[1]);
+    // Another threshold from the config.
+    let out = lcdrive()
+        .args(["data", "inspect", "--set", "eval.interactive_threshold_m=0.25"])
+        .arg(&a)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("interactive: > 0.25 m"));
     // Same seed: byte-identical shards; another seed: different ones.
     assert_eq!(shard_bytes(&a), shard_bytes(&b));
     assert_ne!(shard_bytes(&a), shard_bytes(&c));

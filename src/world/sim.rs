@@ -12,6 +12,7 @@ use crate::world::scene::{Scene, SceneObject, TrafficLight};
 /// Agents farther than this from the ego are not observed (masked steps).
 pub const SENSOR_RANGE: f64 = 80.0;
 
+#[derive(Clone)]
 pub struct World {
     pub road: Road,
     pub ego: Ego,
@@ -117,16 +118,28 @@ impl World {
 
     /// Warm up, then record `STEPS` frames 0.1 s apart; `on_frame(k, world)` sees each recorded
     /// instant (camera rendering hooks in here).
-    pub fn run(&mut self, cfg: &Config, mut on_frame: impl FnMut(usize, &mut World)) -> Vec<Frame> {
-        let sub = cfg.world.sim_hz / 10;
+    pub fn run(&mut self, cfg: &Config, on_frame: impl FnMut(usize, &mut World)) -> Vec<Frame> {
         let dt = 1.0 / cfg.world.sim_hz as f64;
         let warm = (cfg.world.warmup_s * cfg.world.sim_hz as f64).round() as usize;
         for _ in 0..warm {
             self.step(dt);
         }
-        let mut frames = Vec::with_capacity(STEPS);
-        for k in 0..STEPS {
-            if k > 0 {
+        self.record(cfg, 0, on_frame)
+    }
+
+    /// Record frames `from .. STEPS` of the window, the world being at frame `from`'s instant
+    /// (a copy taken in [`Self::run`]'s `on_frame(from, …)` continues where it was taken).
+    pub fn record(
+        &mut self,
+        cfg: &Config,
+        from: usize,
+        mut on_frame: impl FnMut(usize, &mut World),
+    ) -> Vec<Frame> {
+        let sub = cfg.world.sim_hz / 10;
+        let dt = 1.0 / cfg.world.sim_hz as f64;
+        let mut frames = Vec::with_capacity(STEPS - from);
+        for k in from..STEPS {
+            if k > from {
                 for _ in 0..sub {
                     self.step(dt);
                 }

@@ -36,22 +36,30 @@ pub fn scenario_plan(n: usize, general_fraction: f64, seed: u64, split: &str) ->
     plan
 }
 
-/// Simulate one clip. `index` is global over splits (train first), so each clip has its own
-/// random stream.
+/// Simulate one clip, with its agent dependence ([`AgentDependence`]: one or two more runs of
+/// the 6.4 s future from a copy of the world at t0, not rendered). `index` is global over splits
+/// (train first), so each clip has its own random stream.
 pub fn synth_clip(cfg: &Config, scenario: Scenario, index: u64, id: String) -> Clip {
     let mut rng = rng_for(cfg.seed, "synth", index);
     let setup = scenarios::build(scenario, cfg, &mut rng);
     let mut world = setup.world;
     let first_cam = T0 + 1 - cfg.camera.frames;
     let mut scenes = Vec::new();
+    let mut at_t0 = None;
     let frames = world.run(cfg, |k, w: &mut World| {
         if cfg.camera.enabled && k >= first_cam && k <= T0 {
             scenes.push((w.scene(), w.ego.pose(&w.road)));
+        }
+        if k == T0 {
+            at_t0 = Some(w.clone());
         }
     });
     let rationale = fill_rationale(&setup.rationale, setup.key, &frames, &world, cfg);
     let mut clip = to_clip(id, scenario, &frames, &world, cfg, Some(rationale));
     clip.cameras = render_cameras(cfg, &scenes);
+    let d = dependence_of(cfg, &at_t0.expect("t0 is recorded"), &future_of(&frames), setup.key);
+    clip.agent_dependence = Some(d.all as f32);
+    clip.agent_dependence_key = d.key.map(|k| k as f32);
     clip
 }
 
@@ -65,38 +73,42 @@ pub struct AgentDependence {
     pub key: Option<f64>,
 }
 
-/// The expert's 64 future poses (world frame) of clip `index` with the agents `hide` selects
-/// (given the scenario's key participant) hidden from t0 on. No cameras are rendered.
-fn expert_future(
-    cfg: &Config,
-    scenario: Scenario,
-    index: u64,
-    hide: impl Fn(usize, Option<usize>) -> bool,
-) -> Vec<Pose2> {
-    let mut rng = rng_for(cfg.seed, "synth", index);
-    let setup = scenarios::build(scenario, cfg, &mut rng);
-    let key = setup.key;
-    let mut world = setup.world;
-    let frames = world.run(cfg, |k, w: &mut World| {
-        if k == T0 {
-            for i in 0..w.agents.len() {
-                if hide(i, key) {
-                    w.hide(i);
-                }
-            }
-        }
-    });
+/// The ego's 64 future poses (world frame) of a recorded window.
+fn future_of(frames: &[crate::world::sim::Frame]) -> Vec<Pose2> {
     frames[T0 + 1..].iter().map(|f| f.ego).collect()
 }
 
-/// [`AgentDependence`] of clip `index` (three simulations, no rendering).
-pub fn agent_dependence(cfg: &Config, scenario: Scenario, index: u64) -> AgentDependence {
-    let real = expert_future(cfg, scenario, index, |_, _| false);
-    let all = crate::geometry::ade(&real, &expert_future(cfg, scenario, index, |_, _| true));
-    let has_key = scenarios::build(scenario, cfg, &mut rng_for(cfg.seed, "synth", index)).key.is_some();
-    let key = has_key
-        .then(|| crate::geometry::ade(&real, &expert_future(cfg, scenario, index, |i, k| Some(i) == k)));
+/// The expert's 64 future poses (world frame) from `at_t0`, a copy of the world at t0, with the
+/// agents `hide` selects hidden from everyone from then on. No cameras are rendered.
+fn future_without(cfg: &Config, at_t0: &World, hide: impl Fn(usize) -> bool) -> Vec<Pose2> {
+    let mut w = at_t0.clone();
+    for i in 0..w.agents.len() {
+        if hide(i) {
+            w.hide(i);
+        }
+    }
+    w.record(cfg, T0, |_, _| {})[1..].iter().map(|f| f.ego).collect()
+}
+
+/// [`AgentDependence`] given the world at t0, the recorded expert future `real` (world frame)
+/// and the scenario's key participant.
+fn dependence_of(cfg: &Config, at_t0: &World, real: &[Pose2], key: Option<usize>) -> AgentDependence {
+    let all = crate::geometry::ade(real, &future_without(cfg, at_t0, |_| true));
+    let key = key.map(|k| crate::geometry::ade(real, &future_without(cfg, at_t0, |i| i == k)));
     AgentDependence { all, key }
+}
+
+/// [`AgentDependence`] of clip `index` (simulated without cameras), as [`synth_clip`] stores it.
+pub fn agent_dependence(cfg: &Config, scenario: Scenario, index: u64) -> AgentDependence {
+    let setup = scenarios::build(scenario, cfg, &mut rng_for(cfg.seed, "synth", index));
+    let mut world = setup.world;
+    let mut at_t0 = None;
+    let frames = world.run(cfg, |k, w: &mut World| {
+        if k == T0 {
+            at_t0 = Some(w.clone());
+        }
+    });
+    dependence_of(cfg, &at_t0.expect("t0 is recorded"), &future_of(&frames), setup.key)
 }
 
 /// Camera frames `[camera, frame, H, W, 3]` (wide then tele, oldest frame first) of the scenes
@@ -161,7 +173,7 @@ pub fn synth(cfg: &Config, out: &Path) -> Result<Manifest> {
             continue;
         }
         let plan = scenario_plan(n, cfg.world.general_fraction, cfg.seed, split);
-        let mut writer = ShardWriter::new(out, split);
+        let mut writer = ShardWriter::new(out, split).interactive_threshold(cfg.eval.interactive_threshold_m);
         for start in (0..n).step_by(cfg.data.shard_size) {
             let end = (start + cfg.data.shard_size).min(n);
             let clips: Vec<Clip> = (start..end)
@@ -276,6 +288,48 @@ mod manifest_tests {
 }
 
 #[cfg(test)]
+mod dependence_manifest_tests {
+    use super::*;
+    use crate::data::DependenceTable;
+
+    /// Every synthesised clip stores its agent dependence — the value [`agent_dependence`]
+    /// recomputes for its stream — and the manifest's table per split is the one recomputed from
+    /// the clips read back, at the config's threshold.
+    #[test]
+    fn synth_stores_agent_dependence_and_the_manifest_table_matches_the_clips() {
+        let d = tempfile::tempdir().unwrap();
+        let cfg = Config::load(
+            Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")),
+            &[
+                "data.train_clips=30".into(),
+                "data.val_clips=15".into(),
+                "camera.enabled=false".into(),
+                "eval.interactive_threshold_m=0.5".into(),
+            ],
+        )
+        .unwrap();
+        let m = synth(&cfg, d.path()).unwrap();
+        let ds = crate::data::Dataset::open(d.path()).unwrap();
+        assert_eq!(ds.manifest, m);
+        for (split, base) in [("train", 0u64), ("val", 30)] {
+            let clips = ds.load_split(split).unwrap();
+            for (i, c) in clips.iter().enumerate() {
+                let want = agent_dependence(&cfg, c.scenario, base + i as u64);
+                assert_eq!(c.agent_dependence, Some(want.all as f32), "{}", c.id);
+                assert_eq!(c.agent_dependence_key, want.key.map(|k| k as f32), "{}", c.id);
+            }
+            let table = m.splits[split].agent_dependence.clone().expect("synthetic clips know it");
+            assert_eq!(Some(table.clone()), DependenceTable::of(&clips, 0.5), "{split}");
+            assert_eq!(table.threshold_m, 0.5);
+            assert_eq!((table.overall.clips, table.overall.unknown), (clips.len(), 0));
+            let per: usize = table.scenarios.values().map(|s| s.clips).sum();
+            assert_eq!(per, clips.len());
+            assert!(table.overall.mean.unwrap() > 0.0, "{split}: the agents change some plans");
+        }
+    }
+}
+
+#[cfg(test)]
 mod camera_tests {
     use super::*;
 
@@ -308,23 +362,35 @@ mod agent_dependence_tests {
         c
     }
 
-    /// Re-simulating with nothing hidden reproduces the recorded expert exactly, and the
-    /// recorded clip's future is that expert (so the counterfactuals share its t0 state).
+    /// A copy of the world at t0 run on with nothing hidden reproduces the recorded expert
+    /// exactly (so the counterfactuals share the clip's t0 state and history), and recording
+    /// does not disturb the clip: the same stream gives the same clip with or without it.
     #[test]
     fn counterfactual_runs_share_the_clip_up_to_t0() {
         let c = cfg();
         let s = Scenario::StopForVehicle;
         let clip = synth_clip(&c, s, 7, "c".into());
-        let a = expert_future(&c, s, 7, |_, _| false);
-        let b = expert_future(&c, s, 7, |_, _| false);
-        assert_eq!(a, b);
-        let t0 = {
-            let mut rng = rng_for(c.seed, "synth", 7);
-            let mut w = scenarios::build(s, &c, &mut rng).world;
-            w.run(&c, |_, _| {})[T0].ego
-        };
-        let rig: Vec<Pose2> = a.iter().map(|p| t0.inverse().compose(p)).collect();
+        let mut w = scenarios::build(s, &c, &mut rng_for(c.seed, "synth", 7)).world;
+        let mut at_t0 = None;
+        let frames = w.run(&c, |k, w: &mut World| {
+            if k == T0 {
+                at_t0 = Some(w.clone());
+            }
+        });
+        let at_t0 = at_t0.unwrap();
+        let same = future_without(&c, &at_t0, |_| false);
+        assert_eq!(same, future_of(&frames));
+        let t0 = frames[T0].ego;
+        let rig: Vec<Pose2> = same.iter().map(|p| t0.inverse().compose(p)).collect();
         assert!(crate::geometry::ade(&rig, &clip.future_poses()) < 1e-4);
+        // Hiding everyone changes this clip's plan (the stopped vehicle no longer blocks).
+        let d = agent_dependence(&c, s, 7);
+        assert!(d.all > 1.0 && d.key.is_some(), "{d:?}");
+        assert_eq!(
+            (clip.agent_dependence, clip.agent_dependence_key),
+            (Some(d.all as f32), d.key.map(|k| k as f32))
+        );
+        assert_eq!(synth_clip(&c, s, 7, "c".into()), clip);
     }
 
     /// The per-category distribution of agent dependence on the demo world (printed; run with
