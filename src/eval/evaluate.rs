@@ -46,6 +46,9 @@ pub struct ClipMetrics {
     pub coll_2_5: f64,
     pub coll_5_0: f64,
     pub sample_ade: Vec<f64>,
+    /// The clip's agent dependence (m, see `Clip::agent_dependence`); `null` when unknown.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent_dependence: Option<f64>,
     /// App.-B reasoning analysis (latent-CoT planners), mean over the samples.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reasoning: Option<Reasoning>,
@@ -72,6 +75,7 @@ impl ClipMetrics {
             coll_2_5: frac(&|m| m.coll_within(WINDOW_2_5)),
             coll_5_0: frac(&|m| m.coll_within(WINDOW_5_0)),
             sample_ade: s.iter().map(|m| m.ade).collect(),
+            agent_dependence: clip.agent_dependence.map(f64::from),
             reasoning: None,
             extras: Default::default(),
         }
@@ -123,6 +127,32 @@ impl Summary {
     }
 }
 
+/// [`Summary`] over the interactive clips: those whose agent dependence exceeds the threshold.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct InteractiveSummary {
+    /// `eval.interactive_threshold_m` (m).
+    pub threshold_m: f64,
+    /// Clips whose agent dependence is unknown: in neither subset, counted here.
+    pub unknown_clips: usize,
+    #[serde(flatten)]
+    pub summary: Summary,
+}
+
+impl InteractiveSummary {
+    pub fn of(rows: &[ClipMetrics], threshold_m: f64) -> Self {
+        InteractiveSummary {
+            threshold_m,
+            unknown_clips: rows.iter().filter(|r| r.agent_dependence.is_none()).count(),
+            summary: Summary::of(rows.iter().filter(|r| r.agent_dependence.is_some_and(|d| d > threshold_m))),
+        }
+    }
+
+    /// The subset's summary when it has clips.
+    pub fn nonempty(&self) -> Option<&Summary> {
+        (self.summary.clips > 0).then_some(&self.summary)
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ScenarioSummary {
     pub scenario: String,
@@ -138,6 +168,9 @@ pub struct Evaluation {
     pub seed: u64,
     pub ego: EgoConfig,
     pub overall: Summary,
+    /// Over the interactive clips (absent in files written before it existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interactive: Option<InteractiveSummary>,
     /// In the paper's Table 2 row order; scenarios without clips are left out.
     pub per_scenario: Vec<ScenarioSummary>,
     /// App.-B reasoning analysis over the clips that have it (latent-CoT planners).
@@ -147,12 +180,14 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
-    /// Summaries (overall, per scenario, reasoning) recomputed from `clips`.
+    /// Summaries (overall, interactive above `threshold_m`, per scenario, reasoning) recomputed
+    /// from `clips`.
     pub fn from_rows(
         planner: String,
         samples: usize,
         seed: u64,
         ego: EgoConfig,
+        threshold_m: f64,
         rows: Vec<ClipMetrics>,
     ) -> Result<Self> {
         let per_scenario = Scenario::ALL
@@ -170,6 +205,7 @@ impl Evaluation {
             seed,
             ego,
             overall: Summary::of(&rows),
+            interactive: Some(InteractiveSummary::of(&rows, threshold_m)),
             per_scenario,
             reasoning,
             clips: rows,
@@ -275,7 +311,7 @@ pub fn evaluate_at(
         pb.inc(chunk.len() as u64);
     }
     pb.finish_and_clear();
-    Evaluation::from_rows(name, cfg.samples, seed, *ego, rows)
+    Evaluation::from_rows(name, cfg.samples, seed, *ego, cfg.interactive_threshold_m, rows)
 }
 
 /// The App.-B analysis of a plan with proposals (mean over its samples).
@@ -391,7 +427,9 @@ pub fn merge(mut files: Vec<EvalFile>) -> Result<EvalFile> {
     }
     let f0 = files.swap_remove(0);
     let text = crate::eval::text::TextEval::of(&rows)?;
-    let eval = Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, rows)?;
+    let threshold = f0.config.eval.interactive_threshold_m;
+    let eval =
+        Evaluation::from_rows(f0.eval.planner, f0.eval.samples, f0.eval.seed, f0.eval.ego, threshold, rows)?;
     Ok(EvalFile { shard: None, cost, text, eval, ..f0 })
 }
 
@@ -612,6 +650,56 @@ mod tests {
         assert_ne!(j.overall.ade, j3.overall.ade);
         let cv = evaluate(&clips, &ConstantVelocity, &ego, &cfg, 0, None).unwrap();
         assert!(cv.overall.ade < 1e-5, "straight toy clips are constant velocity: {}", cv.overall.ade);
+    }
+
+    /// The Interactive summary is the Overall one over exactly the clips whose dependence
+    /// exceeds the threshold; unknown clips are counted apart. It survives eval.json and the
+    /// tables print it.
+    #[test]
+    fn interactive_subset_is_the_hand_filtered_clips() {
+        let mut clips = clips();
+        let dep = [None, Some(0.5), Some(1.0), Some(2.0), Some(3.0), Some(5.0), None];
+        for (c, d) in clips.iter_mut().zip(dep) {
+            c.agent_dependence = d;
+        }
+        let ego = EgoConfig::default();
+        for (threshold, ids) in [(1.0, &["c3", "c4", "c5"][..]), (0.4, &["c1", "c2", "c3", "c4", "c5"][..])] {
+            let cfg = EvalConfig { samples: 6, batch_size: 3, interactive_threshold_m: threshold };
+            let ev = evaluate(&clips, &Jitter, &ego, &cfg, 0, None).unwrap();
+            let hand: Vec<&ClipMetrics> = ev.clips.iter().filter(|r| ids.contains(&r.id.as_str())).collect();
+            let i = ev.interactive.clone().unwrap();
+            assert_eq!(i.summary, Summary::of(hand), "threshold {threshold}");
+            assert_eq!((i.summary.clips, i.unknown_clips, i.threshold_m), (ids.len(), 2, threshold));
+            // The subset differs from Overall (c3 has no map; Jitter's ADE varies by clip).
+            assert_eq!(i.summary.no_map_clips, 1);
+            let v = serde_json::to_value(&ev).unwrap();
+            assert_eq!(v["interactive"]["clips"], ids.len());
+            assert_eq!(
+                (v["interactive"]["unknown_clips"].as_u64(), v["interactive"]["threshold_m"].as_f64()),
+                (Some(2), Some(threshold))
+            );
+            assert_eq!(v["clips"][3]["agent_dependence"], 2.0);
+            assert!(v["clips"][0].get("agent_dependence").is_none());
+            let t = crate::eval::report::tables(&[&ev]);
+            let row = format!("| **Interactive** ({}) | {:.3} |", ids.len(), i.summary.ade);
+            assert!(t.contains(&row), "{t}");
+            assert!(
+                t.contains(&format!("| {:.3} | {:.3} | {} |", i.summary.ade, i.summary.coll_5_0, ids.len())),
+                "{t}"
+            );
+            assert!(t.contains("2 clips of unknown dependence are excluded"), "{t}");
+        }
+        // Older eval.json files (no per-clip dependence, no subset) still read.
+        let cfg = EvalConfig { samples: 2, batch_size: 3, ..Default::default() };
+        let ev = evaluate(&clips, &Jitter, &ego, &cfg, 0, None).unwrap();
+        let mut v = serde_json::to_value(&ev).unwrap();
+        v.as_object_mut().unwrap().remove("interactive");
+        for c in v["clips"].as_array_mut().unwrap() {
+            c.as_object_mut().unwrap().remove("agent_dependence");
+        }
+        let old: Evaluation = serde_json::from_value(v).unwrap();
+        assert!(old.interactive.is_none() && old.clips.iter().all(|c| c.agent_dependence.is_none()));
+        assert!(crate::eval::report::tables(&[&old]).contains("| **Interactive** (0) | – |"));
     }
 
     #[test]

@@ -12,7 +12,7 @@ pub mod reasoning;
 pub mod report;
 pub mod text;
 
-pub use evaluate::{evaluate, evaluate_at, ClipMetrics, Evaluation, Summary};
+pub use evaluate::{evaluate, evaluate_at, ClipMetrics, Evaluation, InteractiveSummary, Summary};
 pub use metrics::{ClipTruth, SampleMetrics};
 pub use planner::{Plan, Planner};
 

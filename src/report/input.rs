@@ -75,6 +75,8 @@ pub struct EvalInput {
     pub cost: Option<CostInfo>,
     /// The evaluation's config as written (JSON of [`crate::config::Config`]).
     pub config: serde_json::Value,
+    /// The interactive subset's threshold (m): the file's, else its config's, else the default.
+    pub interactive_threshold_m: f64,
     pub clips: Vec<ClipMetrics>,
     /// Per clip: its index in the split (the merge order; files without it: the row order).
     pub index: Vec<usize>,
@@ -128,6 +130,11 @@ impl EvalInput {
             shard: field(&v, "shard", path)?,
             cost: field(&v, "cost", path)?,
             config: v.get("config").cloned().unwrap_or(serde_json::Value::Null),
+            interactive_threshold_m: v
+                .pointer("/interactive/threshold_m")
+                .or_else(|| v.pointer("/config/eval/interactive_threshold_m"))
+                .and_then(serde_json::Value::as_f64)
+                .unwrap_or(crate::config::EvalConfig::default().interactive_threshold_m),
             clips,
             index,
         })
@@ -213,8 +220,15 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             cost,
             config: first.config.clone(),
             text: crate::eval::text::TextEval::of(&rows).with_context(|| names(&g))?,
-            eval: Evaluation::from_rows(first.planner.clone(), first.samples, first.seed, first.ego, rows)
-                .with_context(|| names(&g))?,
+            eval: Evaluation::from_rows(
+                first.planner.clone(),
+                first.samples,
+                first.seed,
+                first.ego,
+                first.interactive_threshold_m,
+                rows,
+            )
+            .with_context(|| names(&g))?,
         });
     }
     Ok(out)

@@ -34,6 +34,24 @@ const METRICS: [Metric; 8] = [
     ("FDE ↓", |s| Some(s.fde)),
 ];
 
+/// Table 1's Interactive columns: metrics over the clips whose agent dependence exceeds the
+/// threshold (absent in evaluations without the subset, or where it is empty).
+const INTERACTIVE: [Metric; 2] =
+    [("Interactive ADE ↓", |s| Some(s.ade)), ("Interactive Coll₅.₀ ↓", |s| Some(s.coll_5_0))];
+
+/// The interactive subset of one evaluation, when it has clips.
+fn interactive(m: &Member) -> Option<&Summary> {
+    m.eval.interactive.as_ref().and_then(|i| i.nonempty())
+}
+
+/// The interactive clip count of a row (its first member's: every member scores the same split).
+fn interactive_clips(r: &Row) -> String {
+    match r.members[0].eval.interactive.as_ref() {
+        Some(i) => i.summary.clips.to_string(),
+        None => "–".into(),
+    }
+}
+
 fn seeds(r: &Row) -> String {
     let s: Vec<String> = r.members.iter().map(|m| m.run_seed().to_string()).collect();
     s.join(", ")
@@ -50,19 +68,27 @@ fn check(b: bool) -> &'static str {
 /// Table 1 in the paper's layout; the best mean of each column among the model rows in bold.
 pub fn table1(res: &Results) -> String {
     let mut s = String::from("| Reason | GT LWM | RL |");
-    for (name, _) in METRICS {
+    for (name, _) in METRICS.iter().chain(&INTERACTIVE) {
         let _ = write!(s, " {name} |");
     }
-    s.push_str(" seeds | paper ADE |\n|---|:-:|:-:|");
-    s.push_str(&"---|".repeat(METRICS.len() + 2));
+    s.push_str(" Interactive clips | seeds | paper ADE |\n|---|:-:|:-:|");
+    s.push_str(&"---|".repeat(METRICS.len() + INTERACTIVE.len() + 3));
     s.push('\n');
-    let best: Vec<f64> = METRICS
+    // Each column's value of a row: over all clips, then over the interactive ones.
+    let columns: Vec<Box<dyn Fn(&Member) -> Option<f64>>> = METRICS
         .iter()
-        .map(|(_, f)| {
+        .map(|&(_, f)| Box::new(move |m: &Member| f(&m.eval.overall)) as Box<dyn Fn(&Member) -> Option<f64>>)
+        .chain(INTERACTIVE.iter().map(|&(_, f)| {
+            Box::new(move |m: &Member| interactive(m).and_then(f)) as Box<dyn Fn(&Member) -> Option<f64>>
+        }))
+        .collect();
+    let best: Vec<f64> = columns
+        .iter()
+        .map(|f| {
             Table1Row::ALL
                 .iter()
                 .filter_map(|r| res.table1(*r))
-                .filter_map(|row| row.stat(|m| f(&m.eval.overall)).map(|s| s.mean()))
+                .filter_map(|row| row.stat(f).map(|s| s.mean()))
                 .fold(f64::INFINITY, f64::min)
         })
         .collect();
@@ -71,15 +97,15 @@ pub fn table1(res: &Results) -> String {
         let _ = write!(s, "| {label} | {} | {} |", check(gt), check(rl));
         match res.table1(r) {
             Some(row) => {
-                for ((_, f), b) in METRICS.iter().zip(&best) {
-                    let st = row.stat(|m| f(&m.eval.overall));
+                for (f, b) in columns.iter().zip(&best) {
+                    let st = row.stat(f);
                     let is_best = st.as_ref().is_some_and(|x| x.mean() <= *b);
                     let _ = write!(s, " {} |", cell(st, is_best));
                 }
-                let _ = writeln!(s, " {} | {:.3} |", seeds(row), r.paper_ade());
+                let _ = writeln!(s, " {} | {} | {:.3} |", interactive_clips(row), seeds(row), r.paper_ade());
             }
             None => {
-                s.push_str(&" – |".repeat(METRICS.len()));
+                s.push_str(&" – |".repeat(columns.len() + 1));
                 let _ = writeln!(s, " not run | {:.3} |", r.paper_ade());
             }
         }
@@ -94,18 +120,21 @@ pub fn references(res: &Results) -> String {
         return "No reference planner was evaluated.\n".into();
     }
     let mut s = String::from("| Planner |");
-    for (name, _) in METRICS {
+    for (name, _) in METRICS.iter().chain(&INTERACTIVE) {
         let _ = write!(s, " {name} |");
     }
-    s.push_str("\n|---|");
-    s.push_str(&"---|".repeat(METRICS.len()));
+    s.push_str(" Interactive clips |\n|---|");
+    s.push_str(&"---|".repeat(METRICS.len() + INTERACTIVE.len() + 1));
     s.push('\n');
     for r in refs {
         let _ = write!(s, "| {} |", r.kind.label());
         for (_, f) in METRICS {
             let _ = write!(s, " {} |", cell(r.stat(|m| f(&m.eval.overall)), false));
         }
-        s.push('\n');
+        for (_, f) in INTERACTIVE {
+            let _ = write!(s, " {} |", cell(r.stat(|m| interactive(m).and_then(f)), false));
+        }
+        let _ = writeln!(s, " {} |", interactive_clips(r));
     }
     s
 }
@@ -154,6 +183,13 @@ pub fn table2(res: &Results) -> String {
     s.push_str("| **Overall** |");
     for r in TABLE2 {
         let _ = write!(s, " {} |", res.table1(r).map(|row| row.ade().fmt(3)).unwrap_or_else(|| "–".into()));
+    }
+    s.push('\n');
+    let n = res.rows.iter().flat_map(|r| &r.members).filter_map(interactive).map(|i| i.clips).max();
+    let _ = write!(s, "| **Interactive** ({}) |", n.unwrap_or(0));
+    for r in TABLE2 {
+        let st = res.table1(r).and_then(|row| row.stat(|m| interactive(m).map(|i| i.ade)));
+        let _ = write!(s, " {} |", st.map(|x| x.fmt(3)).unwrap_or_else(|| "–".into()));
     }
     s.push('\n');
     s
@@ -461,6 +497,18 @@ pub fn results_md(
              embedded synthetic benchmark at laptop scale.\n",
             e.length, e.width, e.rear_axle_to_center
         );
+        if let Some(i) = &m.eval.interactive {
+            let _ = write!(
+                s,
+                "Interactive: the {} of {} clips whose agent dependence — the expert's ADE between its \
+                 recorded future and the one re-simulated with the other road users hidden — exceeds {} m",
+                i.summary.clips, m.eval.overall.clips, i.threshold_m
+            );
+            if i.unknown_clips > 0 {
+                let _ = write!(s, " ({} clips of unknown dependence are excluded)", i.unknown_clips);
+            }
+            s.push_str(".\n\n");
+        }
     }
     if let Some(t) = timings {
         let total: f64 = t.steps.iter().map(|x| x.seconds).sum();

@@ -33,6 +33,8 @@ fn clips() -> Vec<Clip> {
             if i % 2 == 1 {
                 c.scenario = Scenario::CutIn;
             }
+            // c0 and c3 interactive, c1 and c4 not, c2 and c5 of unknown dependence.
+            c.agent_dependence = [Some(2.0), Some(0.3), None][i % 3];
             c
         })
         .collect()
@@ -109,6 +111,9 @@ fn shards_merge_back_into_the_unsharded_evaluation() {
     assert_eq!(m[0].files.len(), 2);
     assert_eq!(m[0].eval.overall, w[0].eval.overall);
     assert_eq!(m[0].eval.per_scenario, w[0].eval.per_scenario);
+    assert_eq!(m[0].eval.interactive, w[0].eval.interactive);
+    let i = m[0].eval.interactive.as_ref().unwrap();
+    assert_eq!((i.summary.clips, i.unknown_clips, i.threshold_m), (2, 2, 1.0));
     let ids: Vec<&str> = m[0].eval.clips.iter().map(|c| c.id.as_str()).collect();
     assert_eq!(ids, ["c0", "c1", "c2", "c3", "c4", "c5"]);
     // A missing shard is an error that names the files.
@@ -152,6 +157,16 @@ fn rows_seeds_tables_claims_and_figure() {
     assert!(md.contains("| ∅ (None) |  |  | 1.050 ± 0.071 |"), "{md}");
     assert!(md.contains("| Latent CoT* | ✓ | ✓ | **0.400** |"), "{md}");
     assert!(md.contains("| Text CoT |  |  | – |"), "{md}");
+    // The interactive subset (c0, c3): Shifted(d) has ADE d there too; every row has 2 clips.
+    assert!(
+        md.contains("| **Interactive** (2) | 0.900 | 0.500 | 0.400 | 1.050 ± 0.071 | – | 1.250 ± 0.071 |"),
+        "{md}"
+    );
+    assert!(md.contains("| 1.050 ± 0.071 | **0.000 ± 0.000** | 2 | 0, 1 |"), "{md}");
+    assert!(
+        md.contains("Interactive: the 2 of 6 clips") && md.contains("2 clips of unknown dependence"),
+        "{md}"
+    );
     for row in ["LWM0-only*", "Latent CoT*", "Latent CoT (LCDrive)", "Reasoning Quality", "K=3 B=2"] {
         assert!(md.contains(row), "{row} missing:\n{md}");
     }
