@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use lcdrive::config::Config;
 use lcdrive::config::LwmSource;
-use lcdrive::eval::evaluate::{merge, run, EvalArgs, EvalFile, ShardSpec};
+use lcdrive::eval::evaluate::{merge, run, EvalArgs, EvalFile, Evaluation, ShardSpec};
 use lcdrive::model::sequence::Variant;
 use lcdrive::train::stages::{run_sft, SftArgs};
 
@@ -138,8 +138,16 @@ fn model_planners_evaluate_deterministically_and_shard() {
     assert!(merge(vec![a.clone()]).unwrap_err().to_string().contains("missing"));
     let merged = merge(vec![a, bsh]).unwrap();
     assert_eq!(merged.eval.clips, full.eval.clips);
-    assert_eq!(merged.eval.overall, full.eval.overall);
-    assert_eq!(merged.eval.reasoning, full.eval.reasoning);
+    // `full` was read back from eval.json, whose floats serde_json parses to within an ulp (no
+    // `float_roundtrip`): compare with the summaries its own rows give, as the merge computes them.
+    let e = &full.eval;
+    let rows = e.clips.clone();
+    let t = full.config.eval.interactive_threshold_m;
+    let recomputed = Evaluation::from_rows(e.planner.clone(), e.samples, e.seed, e.ego, t, rows).unwrap();
+    assert_eq!(merged.eval.overall, recomputed.overall);
+    assert_eq!(merged.eval.interactive, recomputed.interactive);
+    assert_eq!(merged.eval.reasoning, recomputed.reasoning);
+    assert!((merged.eval.overall.ade - e.overall.ade).abs() < 1e-9);
     assert!(merged.shard.is_none());
 
     // Same seed ⇒ same rows; another seed ⇒ other samples.
