@@ -875,7 +875,7 @@ fn lane_change(cx: &mut Ctx) -> Setup {
     let ego = ego_on(cx, &road, lane, 0.0, v, Plan::LaneChange { t: t_lc, to: dt });
     let front = cx.cfg.ego.rear_axle_to_center + cx.cfg.ego.length / 2.0;
     let overtake = cx.rng.random_bool(0.6);
-    let mut key = None;
+    let key;
     if overtake {
         let vs = v * cx.rng.random_range(0.55..0.75);
         let gap = cx.rng.random_range(25.0..45.0);
@@ -886,6 +886,17 @@ fn lane_change(cx: &mut Ctx) -> Setup {
         lv.s = road.origin + s - vs * cx.t0;
         lv.mobil = false;
         key = Some(cx.push(lead));
+    } else {
+        // Into traffic: a vehicle ahead in the target lane a little slower than the ego wants
+        // to go, far enough for the gap to be free, close enough that the ego follows it there.
+        let vt = road.speed_limit * ego.style.speed_factor - cx.rng.random_range(1.0..2.5);
+        let gap = cx.rng.random_range(18.0..30.0);
+        let mut car = vehicle(cx.rng, 0, 0.0, dt, vt, vt, true);
+        let s = front + gap + car.length / 2.0;
+        let cv = vehicle_mut(&mut car);
+        cv.s = cx.back(road.origin + s, vt);
+        cv.mobil = false;
+        key = Some(cx.push(car));
     }
     // Ego starts `v * t0` behind its t0 spot; the slow lead must not be caught during warm-up.
     cx.keep.push(Keep { d, s0: -30.0, s1: 200.0 });
@@ -901,7 +912,9 @@ fn lane_change(cx: &mut Ctx) -> Setup {
     let text = if overtake {
         format!("slower vehicle {{gap}} m ahead, change to the {side} lane to overtake")
     } else {
-        format!("change to the {side} lane for the route ahead while the gap is free")
+        format!(
+            "change to the {side} lane for the route ahead, behind the slower vehicle {{gap}} m ahead there"
+        )
     };
     finish_ctx(cx, road, ego, key, text)
 }
