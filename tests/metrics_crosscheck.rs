@@ -259,6 +259,8 @@ fn gen_clip(i: usize, ego: &EgoBox) -> Clip {
         cameras: None,
         ego_dims: *ego,
         rationale: None,
+        agent_dependence: None,
+        agent_dependence_key: None,
     }
 }
 
@@ -316,7 +318,7 @@ fn metrics_agree_with_shapely_reference() {
         c.validate().unwrap();
     }
     let mut export = Export::default();
-    let cfg = EvalConfig { samples: 6, batch_size: 32, ego_box: EgoBoxRule::Clip };
+    let cfg = EvalConfig { samples: 6, batch_size: 32, ego_box: EgoBoxRule::Clip, ..Default::default() };
     let ev = evaluate(&clips, &Wander, &ego, &cfg, 5, Some(&mut export)).unwrap();
     assert_eq!(ev.ego_box.clips_differing, 100);
     // The generated set must actually exercise what it claims to.

@@ -78,6 +78,8 @@ pub struct EvalInput {
     pub cost: Option<CostInfo>,
     /// The evaluation's config as written (JSON of [`crate::config::Config`]).
     pub config: serde_json::Value,
+    /// The interactive subset's threshold (m): the file's, else its config's, else the default.
+    pub interactive_threshold_m: f64,
     pub clips: Vec<ClipMetrics>,
     /// Per clip: its index in the split (the merge order; files without it: the row order).
     pub index: Vec<usize>,
@@ -131,6 +133,11 @@ impl EvalInput {
             shard: field(&v, "shard", path)?,
             cost: field(&v, "cost", path)?,
             config: v.get("config").cloned().unwrap_or(serde_json::Value::Null),
+            interactive_threshold_m: v
+                .pointer("/interactive/threshold_m")
+                .or_else(|| v.pointer("/config/eval/interactive_threshold_m"))
+                .and_then(serde_json::Value::as_f64)
+                .unwrap_or(crate::config::EvalConfig::default().interactive_threshold_m),
             clips,
             index,
         })
@@ -221,6 +228,7 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
                 first.samples,
                 first.seed,
                 first.ego_box,
+                first.interactive_threshold_m,
                 rows,
             )
             .with_context(|| names(&g))?,
