@@ -42,6 +42,16 @@ log="$out/log.txt"
 : > "$log"
 export LD_LIBRARY_PATH="${CUDA_ROOT:-/nonexistent}/lib:${LD_LIBRARY_PATH:-}"
 
+# The CUDA build links the driver (libcuda.so.1, from the GPU's driver, >= 580 for CUDA 13) and
+# the CUDA 13 runtime libraries; the machine must have them (cuBLASLt alone is 515 MB, more than a
+# device call can carry). Say what is missing before spending the machine's minutes.
+missing=$(ldd "$bin" 2> /dev/null | awk '/not found/ {print $1}' | tr '\n' ' ')
+if [ -n "$missing" ]; then
+    echo "gpu_check: $bin needs libraries this machine lacks: $missing" | tee -a "$log" >&2
+    { nvidia-smi 2>&1 | head -15; ls -d /usr/local/cuda* /usr/lib/x86_64-linux-gnu/libcublas* 2>&1; } | tee -a "$log" >&2
+    exit 3
+fi
+
 step() { # name, command...: run, log, record seconds and status
     local name=$1; shift
     local t0=$(date +%s%N) rc=0

@@ -143,7 +143,7 @@ fn model_planners_evaluate_deterministically_and_shard() {
     let e = &full.eval;
     let rows = e.clips.clone();
     let t = full.config.eval.interactive_threshold_m;
-    let recomputed = Evaluation::from_rows(e.planner.clone(), e.samples, e.seed, e.ego, t, rows).unwrap();
+    let recomputed = Evaluation::from_rows(e.planner.clone(), e.samples, e.seed, e.ego_box, t, rows).unwrap();
     assert_eq!(merged.eval.overall, recomputed.overall);
     assert_eq!(merged.eval.interactive, recomputed.interactive);
     assert_eq!(merged.eval.reasoning, recomputed.reasoning);

@@ -676,7 +676,8 @@ mod tests {
             valid: vec![true; crate::data::clip::STEPS],
         });
         let ego = EgoBox::default();
-        let own_cfg = EvalConfig { samples: 1, batch_size: 1, ego_box: EgoBoxRule::Clip };
+        let own_cfg =
+            EvalConfig { samples: 1, batch_size: 1, ego_box: EgoBoxRule::Clip, ..Default::default() };
         let own = evaluate(std::slice::from_ref(&c), &GroundTruth, &ego, &own_cfg, 0, None).unwrap();
         assert_eq!((own.overall.coll_2_5, own.overall.coll_5_0), (0.0, 0.0));
         assert_eq!(own.ego_box.clips_differing, 1);
@@ -750,7 +751,12 @@ mod tests {
         }
         let ego = EgoBox::default();
         for (threshold, ids) in [(1.0, &["c3", "c4", "c5"][..]), (0.4, &["c1", "c2", "c3", "c4", "c5"][..])] {
-            let cfg = EvalConfig { samples: 6, batch_size: 3, interactive_threshold_m: threshold };
+            let cfg = EvalConfig {
+                samples: 6,
+                batch_size: 3,
+                interactive_threshold_m: threshold,
+                ..Default::default()
+            };
             let ev = evaluate(&clips, &Jitter, &ego, &cfg, 0, None).unwrap();
             let hand: Vec<&ClipMetrics> = ev.clips.iter().filter(|r| ids.contains(&r.id.as_str())).collect();
             let i = ev.interactive.clone().unwrap();

@@ -162,6 +162,7 @@ mod tests {
                 reasoning: None,
                 extras: Default::default(),
                 ego_box_differs: false,
+                agent_dependence: None,
             })
             .collect();
         let ego = EgoBoxUse {
@@ -177,7 +178,7 @@ mod tests {
             model: None,
             cost: None,
             config: serde_json::Value::Null,
-            eval: Evaluation::from_rows("p".into(), 1, seed, ego, rows).unwrap(),
+            eval: Evaluation::from_rows("p".into(), 1, seed, ego, 1.0, rows).unwrap(),
             text: None,
         }
     }

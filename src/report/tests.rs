@@ -192,7 +192,7 @@ fn rows_seeds_tables_claims_and_figure() {
         md.contains("| **Interactive** (2) | 0.900 | 0.500 | 0.400 | 1.050 ± 0.071 | – | 1.250 ± 0.071 |"),
         "{md}"
     );
-    assert!(md.contains("| 1.050 ± 0.071 | **0.000 ± 0.000** | 2 | 0, 1 |"), "{md}");
+    assert!(md.contains("| 1.050 ± 0.071 | **0.000 ± 0.000** | [1.000, 1.100] | 2 | 0, 1 | 10 |"), "{md}");
     assert!(
         md.contains("Interactive: the 2 of 6 clips") && md.contains("2 clips of unknown dependence"),
         "{md}"
