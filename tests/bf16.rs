@@ -123,17 +123,7 @@ fn bf16_trains_over_f32_master_weights() {
     // The pipeline in bf16.
     let sft = |stage: u8, variant: Variant, out: &str, init: Option<&Path>| -> PathBuf {
         let out = root.path().join(out);
-        let a = SftArgs {
-            stage,
-            variant,
-            data: &data,
-            out: &out,
-            codebook: &cb_path,
-            lwm_dir: None,
-            init,
-            teacher: None,
-            resume: false,
-        };
+        let a = SftArgs { init, ..SftArgs::new(stage, variant, &data, &out, &cb_path) };
         println!("{}", run_sft(&cfg, &a).unwrap());
         out
     };

@@ -28,17 +28,7 @@ fn pipeline(root: &Path, cfg: &Config) -> Vec<(String, f64)> {
     Codebook::fit(&training_deltas(&train), &cfg.codebook, cfg.seed).unwrap().save(&cb).unwrap();
     let sft = |stage: u8, variant: Variant, out: &str, init: Option<&Path>| {
         let out = root.join(out);
-        let a = SftArgs {
-            stage,
-            variant,
-            data: &data,
-            out: &out,
-            codebook: &cb,
-            lwm_dir: None,
-            init,
-            teacher: None,
-            resume: false,
-        };
+        let a = SftArgs { init, ..SftArgs::new(stage, variant, &data, &out, &cb) };
         run_sft(cfg, &a).unwrap();
         out
     };

@@ -186,17 +186,7 @@ fn a_latent_run_round_trips_with_its_samples_and_proposals() {
     lcdrive::codebook::run_fit(&cfg, &data, &cb, None).unwrap();
     let train = |stage: u8, variant: Variant, out: &str, init: Option<&Path>| {
         let out = r.join(out);
-        let a = SftArgs {
-            stage,
-            variant,
-            data: &data,
-            out: &out,
-            codebook: &cb,
-            lwm_dir: None,
-            init,
-            teacher: None,
-            resume: false,
-        };
+        let a = SftArgs { init, ..SftArgs::new(stage, variant, &data, &out, &cb) };
         run_sft(&cfg, &a).unwrap();
         out
     };

@@ -26,21 +26,8 @@ fn stages_0_1_2_train_and_reuse_the_bank() {
     cb.save(&cb_path).unwrap();
     let run = |stage: u8, variant: Variant, out: &str, init: Option<&Path>| {
         let out = root.path().join(out);
-        let s = run_sft(
-            &cfg,
-            &SftArgs {
-                stage,
-                variant,
-                data: &data,
-                out: &out,
-                codebook: &cb_path,
-                lwm_dir: None,
-                init,
-                teacher: None,
-                resume: false,
-            },
-        )
-        .unwrap();
+        let s =
+            run_sft(&cfg, &SftArgs { init, ..SftArgs::new(stage, variant, &data, &out, &cb_path) }).unwrap();
         println!("{s}");
         (out, s)
     };

@@ -36,6 +36,24 @@ pub struct SftArgs<'a> {
     pub resume: bool,
 }
 
+impl<'a> SftArgs<'a> {
+    /// A fresh run of `stage`/`variant` on `data` into `out`: no pretrained LWM, no init, no
+    /// teacher, no resume (set those fields where they apply).
+    pub fn new(stage: u8, variant: Variant, data: &'a Path, out: &'a Path, codebook: &'a Path) -> Self {
+        SftArgs {
+            stage,
+            variant,
+            data,
+            out,
+            codebook,
+            lwm_dir: None,
+            init: None,
+            teacher: None,
+            resume: false,
+        }
+    }
+}
+
 /// Load train and val clips (val truncated to `train.val_clips` when > 0).
 pub fn load_data(cfg: &Config, data: &Path) -> Result<(Vec<Clip>, Vec<Clip>)> {
     let ds = Dataset::open_with(data, &cfg.data.limits)?;
