@@ -159,17 +159,12 @@ fn bf16_trains_over_f32_master_weights() {
     let rewards = losses(&s2, "reward_mean");
     assert!(!rewards.is_empty() && rewards.iter().all(|r| r.is_finite()), "{rewards:?}");
     let ev = root.path().join("eval");
-    let a = EvalArgs {
-        data: &data,
-        split: lcdrive::data::Split::Val,
-        planner: EvalPlanner::Model { run: &s2, lwm: LwmSource::Pred },
-        codebook: None,
-        shard: None,
-        latency: 0,
-        out: &ev,
-        export: None,
-        limit: None,
-    };
+    let a = EvalArgs::new(
+        &data,
+        lcdrive::data::Split::Val,
+        EvalPlanner::Model { run: &s2, lwm: LwmSource::Pred },
+        &ev,
+    );
     eval(&cfg, &a).unwrap();
     let e: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ev.join("eval.json")).unwrap()).unwrap();

@@ -38,17 +38,12 @@ fn pipeline(root: &Path, cfg: &Config) -> Vec<(String, f64)> {
     let g = GrpoArgs { init: &s1, variant: None, data: &data, out: &s2, codebook: Some(&cb), resume: false };
     run_grpo(cfg, &g).unwrap();
     let ev = root.join("eval");
-    let a = EvalArgs {
-        data: &data,
-        split: lcdrive::data::Split::Val,
-        planner: EvalPlanner::Model { run: &s2, lwm: LwmSource::Pred },
-        codebook: None,
-        shard: None,
-        latency: 0,
-        out: &ev,
-        export: None,
-        limit: None,
-    };
+    let a = EvalArgs::new(
+        &data,
+        lcdrive::data::Split::Val,
+        EvalPlanner::Model { run: &s2, lwm: LwmSource::Pred },
+        &ev,
+    );
     eval(cfg, &a).unwrap();
 
     let mut out = Vec::new();

@@ -22,15 +22,15 @@ fn eval(s: &Setup, cfg: &Config, run_dir: &Path, lwm: LwmSource, shard: Option<&
     let printed = run(
         cfg,
         &EvalArgs {
-            data: &s.data,
-            split: lcdrive::data::Split::Val,
-            planner: lcdrive::eval::evaluate::EvalPlanner::Model { run: run_dir, lwm },
-            codebook: None,
             shard: shard.map(|x| x.parse::<ShardSpec>().unwrap()),
             latency,
-            out: &out,
-            export: None,
             limit: Some(8),
+            ..EvalArgs::new(
+                &s.data,
+                lcdrive::data::Split::Val,
+                lcdrive::eval::evaluate::EvalPlanner::Model { run: run_dir, lwm },
+                &out,
+            )
         },
     )
     .unwrap();
@@ -42,15 +42,13 @@ fn eval_err(s: &Setup, run_dir: &Path, lwm: LwmSource) -> String {
     let r = run(
         &s.cfg,
         &EvalArgs {
-            data: &s.data,
-            split: lcdrive::data::Split::Val,
-            planner: lcdrive::eval::evaluate::EvalPlanner::Model { run: run_dir, lwm },
-            codebook: None,
-            shard: None,
-            latency: 0,
-            out: &s.root.join("err"),
-            export: None,
             limit: Some(2),
+            ..EvalArgs::new(
+                &s.data,
+                lcdrive::data::Split::Val,
+                lcdrive::eval::evaluate::EvalPlanner::Model { run: run_dir, lwm },
+                &s.root.join("err"),
+            )
         },
     );
     format!("{:#}", r.err().expect("must fail"))

@@ -194,17 +194,7 @@ fn a_latent_run_round_trips_with_its_samples_and_proposals() {
     let latent = train(1, Variant::Latent, "s1", Some(&lwm0));
     let eval = |planner: EvalPlanner, out: &str, export: Option<&Path>| {
         let out = r.join(out);
-        let a = EvalArgs {
-            data: &data,
-            split: Split::Val,
-            planner,
-            codebook: None,
-            shard: None,
-            latency: 0,
-            out: &out,
-            export,
-            limit: Some(6),
-        };
+        let a = EvalArgs { export, limit: Some(6), ..EvalArgs::new(&data, Split::Val, planner, &out) };
         println!("{}", run(&cfg, &a).unwrap());
         read(&out.join("eval.json"))
     };

@@ -94,18 +94,17 @@ fn text_cot_fit_train_reload() {
         let printed = lcdrive::eval::evaluate::run(
             &cfg,
             &lcdrive::eval::evaluate::EvalArgs {
-                data: &data,
-                split: lcdrive::data::Split::Val,
-                planner: lcdrive::eval::evaluate::EvalPlanner::Model {
-                    run: run_dir,
-                    lwm: lcdrive::config::LwmSource::Pred,
-                },
-                codebook: None,
-                shard: None,
                 latency,
-                out: &eval_out,
-                export: None,
                 limit: Some(4),
+                ..lcdrive::eval::evaluate::EvalArgs::new(
+                    &data,
+                    lcdrive::data::Split::Val,
+                    lcdrive::eval::evaluate::EvalPlanner::Model {
+                        run: run_dir,
+                        lwm: lcdrive::config::LwmSource::Pred,
+                    },
+                    &eval_out,
+                )
             },
         )
         .unwrap();

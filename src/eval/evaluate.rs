@@ -496,6 +496,24 @@ pub struct EvalArgs<'a> {
     pub limit: Option<usize>,
 }
 
+impl<'a> EvalArgs<'a> {
+    /// Evaluate `planner` on `split` of `data` into `out`: no codebook, shard, latency timing,
+    /// export or limit (set those fields where they apply).
+    pub fn new(data: &'a Path, split: Split, planner: EvalPlanner<'a>, out: &'a Path) -> Self {
+        EvalArgs {
+            data,
+            split,
+            planner,
+            codebook: None,
+            shard: None,
+            latency: 0,
+            out,
+            export: None,
+            limit: None,
+        }
+    }
+}
+
 /// What `lcdrive eval` evaluates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum EvalPlanner<'a> {
