@@ -434,6 +434,11 @@ pub struct LwmConfig {
     pub horizon: usize,
     /// Pretraining optimisation (`[lwm.pretrain]`; its batch counts windows, 4 per clip).
     pub pretrain: RunConfig,
+    /// Beyond the paper: weight of an auxiliary pretraining loss that decodes the `probe_agents`
+    /// nearest agents' boxes from the M LWM tokens alone (`lwm::boxes`). 0 pretrains by
+    /// forecasting only, as the paper does; its forecasting head reads each agent's own token, so
+    /// nothing there makes the two LWM tokens keep the agents.
+    pub box_weight: f64,
     /// Probe (LWM → nearest agents' boxes): agents decoded, optimiser steps, lr.
     pub probe_agents: usize,
     pub probe_steps: usize,
@@ -462,6 +467,7 @@ impl Default for LwmConfig {
                 checkpoint_every: 500,
                 ..Default::default()
             },
+            box_weight: 0.0,
             probe_agents: 8,
             probe_steps: 1000,
             probe_lr: 1e-3,
@@ -812,6 +818,7 @@ impl Config {
         check(l.ffn_mult > 0, "lwm.ffn_mult", "must be > 0")?;
         l.pretrain.validate("lwm.pretrain")?;
         check(l.probe_lr > 0.0, "lwm.probe_lr", "must be > 0")?;
+        check(l.box_weight >= 0.0 && l.box_weight.is_finite(), "lwm.box_weight", "must be finite and >= 0")?;
         // The last pretraining window ends at t0 + 3 s; its forecast must stay inside the clip.
         check((1..=34).contains(&l.horizon), "lwm.horizon", "must be in 1..=34 steps")?;
         check(

@@ -197,21 +197,32 @@ impl Forecaster {
     /// corrects the constant-velocity extrapolation, so what it learns is exactly what the
     /// encoded window says beyond the current velocity (braking, curves, interactions).
     pub fn forward(&self, b: &ForecastBatch) -> candle_core::Result<(Tensor, Tensor)> {
+        let (pa, pe, _) = self.forward_with_tokens(b)?;
+        Ok((pa, pe))
+    }
+
+    /// [`Self::forward`] and the LWM tokens `[B, M, d]` it read.
+    fn forward_with_tokens(&self, b: &ForecastBatch) -> candle_core::Result<(Tensor, Tensor, Tensor)> {
         let (agents, lwm) = self.lwm.forward(&b.windows)?;
         let (da, de) = self.head.forward(&agents, &lwm, &b.ego_in)?;
-        Ok(((da + &b.cv)?, (de + &b.ego_cv)?))
+        Ok(((da + &b.cv)?, (de + &b.ego_cv)?, lwm))
     }
 
     /// Masked mean Euclidean error (the ADE being reported, in DISP_SCALE units) over agent
     /// points, plus the ego's. Squared error let a few non-CV agents pull the rest off.
     pub fn loss(&self, b: &ForecastBatch) -> candle_core::Result<Tensor> {
-        let (pa, pe) = self.forward(b)?;
+        Ok(self.loss_with_tokens(b)?.0)
+    }
+
+    /// [`Self::loss`] and the LWM tokens, for objectives that also read them.
+    pub fn loss_with_tokens(&self, b: &ForecastBatch) -> candle_core::Result<(Tensor, Tensor)> {
+        let (pa, pe, lwm) = self.forward_with_tokens(b)?;
         let dist = |sq: Tensor| (sq + 1e-6)?.sqrt();
         let d = dist((pa - &b.target)?.sqr()?.sum(D::Minus1)?)?;
         let count = b.target_valid.sum_all()?.affine(1.0, 1.0)?; // +1: never divide by zero
         let agent = (d * &b.target_valid)?.sum_all()?.div(&count)?;
         let ego = dist((pe - &b.ego_target)?.sqr()?.sum(D::Minus1)?)?.mean_all()?;
-        agent + ego
+        Ok(((agent + ego)?, lwm))
     }
 }
 

@@ -3,7 +3,10 @@
 //!
 //! - [`features`]: agent selection and per-timestep features, the LWM_0 history window;
 //! - [`targets`]: action-conditioned targets (GT boxes re-centred along a proposal block);
-//! - [`pretrain`]: encoder pretraining by forecasting (`lcdrive train --stage lwm`) and the probe.
+//! - [`forecast`]: the forecasting head that pretrains the encoder (`lcdrive train --stage lwm`);
+//! - [`boxes`]: decoding the nearest agents' boxes from the LWM tokens (the probe, and an optional
+//!   auxiliary pretraining objective).
+pub mod boxes;
 pub mod compressor;
 pub mod encoder;
 pub mod features;

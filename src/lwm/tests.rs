@@ -444,3 +444,39 @@ pub(crate) mod pretraining {
         }
     }
 }
+
+/// The auxiliary box loss alone reaches every LWM parameter (the compressor included: it is the
+/// bottleneck the loss exists to train) and every parameter of the decoder.
+#[test]
+fn box_loss_reaches_the_whole_lwm() {
+    use super::boxes::{targets, BoxDecoder, BOX};
+    let c = LwmConfig { probe_agents: 3, ..cfg() };
+    let vm = VarMap::new();
+    let vb = seeded_varbuilder(&vm, 5, &Device::Cpu);
+    let m = LatentWorldModel::new(&c, vb.pp(PREFIX)).unwrap();
+    let dec = BoxDecoder::new(&c, vb.pp("aux")).unwrap();
+    let clip = busy_clip();
+    let w0 = history_window(&clip, c.agents);
+    let mut w1 = w0.clone();
+    for (a, cl) in w1.class.iter_mut().enumerate().take(w0.present()) {
+        *cl = (a as u32 + 2) % 6;
+    }
+    let (mut boxes, mut present) = (Vec::new(), Vec::new());
+    for w in [&w0, &w1] {
+        let (b, e) = targets(w, 3);
+        boxes.extend(b);
+        present.extend(e);
+    }
+    assert_eq!(present.iter().sum::<f32>(), 6.0, "the busy clip has ≥ 3 agents seen at t0");
+    let boxes = Tensor::from_vec(boxes, (2, 3, BOX), &Device::Cpu).unwrap();
+    let present = Tensor::from_vec(present, (2, 3), &Device::Cpu).unwrap();
+    let tokens = m.encode(&batch(&[&w0, &w1])).unwrap();
+    let grads = dec.loss(&tokens, &boxes, &present).unwrap().backward().unwrap();
+    let ps = sorted_params(&vm);
+    assert!(ps.iter().any(|(n, _)| n.starts_with("aux.")) && ps.iter().any(|(n, _)| n.contains("compressor")));
+    for (name, v) in &ps {
+        let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+        let mx = g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(mx > 0.0, "{name}: zero gradient");
+    }
+}

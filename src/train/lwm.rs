@@ -19,6 +19,7 @@ use super::probe::{self, ProbeReport};
 use super::runner::{self, Runner};
 use crate::config::{Config, LwmConfig};
 use crate::data::Clip;
+use crate::lwm::boxes::{targets as box_targets, BoxDecoder, BOX};
 use crate::lwm::features::WINDOW;
 use crate::lwm::forecast::{
     evaluate, forecast_sample, ForecastBatch, ForecastMetrics, ForecastSample, Forecaster, ANCHORS,
@@ -52,9 +53,11 @@ fn samples_for(clips: &[Clip], cfg: &LwmConfig) -> (Vec<ForecastSample>, Vec<usi
     (s, idx.iter().map(|p| p.1).collect())
 }
 
-/// The forecasting objective for [`Runner`]: batches index windows.
+/// The forecasting objective for [`Runner`]: batches index windows. With `box_weight > 0` it
+/// adds the auxiliary loss of decoding the nearest boxes from the LWM tokens (`lwm::boxes`).
 struct Objective<'a> {
     model: &'a Forecaster,
+    aux: Option<(BoxDecoder, f64)>,
     train: &'a [ForecastSample],
     val: &'a [ForecastSample],
     val_anchor: &'a [usize],
@@ -71,9 +74,30 @@ impl runner::Objective for Objective<'_> {
         _rng: &mut crate::rng::Rng,
     ) -> Result<(Tensor, BTreeMap<String, f64>)> {
         let refs: Vec<&ForecastSample> = batch.iter().map(|&i| &self.train[i]).collect();
-        let loss = self.model.loss(&ForecastBatch::new(&refs, self.horizon, &self.dev)?)?;
+        let (forecast, tokens) =
+            self.model.loss_with_tokens(&ForecastBatch::new(&refs, self.horizon, &self.dev)?)?;
         self.steps += 1;
-        Ok((loss, BTreeMap::new()))
+        let Some((dec, weight)) = &self.aux else {
+            return Ok((forecast, BTreeMap::new()));
+        };
+        let p = dec.agents();
+        let (mut boxes, mut present) = (Vec::with_capacity(refs.len() * p * BOX), Vec::new());
+        for s in &refs {
+            let (b, e) = box_targets(&s.window, p);
+            boxes.extend(b);
+            present.extend(e);
+        }
+        let n = refs.len();
+        let aux = dec.loss(
+            &tokens,
+            &Tensor::from_vec(boxes, (n, p, BOX), &self.dev)?,
+            &Tensor::from_vec(present, (n, p), &self.dev)?,
+        )?;
+        let m = BTreeMap::from([
+            ("forecast".to_string(), forecast.to_scalar::<f32>()? as f64),
+            ("box_aux".to_string(), aux.to_scalar::<f32>()? as f64),
+        ]);
+        Ok(((forecast + (aux * *weight)?)?, m))
     }
 
     fn validate(&mut self) -> Result<BTreeMap<String, f64>> {
@@ -102,7 +126,9 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<Pretra
     eprintln!("lwm pretrain: {} train windows, {} val windows, device {:?}", train_s.len(), val_s.len(), dev);
 
     let varmap = VarMap::new();
-    let model = Forecaster::new(c, seeded_varbuilder(&varmap, cfg.seed, &dev))?;
+    let vb = seeded_varbuilder(&varmap, cfg.seed, &dev);
+    let model = Forecaster::new(c, vb.clone())?;
+    let aux = if c.box_weight > 0.0 { Some((BoxDecoder::new(c, vb.pp("aux"))?, c.box_weight)) } else { None };
     let params = sorted_params(&varmap);
     let count =
         |pre: &str| params.iter().filter(|(n, _)| n.starts_with(pre)).map(|(_, v)| v.elem_count()).sum();
@@ -112,6 +138,7 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<Pretra
     let mut runner = Runner::new(out, "lwm", &run_cfg, cfg, params, train_s.len(), resume)?;
     let mut obj = Objective {
         model: &model,
+        aux,
         train: &train_s,
         val: &val_s,
         val_anchor: &val_anchor,

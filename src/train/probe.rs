@@ -5,65 +5,22 @@
 use std::path::Path;
 
 use anyhow::Result;
-use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
 
-use crate::nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use super::optim::{AdamW, AdamWConfig, CosineSchedule};
 use crate::config::LwmConfig;
 use crate::data::loader::BatchSampler;
 use crate::geometry::OrientedBox;
-use crate::lwm::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE, WINDOW};
+use crate::lwm::boxes::{targets, BoxDecoder, BOX};
+use crate::lwm::features::{Window, WindowBatch, POS_SCALE, SIZE_SCALE};
 use crate::lwm::forecast::ForecastSample;
 use crate::lwm::LatentWorldModel;
 use crate::nn::params::{save_params, seeded_varbuilder, sorted_params};
 
-/// Decoded per agent: x, y, sin ψ, cos ψ, length, width (the encoder's normalisation).
-pub const BOX: usize = 6;
 pub const WEIGHTS_FILE: &str = "probe.safetensors";
-
-pub struct Probe {
-    fc1: Linear,
-    fc2: Linear,
-    boxes: Linear,
-    exists: Linear,
-    agents: usize,
-}
-
-impl Probe {
-    pub fn new(cfg: &LwmConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let (i, h, p) = (cfg.queries * cfg.d_lwm, cfg.d_lwm * cfg.ffn_mult, cfg.probe_agents);
-        Ok(Self {
-            fc1: Linear::kaiming(vb.pp("fc1"), i, h, true)?,
-            fc2: Linear::kaiming(vb.pp("fc2"), h, h, true)?,
-            boxes: Linear::kaiming(vb.pp("boxes"), h, p * BOX, true)?,
-            exists: Linear::kaiming(vb.pp("exists"), h, p, true)?,
-            agents: p,
-        })
-    }
-
-    /// `lwm [B, M, d]` → boxes `[B, P, BOX]` and existence logits `[B, P]`.
-    pub fn forward(&self, lwm: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let b = lwm.dim(0)?;
-        let h = self.fc2.forward(&self.fc1.forward(&lwm.flatten_from(1)?)?.relu()?)?.relu()?;
-        Ok((self.boxes.forward(&h)?.reshape((b, self.agents, BOX))?, self.exists.forward(&h)?))
-    }
-}
-
-/// Probe targets of a window: slot boxes at the last frame (`[P, BOX]`) and presence (`[P]`).
-pub fn targets(w: &Window, p: usize) -> (Vec<f32>, Vec<f32>) {
-    let mut boxes = vec![0f32; p * BOX];
-    let mut present = vec![0f32; p];
-    for a in 0..p.min(w.n) {
-        if w.step_valid[a * WINDOW + WINDOW - 1] > 0.0 {
-            present[a] = 1.0;
-            boxes[a * BOX..(a + 1) * BOX].copy_from_slice(&w.feat(a, WINDOW - 1)[..BOX]);
-        }
-    }
-    (boxes, present)
-}
 
 /// Val reconstruction errors of the probe and of a per-slot mean-box / majority baseline.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -109,17 +66,6 @@ fn encode_all(lwm: &LatentWorldModel, samples: &[ForecastSample], p: usize, dev:
         }
     }
     Ok(Data { tokens: Tensor::cat(&toks, 0)?, boxes, present })
-}
-
-fn loss(probe: &Probe, tok: &Tensor, boxes: &Tensor, present: &Tensor) -> candle_core::Result<Tensor> {
-    let (pb, logit) = probe.forward(tok)?;
-    let sq = (pb - boxes)?.sqr()?.sum(D::Minus1)?;
-    let box_loss = (sq * present)?.sum_all()?.div(&present.sum_all()?.affine(1.0, 1.0)?)?;
-    // Binary cross-entropy with logits, written with differentiable ops:
-    // softplus(z) − y z = max(z, 0) + log(1 + e^{−|z|}) − y z.
-    let bce =
-        ((logit.relu()? + (logit.abs()?.neg()?.exp()? + 1.0)?.log()?)? - (&logit * present)?)?.mean_all()?;
-    box_loss + bce
 }
 
 /// A decoded `[x, y, sin ψ, cos ψ, l, w]` row in metres.
@@ -187,7 +133,7 @@ pub fn fit(
     let tr = encode_all(lwm, train, p, dev)?;
     let va = encode_all(lwm, val, p, dev)?;
     let varmap = VarMap::new();
-    let probe = Probe::new(
+    let probe = BoxDecoder::new(
         cfg,
         seeded_varbuilder(&varmap, crate::rng::derive_seed(seed, "lwm-probe", 0), dev).pp("probe"),
     )?;
@@ -209,8 +155,7 @@ pub fn fit(
             (256.min(s),),
             dev,
         )?;
-        let l = loss(
-            &probe,
+        let l = probe.loss(
             &tr.tokens.index_select(&idx, 0)?,
             &boxes_t.index_select(&idx, 0)?,
             &present_t.index_select(&idx, 0)?,
