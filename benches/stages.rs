@@ -553,10 +553,10 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
 
     // Input assembly: images, ego, LWM windows (inputs and targets).
     let images = image_batch(&clips, dev)?;
-    let ego = ego_batch(&clips, vla.spec.vla.ego_tokens, dev)?;
+    let ego = ego_batch(&clips, &vla.spec.vla, dev)?;
     let t_img = secs(reps, || {
         image_batch(&clips, dev)?;
-        ego_batch(&clips, vla.spec.vla.ego_tokens, dev)?;
+        ego_batch(&clips, &vla.spec.vla, dev)?;
         Ok(())
     })?;
     let n = lwm.cfg.agents;

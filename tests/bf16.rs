@@ -41,7 +41,7 @@ fn one_step(cfg: &Config, variant: Variant, train: &[Clip], cb: &Codebook) -> St
     let dt = cfg.model.dtype.dtype();
     let rows: Vec<&Clip> = train.iter().take(2).collect();
     let images = lcdrive::model::inputs::image_batch(&rows, &Device::Cpu).unwrap();
-    let ego = lcdrive::model::inputs::ego_batch(&rows, cfg.vla.ego_tokens, &Device::Cpu).unwrap();
+    let ego = lcdrive::model::inputs::ego_batch(&rows, &cfg.vla, &Device::Cpu).unwrap();
     let prefix = m.vla.embed_prefix(&images, &ego).unwrap();
     assert_eq!(prefix.dtype(), dt, "the activations run in model.dtype");
     assert_eq!(m.vla.decoder.forward_embeds(&prefix, 0, None).unwrap().dtype(), dt);

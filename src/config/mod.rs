@@ -70,11 +70,31 @@ pub struct VlaConfig {
     pub lwm_head_hidden: usize,
     /// Largest B any checkpoint of this config may use ([BR_i] tokens reserved).
     pub max_branches: usize,
+    /// Beyond the paper: give every ego token the clip's route command (left / straight /
+    /// right, [`crate::data::clip::RouteCommand`]) as a one-hot. Off reproduces the paper's
+    /// inputs.
+    pub route_command: bool,
 }
 
 impl Default for VlaConfig {
     fn default() -> Self {
-        Self { image_merge: 2, ego_tokens: 4, k: 5, b: 2, lwm_head_hidden: 256, max_branches: 4 }
+        Self {
+            image_merge: 2,
+            ego_tokens: 4,
+            k: 5,
+            b: 2,
+            lwm_head_hidden: 256,
+            max_branches: 4,
+            route_command: false,
+        }
+    }
+}
+
+impl VlaConfig {
+    /// Features of one ego token: its history samples' features, then the command one-hot.
+    pub fn ego_token_features(&self) -> usize {
+        use crate::data::clip::{RouteCommand, EGO_HIST_FEATS, HIST};
+        HIST / self.ego_tokens * EGO_HIST_FEATS + if self.route_command { RouteCommand::COUNT } else { 0 }
     }
 }
 

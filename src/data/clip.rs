@@ -198,7 +198,42 @@ pub struct Clip {
     pub agent_dependence_key: Option<f32>,
 }
 
+/// A driving command in the style of NAVSIM's and nuScenes planners' (left / straight / right).
+/// The embedded benchmark has no route, so it is derived from the expert's own future, as the
+/// nuScenes open-loop planners (ST-P3, UniAD, VAD) derive theirs: the sign of the lateral offset
+/// at the horizon beyond [`COMMAND_LATERAL_M`] (NVIDIA's alpasim uses the same 2 m on its route).
+/// It therefore carries the expert's lateral intent: turns and ramps, but also lane changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RouteCommand {
+    Left,
+    Straight,
+    Right,
+}
+
+/// Lateral offset (m) of the horizon pose beyond which the command is Left or Right.
+pub const COMMAND_LATERAL_M: f64 = 2.0;
+
+impl RouteCommand {
+    pub const COUNT: usize = 3;
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
 impl Clip {
+    /// The route command of this clip (rig(t0): y points left).
+    pub fn route_command(&self) -> RouteCommand {
+        let y = self.ego_future.last().map_or(0.0, |p| p[1] as f64);
+        if y > COMMAND_LATERAL_M {
+            RouteCommand::Left
+        } else if y < -COMMAND_LATERAL_M {
+            RouteCommand::Right
+        } else {
+            RouteCommand::Straight
+        }
+    }
+
     /// Future ego poses (t0+0.1 … t0+6.4).
     pub fn future_poses(&self) -> Vec<Pose2> {
         self.ego_future.iter().map(|r| Pose2::new(r[0] as f64, r[1] as f64, r[2] as f64)).collect()

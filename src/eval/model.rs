@@ -169,7 +169,7 @@ impl ModelPlanner {
         let vla = &self.model.vla;
         let dev = vla.device();
         let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
+        let ego = ego_batch(clips, &vla.spec.vla, dev)?;
         let streams = Self::streams(rngs, samples);
         let mut sampler = Sampler::per_row(self.sampling.temperature, self.sampling.top_p, streams);
         generate(

@@ -43,7 +43,7 @@ pub fn plan_batch(
 ) -> Result<Vec<Plan>> {
     let dev = vla.device();
     let images = image_batch(clips, dev)?;
-    let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
+    let ego = ego_batch(clips, &vla.spec.vla, dev)?;
     let mut sampler = Sampler::per_row(sampling.temperature, sampling.top_p, streams);
     let x = TextGenInputs { clips, images: &images, ego: &ego, samples, max_len: text.max_len };
     let rolls = generate_text(vla, &x, &text.tok, &mut sampler)?;

@@ -332,6 +332,7 @@ pub(crate) mod tests {
                 b: 2,
                 lwm_head_hidden: 24,
                 max_branches: 3,
+                route_command: false,
             },
             decoder,
             vit: crate::model::tests::tiny_vit_cfg(),
@@ -364,7 +365,7 @@ pub(crate) mod tests {
         let layout = t.vla.spec.layout_spec(variant, 0).build(&t.vla.spec.vocab());
         let clips: Vec<&Clip> = t.clips.iter().collect();
         let images = image_batch(&clips, &dev).unwrap();
-        let ego = ego_batch(&clips, 4, &dev).unwrap();
+        let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
         let r = generate(
             &t.vla,
             &GenInputs {
@@ -404,7 +405,7 @@ pub(crate) mod tests {
             let rows: Vec<&Rollout> = rs.iter().collect();
             let clips: Vec<&Clip> = rows.iter().map(|r| &t.clips[r.clip]).collect();
             let images = image_batch(&clips, &dev).unwrap();
-            let ego = ego_batch(&clips, 4, &dev).unwrap();
+            let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
             let mut ids = Vec::new();
             for r in &rows {
                 ids.extend(t.vla.discrete_ids(&layout, |k| match k {
@@ -528,7 +529,7 @@ pub(crate) mod tests {
         let layout = t.vla.spec.layout_spec(Variant::Latent, 0).build(&t.vla.spec.vocab());
         let clips: Vec<&Clip> = t.clips.iter().collect();
         let images = image_batch(&clips, &dev).unwrap();
-        let ego = ego_batch(&clips, 4, &dev).unwrap();
+        let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
         let ids: Vec<u32> = clips
             .iter()
             .enumerate()

@@ -2,7 +2,8 @@
 
 use candle_core::{Device, Result, Tensor};
 
-use crate::data::clip::{Clip, EGO_HIST_FEATS, HIST};
+use crate::config::VlaConfig;
+use crate::data::clip::{Clip, RouteCommand, EGO_HIST_FEATS, HIST};
 
 /// ImageNet statistics (DINOv2 was trained with them).
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -49,17 +50,28 @@ fn scaled(row: &[f32; EGO_HIST_FEATS]) -> [f32; EGO_HIST_FEATS] {
     [row[0] / 10.0, row[1] / 10.0, row[2], row[3] / 10.0, row[4], row[5] / 3.0]
 }
 
-/// Egomotion history as `(B, ego_tokens, (HIST / ego_tokens) · 6)`: consecutive history samples
-/// grouped into `ego_tokens` tokens (speed, yaw rate, acceleration and past motion).
-pub fn ego_batch(clips: &[&Clip], ego_tokens: usize, device: &Device) -> Result<Tensor> {
-    assert!(ego_tokens > 0 && HIST % ego_tokens == 0, "ego_tokens must divide {HIST}");
-    let mut data = Vec::with_capacity(clips.len() * HIST * EGO_HIST_FEATS);
+/// Egomotion history as `(B, ego_tokens, vla.ego_token_features())`: consecutive history
+/// samples grouped into `ego_tokens` tokens (speed, yaw rate, acceleration and past motion),
+/// each followed by the route command one-hot when `vla.route_command` is on.
+pub fn ego_batch(clips: &[&Clip], vla: &VlaConfig, device: &Device) -> Result<Tensor> {
+    let tokens = vla.ego_tokens;
+    assert!(tokens > 0 && HIST % tokens == 0, "ego_tokens must divide {HIST}");
+    let per = HIST / tokens;
+    let f = vla.ego_token_features();
+    let mut data = Vec::with_capacity(clips.len() * tokens * f);
     for c in clips {
-        for row in &c.ego_hist {
-            data.extend(scaled(row));
+        let mut command = [0f32; RouteCommand::COUNT];
+        command[c.route_command().index()] = 1.0;
+        for group in c.ego_hist.chunks(per) {
+            for row in group {
+                data.extend(scaled(row));
+            }
+            if vla.route_command {
+                data.extend(command);
+            }
         }
     }
-    Tensor::from_vec(data, (clips.len(), ego_tokens, HIST / ego_tokens * EGO_HIST_FEATS), device)
+    Tensor::from_vec(data, (clips.len(), tokens, f), device)
 }
 
 #[cfg(test)]
@@ -77,11 +89,36 @@ mod tests {
         let v: f32 = t.get(4).unwrap().get(0).unwrap().get(0).unwrap().get(0).unwrap().to_scalar().unwrap();
         let raw = b.cameras.as_ref().unwrap().pixels[0] as f32;
         assert!((v - (raw / 255.0 - 0.485) / 0.229).abs() < 1e-6);
-        let e = ego_batch(&[&a, &b], 4, &Device::Cpu).unwrap();
+        let e = ego_batch(&[&a, &b], &crate::config::VlaConfig::default(), &Device::Cpu).unwrap();
         assert_eq!(e.dims(), &[2, 4, 24]);
         // Last sample of clip a is t0: origin, speed 8 → 0.8 at feature index 3 of the last group.
         let last: Vec<f32> = e.get(0).unwrap().get(3).unwrap().to_vec1().unwrap();
         assert_eq!(&last[18..24], &[0.0, 0.0, 0.0, 0.8, 0.0, 0.0]);
+        // With the route command every token ends with the one-hot; the history is unchanged.
+        let route = VlaConfig { route_command: true, ..VlaConfig::default() };
+        let mut left = a.clone();
+        left.ego_future.last_mut().unwrap()[1] = 2.5;
+        let r = ego_batch(&[&a, &left], &route, &Device::Cpu).unwrap();
+        assert_eq!(r.dims(), &[2, 4, 27]);
+        for (clip, want) in [(0, [0.0, 1.0, 0.0]), (1, [1.0, 0.0, 0.0])] {
+            for tok in 0..4 {
+                let v: Vec<f32> = r.get(clip).unwrap().get(tok).unwrap().to_vec1().unwrap();
+                assert_eq!(&v[24..], &want, "clip {clip} token {tok}");
+            }
+        }
+        let v: Vec<f32> = r.get(0).unwrap().get(3).unwrap().to_vec1().unwrap();
+        assert_eq!(&v[..24], &last[..]);
+    }
+
+    #[test]
+    fn route_command_from_the_horizon_offset() {
+        let mut c = toy_clip("a", 8.0, 0.0, None);
+        for (y, want) in [(0.0, RouteCommand::Straight), (2.1, RouteCommand::Left), (-2.1, RouteCommand::Right)] {
+            c.ego_future.last_mut().unwrap()[1] = y;
+            assert_eq!(c.route_command(), want, "y = {y}");
+        }
+        c.ego_future.last_mut().unwrap()[1] = 1.9;
+        assert_eq!(c.route_command(), RouteCommand::Straight);
     }
 
     #[test]

@@ -40,7 +40,15 @@ pub(crate) fn tiny() -> Tiny {
     let mut decoder = crate::model::tests::tiny_decoder_cfg();
     decoder.max_position_embeddings = 256;
     let spec = VlaSpec {
-        vla: VlaConfig { image_merge: 2, ego_tokens: 4, k: 2, b: 1, lwm_head_hidden: 8, max_branches: 2 },
+        vla: VlaConfig {
+            image_merge: 2,
+            ego_tokens: 4,
+            k: 2,
+            b: 1,
+            lwm_head_hidden: 8,
+            max_branches: 2,
+            route_command: false,
+        },
         decoder,
         vit: crate::model::tests::tiny_vit_cfg(),
         codes: 16,
@@ -59,7 +67,7 @@ pub(crate) fn tiny() -> Tiny {
 pub(crate) fn prefix(t: &Tiny, clips: &[&Clip]) -> Tensor {
     let dev = Device::Cpu;
     let images = image_batch(clips, &dev).unwrap();
-    let ego = ego_batch(clips, 4, &dev).unwrap();
+    let ego = ego_batch(clips, &crate::config::VlaConfig::default(), &dev).unwrap();
     t.vla.embed_prefix(&images, &ego).unwrap()
 }
 
@@ -128,7 +136,7 @@ fn rollouts(t: &Tiny, samples: usize, max_len: usize, sampler: &mut Sampler) -> 
     let dev = Device::Cpu;
     let clips: Vec<&Clip> = t.clips.iter().collect();
     let images = image_batch(&clips, &dev).unwrap();
-    let ego = ego_batch(&clips, 4, &dev).unwrap();
+    let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
     let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples, max_len };
     generate_text(&t.vla, &x, &word_tokenizer(), sampler).unwrap()
 }
@@ -187,7 +195,7 @@ fn per_row_streams_make_rows_independent() {
     let dev = Device::Cpu;
     let clips: Vec<&Clip> = t.clips[..1].iter().collect();
     let images = image_batch(&clips, &dev).unwrap();
-    let ego = ego_batch(&clips, 4, &dev).unwrap();
+    let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
     let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples: 2, max_len: 6 };
     let two =
         generate_text(&t.vla, &x, &word_tokenizer(), &mut Sampler::per_row(0.8, 0.95, streams(2))).unwrap();

@@ -132,7 +132,7 @@ fn sample(meta: &BankMeta, teacher: &Teacher, clips: &[Clip], batch: usize) -> R
             .collect();
         let mut sampler = Sampler::per_row(meta.temperature, meta.top_p, streams);
         let images = image_batch(&refs, &dev)?;
-        let ego = ego_batch(&refs, teacher.vla.spec.vla.ego_tokens, &dev)?;
+        let ego = ego_batch(&refs, &teacher.vla.spec.vla, &dev)?;
         let rolls = generate(
             teacher.vla,
             &GenInputs {

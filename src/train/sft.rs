@@ -119,7 +119,7 @@ impl<'a> Sft<'a> {
         let dev = self.device();
         let layout = &self.layout;
         let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, dev)?;
+        let ego = ego_batch(clips, &self.vla.spec.vla, dev)?;
         let mut ids = Vec::new();
         for (ci, code) in codes.iter().enumerate() {
             ids.extend(self.vla.discrete_ids(layout, |r| match r {
@@ -244,7 +244,7 @@ impl<'a> Sft<'a> {
         let mut sum = 0.0;
         for chunk in clips.chunks(self.val_batch.max(1)) {
             let images = image_batch(chunk, self.device())?;
-            let ego = ego_batch(chunk, self.vla.spec.vla.ego_tokens, self.device())?;
+            let ego = ego_batch(chunk, &self.vla.spec.vla, self.device())?;
             let inputs = crate::model::generate::GenInputs {
                 layout: &self.layout,
                 clips: chunk,
@@ -339,7 +339,7 @@ impl TextSft<'_> {
         use crate::text::teacher::{target_logp, teacher_forward, TextSeq};
         let dev = self.vla.device();
         let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, dev)?;
+        let ego = ego_batch(clips, &self.vla.spec.vla, dev)?;
         let rows: Vec<TextSeq> =
             text.iter().zip(codes).map(|(t, c)| TextSeq { text: &t.ids, ended: t.ended, codes: c }).collect();
         let f = teacher_forward(self.vla, &self.vla.embed_prefix(&images, &ego)?, &rows)?;

@@ -84,7 +84,7 @@ impl<'a> LatentPolicy<'a> {
         sampler: &mut Sampler,
     ) -> Result<Vec<Rollout>> {
         let images = image_batch(clips, self.dev())?;
-        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, self.dev())?;
+        let ego = ego_batch(clips, &self.vla.spec.vla, self.dev())?;
         generate(
             self.vla,
             &GenInputs {
@@ -163,7 +163,7 @@ impl<'a> LatentPolicy<'a> {
     ) -> Result<Scored> {
         // One ViT pass per clip, shared by its group through a (differentiable) index_select.
         let images = image_batch(clips, self.dev())?;
-        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, self.dev())?;
+        let ego = ego_batch(clips, &vla.spec.vla, self.dev())?;
         let rows = Tensor::new(rs.iter().map(|r| r.clip as u32).collect::<Vec<_>>(), self.dev())?;
         let prefix = vla.embed_prefix(&images, &ego)?.index_select(&rows, 0)?;
         let (discrete, lwm) = self.teacher_batch(rs)?;

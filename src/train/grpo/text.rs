@@ -49,7 +49,7 @@ impl TextPolicy<'_> {
     ) -> Result<Vec<TextRollout>> {
         let dev = self.vla.device();
         let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, self.vla.spec.vla.ego_tokens, dev)?;
+        let ego = ego_batch(clips, &self.vla.spec.vla, dev)?;
         let x = TextGenInputs { clips, images: &images, ego: &ego, samples, max_len: self.max_len };
         generate_text(self.vla, &x, self.tok, sampler)
     }
@@ -59,7 +59,7 @@ impl TextPolicy<'_> {
     fn score(&self, cfg: &GrpoConfig, vla: &Vla, clips: &[&Clip], rs: &[TextRollout]) -> Result<TargetLogp> {
         let dev = self.vla.device();
         let images = image_batch(clips, dev)?;
-        let ego = ego_batch(clips, vla.spec.vla.ego_tokens, dev)?;
+        let ego = ego_batch(clips, &vla.spec.vla, dev)?;
         // One ViT pass per clip, shared by its group.
         let rows = Tensor::new(rs.iter().map(|r| r.clip as u32).collect::<Vec<_>>(), dev)?;
         let prefix = vla.embed_prefix(&images, &ego)?.index_select(&rows, 0)?;
