@@ -33,6 +33,7 @@ fn main() -> anyhow::Result<()> {
         images_per_clip: 2 * cfg.camera.frames,
         image_hw: (cfg.camera.height, cfg.camera.width),
         text_vocab: 0,
+        dtype: cfg.model.dtype.dtype(),
     };
     let vla = Vla::new(&spec, seeded_varbuilder(&varmap, 1, &dev))?;
     let deltas: Vec<Pose2> = (0..codes)
