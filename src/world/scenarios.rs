@@ -87,10 +87,10 @@ fn vehicle(rng: &mut Rng, path: usize, s: f64, d: f64, v: f64, v0: f64, allow_tr
     }
 }
 
-fn parked(rng: &mut Rng, path: usize, s: f64, d: f64, car: bool) -> Agent {
-    let (length, width, height) =
-        if car { (rng.random_range(4.3..4.9), 1.9, 1.5) } else { (0.45, 0.45, 0.75) };
-    let color = if car { color(rng) } else { [240, 110, 20] };
+/// A parked car (class Static) on `path` at (s, d).
+fn parked(rng: &mut Rng, path: usize, s: f64, d: f64) -> Agent {
+    let (length, width, height) = (rng.random_range(4.3..4.9), 1.9, 1.5);
+    let color = color(rng);
     let mut a = vehicle(rng, path, s, d, 0.0, 0.0, false);
     a.class = AgentClass::Static;
     a.length = length;
@@ -276,7 +276,7 @@ fn ego_on(cx: &mut Ctx, road: &Road, lane: usize, s_t0: f64, v: f64, plan: Plan)
 fn general(cx: &mut Ctx) -> Setup {
     let roll: f64 = cx.rng.random();
     if roll < 0.2 {
-        return intersection_straight(cx, true, "proceed through the intersection on green, keep lane");
+        return intersection_straight(cx, "proceed through the intersection on green, keep lane");
     }
     let curve = if roll < 0.4 {
         let r = cx.rng.random_range(150.0..400.0);
@@ -421,59 +421,86 @@ fn speed_control(cx: &mut Ctx) -> Setup {
     finish_ctx(cx, road, ego, key, text)
 }
 
+/// Where (lateral offset from our lane centre, negative: right) to put the centre of something
+/// `lat_half` wide to either side so that the expert nudges `need` left to pass it with
+/// clearance `c` (`Ego::plan_nudge`: its near side + c + the ego's half width).
+fn offset_for_nudge(need: f64, lat_half: f64, c: f64, ego_half: f64) -> f64 {
+    need - lat_half - c - ego_half
+}
+
+/// The nudge to ask for on a two-lane road of lane width `w`: wide enough that the ego's
+/// corridor reaches the oncoming lane (whose cars are then in the way: the expert waits for
+/// them), small enough that the expert still treats it as a nudge within its lane (≤ 1.6 m,
+/// and the obstacle at least 0.35 half-lanes off the lane centre).
+fn blocking_nudge(rng: &mut Rng, w: f64, lat_half: f64, c: f64, ego_half: f64) -> f64 {
+    // An oncoming car (half width ≥ 0.875 m) at w from our lane centre blocks a nudge n when
+    // w − n < 0.875 + ego_half + 0.3 (the expert's margin).
+    let lo = w - 2.15;
+    let hi = 1.6f64.min(lat_half + c + ego_half - 0.175 * w - 0.05);
+    rng.random_range(lo..hi.max(lo + 0.01))
+}
+
+/// Oncoming cars on path 1 of a two-lane road, the last meeting relative position
+/// `x0 + speed·t` (path 0) at `t_last` seconds after t0, the other (if any) 1.5–2.5 s before.
+fn oncoming_platoon(cx: &mut Ctx, road: &Road, x0: f64, speed: f64, t_last: f64) {
+    let n = cx.rng.random_range(1..=2);
+    let mut t = t_last;
+    for _ in 0..n {
+        let v = road.speed_limit * cx.rng.random_range(0.8..1.0);
+        // Met at t: x(t0) − v·t = x0 + speed·t.
+        let x = x0 + (speed + v) * t;
+        let (s, d) = road.transfer(0, 1, road.origin + x, -road.lanes[1][0]).expect("twin paths");
+        let a = vehicle(cx.rng, 1, cx.back(s, v), d, v, v, true);
+        cx.agents.push(a);
+        t -= cx.rng.random_range(1.5..2.5);
+    }
+}
+
 fn nudge_static(cx: &mut Ctx) -> Setup {
-    let mut road = straight(cx.rng, 1..=2, 1..=1);
-    road.speed_limit = cx.rng.random_range(9.0..14.0);
-    let d = road.lanes[0][road.lanes[0].len() - 1];
-    let lane = road.lanes[0].len() - 1;
-    let v = road.speed_limit * 0.9;
-    let ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
+    // A two-lane road: passing takes the ego over the centre line, into the oncoming lane.
+    let w = cx.rng.random_range(3.2..3.6);
+    let limit = cx.rng.random_range(9.0..14.0);
+    let road = Road::carriageway(1, 1, w, limit, None);
+    let d = road.lanes[0][0];
+    let v = limit * 0.9;
+    let ego = ego_on(cx, &road, 0, 0.0, v, Plan::Keep);
     let front = cx.cfg.ego.front();
-    let w = road.lane_width;
+    let half = cx.cfg.ego.width / 2.0;
     let look = (2.6 * v).max(22.0);
-    let dist = look + cx.rng.random_range(4.0..4.0 + 1.2 * v);
-    let car = cx.rng.random_bool(0.7);
-    let protrude = cx.rng.random_range(0.55..1.0);
-    let key;
-    let text;
-    if car {
-        let mut p = parked(cx.rng, 0, 0.0, 0.0, true);
-        let s = front + dist + p.length / 2.0;
-        let dd = d - w / 2.0 - p.width / 2.0 + protrude;
-        let pv = vehicle_mut(&mut p);
-        pv.s = road.origin + s;
-        pv.d = dd;
-        pv.d_target = dd;
-        key = Some(cx.push(p));
-        text = format!(
-            "parked car {{gap}} m ahead sticks {:.1} m into our lane, nudge left around it",
-            protrude
-        );
-    } else {
-        let n = cx.rng.random_range(2..=4);
-        let mut first = None;
-        for k in 0..n {
-            let mut c = parked(cx.rng, 0, 0.0, 0.0, false);
-            let s = front + dist + k as f64 * 3.0;
-            let dd = d - w / 2.0 + protrude - 0.25;
-            let cv = vehicle_mut(&mut c);
-            cv.s = road.origin + s;
-            cv.d = dd;
-            cv.d_target = dd;
-            let id = cx.push(c);
-            first.get_or_insert(id);
-        }
-        key = first;
-        text = "traffic cones {gap} m ahead on the right of our lane, nudge left to pass".to_string();
+    let dist = look + cx.rng.random_range(1.0..4.0);
+    // A parked car or van standing well into our lane (double-parked, a breakdown).
+    let van = cx.rng.random_bool(0.35);
+    let mut p = parked(cx.rng, 0, 0.0, 0.0);
+    if van {
+        p.length = cx.rng.random_range(5.5..7.0);
+        p.width = 2.2;
+        p.height = 2.6;
     }
-    // Keep the space we nudge into clear around the passing time.
+    let need = blocking_nudge(cx.rng, w, p.width / 2.0, ego.style.clearance, half);
+    let dd = d + offset_for_nudge(need, p.width / 2.0, ego.style.clearance, half);
+    let into_lane = dd + p.width / 2.0 - (d - w / 2.0);
+    let s = front + dist + p.length / 2.0;
+    let pv = vehicle_mut(&mut p);
+    pv.s = road.origin + s;
+    pv.d = dd;
+    pv.d_target = dd;
+    let key = Some(cx.push(p));
+    // The last oncoming car would meet the unhindered ego 0.2–1 s after the obstacle comes
+    // within the expert's nudge look-ahead: the ego must slow behind it and go round once they
+    // are by, while it is still fast and far enough back to steer round (a slow ego moves
+    // sideways slowly, and the nudge here is wide).
+    let t_look = (dist - look) / v;
+    let t_last = t_look + cx.rng.random_range(0.2..1.0);
+    oncoming_platoon(cx, &road, 0.0, v, t_last);
     cx.keep.push(Keep { d, s0: -30.0, s1: 160.0 });
-    for &dl in &road.lanes[0] {
-        cx.keep.push(Keep { d: dl, s0: -40.0, s1: 200.0 });
-    }
-    cx.keep.push(Keep { d: road.lane_width / 2.0, s0: -100.0, s1: 300.0 });
+    cx.keep.push(Keep { d: w / 2.0, s0: -100.0, s1: 300.0 });
     let paths: Vec<usize> = (0..road.paths.len()).collect();
     cx.traffic(&road, &paths, 0.0, 0.3);
+    let what = if van { "parked van" } else { "parked car" };
+    let text = format!(
+        "{what} {{gap}} m ahead blocks {into_lane:.1} m of our lane, let the oncoming traffic pass, \
+         then nudge left around it"
+    );
     finish_ctx(cx, road, ego, key, text)
 }
 
@@ -488,16 +515,23 @@ fn ego_at_junction(cx: &mut Ctx, road: &Road, movement: Movement, lane: usize, g
     Ego::new(c.path, cx.back(s_t0, v), 0.0, v, style, Plan::Keep, cx.cfg.ego)
 }
 
-/// Junction traffic: vehicles on the approaches of every arm (obeying the signal), none in the
-/// ego's own lane ahead of it unless `lead`.
-fn junction_traffic(cx: &mut Ctx, road: &Road, ego_path: usize, density: f64, oncoming: bool) {
+/// Junction traffic: vehicles on the approaches of every arm but the ego's (obeying the signal),
+/// none on the approach lane `free` = (arm, lane) where a scripted participant drives.
+fn junction_traffic(
+    cx: &mut Ctx,
+    road: &Road,
+    ego_path: usize,
+    density: f64,
+    oncoming: bool,
+    free: Option<(usize, usize)>,
+) {
     let limit = road.speed_limit;
     let conns = road.connectors.clone();
     for c in conns {
         if c.arm == 0 || (c.arm == 2 && !oncoming) || c.movement != Movement::Straight {
             continue;
         }
-        if c.path == ego_path {
+        if c.path == ego_path || free == Some((c.arm, c.lane)) {
             continue;
         }
         let stop = road.stop_lines.iter().find(|s| s.path == c.path).expect("stop line").s;
@@ -546,44 +580,104 @@ fn traffic_control(cx: &mut Ctx) -> Setup {
     let gap = 1.0 + v * (1.5 + cx.rng.random_range(2.5..4.0)) / 2.0 - 1.5 * v;
     let ego = ego_at_junction(cx, &road, Movement::Straight, lane, gap, v);
     let ego_path = ego.path;
-    junction_traffic(cx, &road, ego_path, 0.45, true);
+    junction_traffic(cx, &road, ego_path, 0.45, true, None);
     let text = "traffic light ahead is red, stop at the stop line {stop} m ahead".to_string();
     finish_ctx(cx, road, ego, None, text)
 }
 
-fn intersection_straight(cx: &mut Ctx, green_now: bool, text: &str) -> Setup {
+/// Straight through on green with the cross traffic held at red (General Driving's junction
+/// clips).
+fn intersection_straight(cx: &mut Ctx, text: &str) -> Setup {
     let green = [cx.rng.random_range(18.0..25.0), cx.rng.random_range(12.0..20.0)];
-    let (tau, gap_range, v) = if green_now {
-        (cx.rng.random_range(0.0..4.0), (5.0, 25.0), cx.rng.random_range(8.0..12.0))
-    } else {
-        // Waiting at red, green comes on shortly after t0.
-        let cyc = green[0] + green[1] + 9.0;
-        (cyc - cx.rng.random_range(0.3..1.5), (0.5, 3.0), 0.0)
-    };
+    let tau = cx.rng.random_range(0.0..4.0);
+    let v = cx.rng.random_range(8.0..12.0);
     let road = junction_road(cx, signal_with(green, tau, cx.t0));
     let lanes = road.connectors.iter().filter(|c| c.arm == 0 && c.movement == Movement::Straight).count();
     let lane = cx.rng.random_range(0..lanes);
-    let gap = cx.rng.random_range(gap_range.0..gap_range.1);
+    let gap = cx.rng.random_range(5.0..25.0);
     let ego = ego_at_junction(cx, &road, Movement::Straight, lane, gap, v);
     let ego_path = ego.path;
-    junction_traffic(cx, &road, ego_path, 0.45, true);
+    junction_traffic(cx, &road, ego_path, 0.45, true, None);
     finish_ctx(cx, road, ego, None, text.to_string())
 }
 
+/// Straight through a junction where another road user decides when: an oncoming car turning
+/// left across our lane (the ego yields), or a lead in our lane slowing to turn right (the ego
+/// follows it until it has turned off). Green for us throughout; cross traffic waits at red.
 fn intersection_nav(cx: &mut Ctx) -> Setup {
+    // Green since before the recording starts and for the whole window.
+    let green = [cx.rng.random_range(22.0..28.0), cx.rng.random_range(12.0..20.0)];
+    let tau = cx.t0 + cx.rng.random_range(0.5..6.0);
+    let road = junction_road(cx, signal_with(green, tau, cx.t0));
+    let lanes = road.connectors.iter().filter(|c| c.arm == 0 && c.movement == Movement::Straight).count();
     if cx.rng.random_bool(0.6) {
-        intersection_straight(
-            cx,
-            true,
-            "green light with cross traffic held at red, go straight through the intersection",
-        )
-    } else {
-        intersection_straight(
-            cx,
-            false,
-            "waiting at the stop line, the light turns green: go straight through the intersection",
-        )
+        let v = cx.rng.random_range(8.0..12.0);
+        let lane = cx.rng.random_range(0..lanes);
+        let gap = cx.rng.random_range(10.0..25.0);
+        let ego = ego_at_junction(cx, &road, Movement::Straight, lane, gap, v);
+        let ego_path = ego.path;
+        // Where the turner's centre crosses our lane centre, and when the ego, unhindered, would
+        // get there.
+        let turn = road.connector(2, Movement::Left, 0).expect("lane 0 turns left");
+        let tp = &road.paths[turn.path];
+        let y_lane = -(lane as f64 + 0.5) * road.lane_width;
+        let mut s_c = tp.length() / 2.0;
+        let mut s = 0.0;
+        while s < tp.length() {
+            if tp.pose(s, 0.0).y <= y_lane {
+                s_c = s;
+                break;
+            }
+            s += 0.1;
+        }
+        let x_c = tp.pose(s_c, 0.0).x;
+        let stop_x = road.paths[ego_path]
+            .pose(road.stop_lines.iter().find(|sl| sl.path == ego_path).expect("stop line").s, 0.0)
+            .x;
+        let t_ego = (x_c - 3.0 - (stop_x - gap)) / v;
+        // It crosses our lane 1–2.2 s before we would: too close to go first.
+        let t_c = (t_ego - cx.rng.random_range(1.0..2.2)).max(0.5);
+        // At a steady speed it can hold through the turn (agents take curves at 2 m/s²).
+        let radius = (lanes as f64 + 0.5) * road.lane_width;
+        let v_t = (2.0 * radius).sqrt() * cx.rng.random_range(0.75..0.9);
+        let mut car = vehicle(cx.rng, turn.path, s_c - v_t * (cx.t0 + t_c), 0.0, v_t, v_t, false);
+        vehicle_mut(&mut car).mobil = false;
+        let key = Some(cx.push(car));
+        junction_traffic(cx, &road, ego_path, 0.45, true, Some((2, 0)));
+        let text = "oncoming vehicle turns left across our lane {gap} m ahead, yield, then go straight \
+                    through the intersection"
+            .to_string();
+        return finish_ctx(cx, road, ego, key, text);
     }
+    // In the rightmost lane behind a car that will turn right, at urban junction speed.
+    let lane = lanes - 1;
+    let v = cx.rng.random_range(6.5..8.0);
+    let turn = road.connector(0, Movement::Right, lane).expect("the rightmost lane turns right");
+    let tp = &road.paths[turn.path];
+    let mut s_arc = 0.0;
+    while tp.curvature(s_arc).abs() < 1e-3 && s_arc < tp.length() {
+        s_arc += 0.25;
+    }
+    // It starts braking for the turn (agents take it at 2 m/s² lateral, braking at about
+    // 2 m/s²) 0.2–1.2 s before t0 and is still slowing down then; the ego follows 6–10 m
+    // behind. Both paths share the approach, so arc lengths agree up to the turn.
+    let vc = (2.0 / tp.curvature(s_arc + 1.0).abs()).sqrt();
+    let s_onset = s_arc - (v * v - vc * vc).max(0.0) / 4.0;
+    let s_lead0 = s_onset - v * (cx.t0 - cx.rng.random_range(0.2..1.2));
+    let mut lead = vehicle(cx.rng, turn.path, s_lead0, 0.0, v, v, false);
+    let ego_front0 = s_lead0 - lead.length / 2.0 - cx.rng.random_range(6.0..10.0);
+    let stop = road.stop_lines.iter().find(|sl| sl.path == turn.path).expect("stop line").s;
+    // Both roll on at v until the lead brakes (the ego is blind until the warm-up ends).
+    let ego = ego_at_junction(cx, &road, Movement::Straight, lane, stop - ego_front0 - v * cx.t0, v);
+    let ego_path = ego.path;
+    vehicle_mut(&mut lead).mobil = false;
+    let key = Some(cx.push(lead));
+    // No oncoming left turners: yielding to one as well would keep the ego out of the junction.
+    junction_traffic(cx, &road, ego_path, 0.45, true, Some((2, 0)));
+    let text = "the vehicle {gap} m ahead slows to turn right, follow it, then go straight through the \
+                intersection"
+        .to_string();
+    finish_ctx(cx, road, ego, key, text)
 }
 
 fn turning(cx: &mut Ctx) -> Setup {
@@ -597,7 +691,7 @@ fn turning(cx: &mut Ctx) -> Setup {
     let gap = cx.rng.random_range(0.0..8.0);
     let ego = ego_at_junction(cx, &road, m, lane, gap, v);
     let ego_path = ego.path;
-    junction_traffic(cx, &road, ego_path, 0.3, !left);
+    junction_traffic(cx, &road, ego_path, 0.3, !left, None);
     let text = format!(
         "green light, slow down and turn {} at the intersection",
         if left { "left" } else { "right" }
@@ -713,55 +807,62 @@ fn lane_keeping(cx: &mut Ctx, curve: bool) -> Setup {
 }
 
 fn nudge_moving(cx: &mut Ctx) -> Setup {
-    let mut road = straight(cx.rng, 1..=2, 0..=1);
-    road.speed_limit = cx.rng.random_range(10.0..14.0);
-    let nf = road.lanes[0].len();
-    if nf == 1 && road.lanes.len() == 1 {
-        road = Road::carriageway(2, 0, road.lane_width, road.speed_limit, None);
-    }
-    let nf = road.lanes[0].len();
-    let lane = nf - 1;
-    let d = road.lanes[0][lane];
-    let v = road.speed_limit * 0.9;
-    let ego = ego_on(cx, &road, lane, 0.0, v, Plan::Keep);
+    // A two-lane road: passing takes the ego over the centre line, into the oncoming lane.
+    let w = cx.rng.random_range(3.2..3.6);
+    let limit = cx.rng.random_range(10.0..14.0);
+    let road = Road::carriageway(1, 1, w, limit, None);
+    let d = road.lanes[0][0];
+    let v = limit * 0.9;
+    let ego = ego_on(cx, &road, 0, 0.0, v, Plan::Keep);
     let front = cx.cfg.ego.front();
-    let w = road.lane_width;
+    let half = cx.cfg.ego.width / 2.0;
     let cyclist = cx.rng.random_bool(0.7);
-    let speed = if cyclist { cx.rng.random_range(3.0..5.5) } else { cx.rng.random_range(1.0..1.6) };
+    let speed = if cyclist { cx.rng.random_range(3.0..5.0) } else { cx.rng.random_range(1.0..1.6) };
     let look = (2.6 * v).max(22.0);
-    let gap_t0 = look + cx.rng.random_range(3.0..10.0);
+    let gap_t0 = look + cx.rng.random_range(0.0..3.0);
+    let lat_half = if cyclist { 0.325 } else { 0.275 };
+    // Vulnerable road users get 0.3 m more clearance (`Ego::plan_nudge`).
+    let c = ego.style.clearance + 0.3;
+    let need = blocking_nudge(cx.rng, w, lat_half, c, half);
+    let dd = d + offset_for_nudge(need, lat_half, c, half);
+    let s_t0 = front + gap_t0 + 0.9;
     let key;
     if cyclist {
-        let mut c = vehicle(cx.rng, 0, 0.0, 0.0, speed, speed, false);
-        c.class = AgentClass::Cyclist;
-        c.length = 1.8;
-        c.width = 0.65;
-        c.height = 1.7;
-        let dd = d - w / 2.0 + 0.55;
-        let s = front + gap_t0 + 0.9;
-        let cv = vehicle_mut(&mut c);
-        cv.s = cx.back(road.origin + s, speed);
-        cv.d = dd;
-        cv.d_target = dd;
-        cv.mobil = false;
-        key = Some(cx.push(c));
+        let mut b = vehicle(cx.rng, 0, 0.0, 0.0, speed, speed, false);
+        b.class = AgentClass::Cyclist;
+        b.length = 1.8;
+        b.width = 0.65;
+        b.height = 1.7;
+        let bv = vehicle_mut(&mut b);
+        bv.s = cx.back(road.origin + s_t0, speed);
+        bv.d = dd;
+        bv.d_target = dd;
+        bv.mobil = false;
+        key = Some(cx.push(b));
     } else {
-        // Walking with traffic on the edge of the lane, `gap_t0` ahead at t0.
-        let s_start = road.origin + front + gap_t0 - speed * cx.t0;
-        let p0 = road.paths[0].pose(s_start, d - w / 2.0 + 0.45);
-        let p1 = road.paths[0].pose(s_start + 80.0, d - w / 2.0 + 0.45);
+        // Walking with traffic in the lane (no footway here), `gap_t0` ahead at t0.
+        let s_start = road.origin + s_t0 - speed * cx.t0;
+        let p0 = road.paths[0].pose(s_start, dd);
+        let p1 = road.paths[0].pose(s_start + 80.0, dd);
         let a = walker(cx.rng, (p0.x, p0.y), (p1.x, p1.y), speed, 0.0, false);
         key = Some(cx.push(a));
     }
-    for &dl in &road.lanes[0].clone() {
-        cx.keep.push(Keep { d: dl, s0: -40.0, s1: 220.0 });
-    }
+    // The last oncoming car would meet the unhindered ego 0.2–1 s after the cyclist or
+    // pedestrian comes within the expert's nudge look-ahead: the ego slows behind it and
+    // overtakes once they are by (still more than 2 m/s faster than it: the expert passes only
+    // what is slower than itself).
+    let t_look = (gap_t0 - look) / (v - speed);
+    let t_last = t_look + cx.rng.random_range(0.2..1.0);
+    oncoming_platoon(cx, &road, 0.0, v, t_last);
+    cx.keep.push(Keep { d, s0: -40.0, s1: 220.0 });
     cx.keep.push(Keep { d: w / 2.0, s0: -100.0, s1: 350.0 });
     let paths: Vec<usize> = (0..road.paths.len()).collect();
     cx.traffic(&road, &paths, 0.0, 0.3);
     let who = if cyclist { "cyclist" } else { "pedestrian" };
-    let text =
-        format!("{who} on the right edge of our lane {{gap}} m ahead, nudge left to pass with clearance");
+    let text = format!(
+        "{who} in our lane {{gap}} m ahead, slow behind it while the oncoming traffic passes, then \
+         overtake with clearance"
+    );
     finish_ctx(cx, road, ego, key, text)
 }
 
