@@ -353,6 +353,7 @@ mod camera_tests {
 #[cfg(test)]
 mod agent_dependence_tests {
     use super::*;
+    use crate::data::DependenceTable;
 
     fn cfg() -> Config {
         let mut c =
@@ -393,28 +394,79 @@ mod agent_dependence_tests {
         assert_eq!(synth_clip(&c, s, 7, "c".into()), clip);
     }
 
-    /// The per-category distribution of agent dependence on the demo world (printed; run with
-    /// `--nocapture`). It holds only the sanity checks: the figures themselves are the finding.
+    /// The categories whose plan the other road users decide.
+    const AGENT_DEFINED: [Scenario; 9] = [
+        Scenario::StopForVehicle,
+        Scenario::LeadVehicleFollowing,
+        Scenario::CutIn,
+        Scenario::VulnerableRoadUsers,
+        Scenario::Merging,
+        Scenario::NudgeStaticObstacle,
+        Scenario::NudgeManeuver,
+        Scenario::IntersectionNavigation,
+        Scenario::LaneChange,
+    ];
+
+    /// On the demo world every agent-defined category is interactive (the expert's plan moves
+    /// by more than the threshold when the other road users are hidden) in ≥ 80 % of its clips.
+    /// Prints the table for all 15 categories (run with `--nocapture`).
     #[test]
     fn agent_dependence_per_category() {
         let c = cfg();
-        let n = 12u64;
+        let thr = c.eval.interactive_threshold_m;
+        let n = 48u64;
         println!(
-            "category | clips | mean all-hidden ADE (m) | interactive (> 1 m) | mean key-hidden ADE (m)"
+            "category | clips | mean all-hidden ADE (m) | interactive (> {thr} m) | mean key-hidden ADE (m)"
         );
+        let mut short = Vec::new();
         for (si, &s) in Scenario::ALL.iter().enumerate() {
             let d: Vec<AgentDependence> =
                 (0..n).into_par_iter().map(|i| agent_dependence(&c, s, 1000 * si as u64 + i)).collect();
             assert!(d.iter().all(|x| x.all.is_finite() && x.all >= 0.0));
             let mean = d.iter().map(|x| x.all).sum::<f64>() / n as f64;
-            let inter = d.iter().filter(|x| x.all > 1.0).count();
+            let inter = d.iter().filter(|x| x.all > thr).count();
             let keys: Vec<f64> = d.iter().filter_map(|x| x.key).collect();
             let key = if keys.is_empty() {
                 "-".to_string()
             } else {
                 format!("{:.2}", keys.iter().sum::<f64>() / keys.len() as f64)
             };
-            println!("{} | {n} | {mean:.2} | {inter}/{n} | {key}", s.name());
+            let share = inter as f64 / n as f64;
+            let tag = if AGENT_DEFINED.contains(&s) { " (agent-defined)" } else { "" };
+            println!("{}{tag} | {n} | {mean:.2} | {inter}/{n} ({:.0} %) | {key}", s.name(), 100.0 * share);
+            if AGENT_DEFINED.contains(&s) && share < 0.8 {
+                short.push(format!("{}: {inter}/{n}", s.name()));
+            }
+        }
+        assert!(short.is_empty(), "agent-defined categories interactive in < 80 % of clips: {short:?}");
+    }
+
+    /// The demo's val split as `data synth` makes it (its scenario plan and clip streams) is
+    /// ≥ 40 % interactive and keeps the paper's 30 % General Driving, for the demo seed and the
+    /// next two. Prints each split's table as `data inspect` does.
+    #[test]
+    fn the_default_val_mix_is_interactive_and_30_percent_general_driving() {
+        let base = cfg();
+        let thr = base.eval.interactive_threshold_m;
+        for seed in base.seed..base.seed + 3 {
+            let c = Config { seed, ..base.clone() };
+            let n = c.data.val_clips;
+            let plan = scenario_plan(n, c.world.general_fraction, seed, "val");
+            let rows: Vec<(Scenario, Option<f32>, Option<f32>)> = plan
+                .par_iter()
+                .enumerate()
+                .map(|(i, &s)| {
+                    let d = agent_dependence(&c, s, (c.data.train_clips + i) as u64);
+                    (s, Some(d.all as f32), d.key.map(|k| k as f32))
+                })
+                .collect();
+            let table = DependenceTable::of_values(&rows, thr).expect("synthetic clips know it");
+            let general = plan.iter().filter(|&&s| s == Scenario::GeneralDriving).count() as f64 / n as f64;
+            let inter = table.overall.interactive.expect("known");
+            println!("seed {seed}: {n} val clips, General Driving {:.1} %", 100.0 * general);
+            print!("{}", table.render());
+            assert!((general - 0.3).abs() <= 0.01, "seed {seed}: General Driving {general}");
+            assert!(inter >= 0.4, "seed {seed}: {:.1} % of val clips interactive (< 40 %)", 100.0 * inter);
         }
     }
 }
