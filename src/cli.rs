@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 
 use crate::config::{Config, DeviceSpec, LwmSource};
 use crate::data::Split;
+use crate::eval::closed_loop::SimPlanner;
 use crate::eval::evaluate::{EvalPlanner, ShardSpec};
 use crate::eval::planner::PlannerKind;
 use crate::model::sequence::Variant;
@@ -104,6 +105,38 @@ pub enum Command {
         /// Evaluate only the first N clips of the split.
         #[arg(long)]
         limit: Option<usize>,
+    },
+    /// Closed-loop evaluation in the synthetic world: the planner drives from each val clip's
+    /// rebuilt t0 state, replanning on what it sees, the agents react; NAVSIM-style scores.
+    /// Writes OUT/closed_loop.json.
+    Sim {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Dataset directory (written by `lcdrive data synth`).
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, value_enum, default_value_t = Split::Val)]
+        split: Split,
+        /// `expert` (the world's reactive expert), `gt-replay` (its poses, replayed),
+        /// `constant-velocity`, or `model` (a trained run: `--run`).
+        #[arg(long, value_enum)]
+        planner: SimPlanner,
+        /// Run directory of a trained model, for `--planner model`.
+        #[arg(long)]
+        run: Option<PathBuf>,
+        /// LWM tokens during generation: `pred` (f_phi) or `gt` (LWM_0 from the observed past;
+        /// closed loop has no future to encode later states from).
+        #[arg(long, value_enum, default_value_t = LwmSource::Pred)]
+        lwm: LwmSource,
+        /// Drive only clips INDEX, INDEX + COUNT, … of the split.
+        #[arg(long, value_name = "INDEX/COUNT")]
+        shard: Option<ShardSpec>,
+        /// Drive only the first N clips of the split.
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Output directory (closed_loop.json).
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Predictions files (`eval --planner file`): convert an `eval --export` file into one.
     #[command(subcommand)]
@@ -508,6 +541,20 @@ pub fn run(cli: Cli) -> Result<()> {
                     timings: timings.as_deref(),
                 })?
             );
+            Ok(())
+        }
+        Command::Sim { cfg, data, split, planner, run, lwm, shard, limit, out } => {
+            let cfg = cfg.load()?;
+            let args = crate::eval::closed_loop::SimArgs {
+                data: &data,
+                split,
+                planner,
+                run: run.as_deref().map(|r| (r, lwm)),
+                shard,
+                limit,
+                out: &out,
+            };
+            print!("{}", crate::eval::closed_loop::run(&cfg, &args)?);
             Ok(())
         }
         Command::Reproduce { cfg, out, dry_run } => {

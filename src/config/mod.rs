@@ -53,6 +53,8 @@ pub struct Config {
     pub text: TextConfig,
     #[serde(default)]
     pub reproduce: ReproduceConfig,
+    #[serde(default)]
+    pub closed_loop: ClosedLoopConfig,
 }
 
 /// The VLA's own knobs (the backbone shapes come from `[model]`).
@@ -641,6 +643,26 @@ impl Default for TextConfig {
     }
 }
 
+/// Closed-loop evaluation in the synthetic world (`lcdrive sim`).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClosedLoopConfig {
+    /// Replans per second; the ego follows the last plan in between. Must divide 10.
+    pub replan_hz: usize,
+    /// Simulated time after t0 (s, a multiple of 0.1; 6.4 is a clip's future).
+    pub horizon_s: f64,
+    /// TTC: how far ahead (s) ego and agents are extrapolated at constant velocity.
+    pub ttc_s: f64,
+    /// Ego progress counts as full when the expert itself moves less than this (m).
+    pub min_progress_m: f64,
+}
+
+impl Default for ClosedLoopConfig {
+    fn default() -> Self {
+        Self { replan_hz: 2, horizon_s: 6.4, ttc_s: 1.0, min_progress_m: 5.0 }
+    }
+}
+
 /// The main job (`lcdrive reproduce`): which seeds, sweep points and pictures it produces.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -697,6 +719,7 @@ impl Default for Config {
             train: TrainConfig::default(),
             sampling: SamplingConfig::default(),
             text: TextConfig::default(),
+            closed_loop: ClosedLoopConfig::default(),
         }
     }
 }
@@ -795,6 +818,20 @@ impl Config {
             "camera.tele_hfov_deg",
             "must be in (1, 170)",
         )?;
+        let cl = &self.closed_loop;
+        check(
+            cl.replan_hz > 0 && 10 % cl.replan_hz == 0,
+            "closed_loop.replan_hz",
+            "must divide 10 (1, 2, 5 or 10)",
+        )?;
+        let steps = cl.horizon_s * 10.0;
+        check(
+            steps >= 0.5 && (steps - steps.round()).abs() < 1e-6 && cl.horizon_s <= 600.0,
+            "closed_loop.horizon_s",
+            "must be a multiple of 0.1 s in [0.1, 600]",
+        )?;
+        check(cl.ttc_s >= 0.1 && cl.ttc_s <= 10.0, "closed_loop.ttc_s", "must be in [0.1, 10]")?;
+        check(cl.min_progress_m >= 0.0, "closed_loop.min_progress_m", "must be >= 0")?;
         let e = &self.ego;
         check(e.length > 0.0 && e.width > 0.0, "ego.length", "ego box must have positive size")?;
         let l = &self.lwm;

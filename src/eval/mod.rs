@@ -1,7 +1,9 @@
 //! Open-loop evaluation (paper §4.1): per-sample metrics, the sampling evaluator with its
 //! `Planner` interface, reference baselines and model planners, the reasoning–action analysis
 //! (App. B), the Text-CoT row ([`text`]), the cross-check export, predictions made elsewhere
-//! ([`predictions`]: `--planner file`), and the tables.
+//! ([`predictions`]: `--planner file`), the tables, and closed-loop evaluation in the synthetic
+//! world ([`closed_loop`]: `lcdrive sim`).
+pub mod closed_loop;
 pub mod evaluate;
 pub mod export;
 pub mod metrics;

@@ -65,8 +65,19 @@ impl World {
 
     /// One simulation step: everyone decides from the same snapshot, then moves.
     pub fn step(&mut self, dt: f64) {
+        self.step_driven(dt, |ego, road, snap, t, dt, buf| ego.step(road, snap, t, dt, buf));
+    }
+
+    /// [`Self::step`] with the ego moved by `drive(ego, road, snapshot, t, dt, buffer)` instead
+    /// of its own controller (closed-loop evaluation: a planner drives); the others decide from
+    /// the same snapshot as in every step.
+    pub fn step_driven(
+        &mut self,
+        dt: f64,
+        drive: impl FnOnce(&mut Ego, &Road, &[Obs], f64, f64, &mut Vec<Leader>),
+    ) {
         let snap = self.snapshot();
-        self.ego.step(&self.road, &snap, self.t, dt, &mut self.buf);
+        drive(&mut self.ego, &self.road, &snap, self.t, dt, &mut self.buf);
         for (i, a) in self.agents.iter_mut().enumerate() {
             a.step(i + 1, &self.road, &snap, self.t, dt, &mut self.buf);
         }

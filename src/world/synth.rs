@@ -113,7 +113,7 @@ pub fn agent_dependence(cfg: &Config, scenario: Scenario, index: u64) -> AgentDe
 
 /// Camera frames `[camera, frame, H, W, 3]` (wide then tele, oldest frame first) of the scenes
 /// recorded at t0 − (frames − 1)·0.1 s … t0; `None` when cameras are disabled.
-fn render_cameras(cfg: &Config, scenes: &[(Scene, Pose2)]) -> Option<CameraFrames> {
+pub fn render_cameras(cfg: &Config, scenes: &[(Scene, Pose2)]) -> Option<CameraFrames> {
     if !cfg.camera.enabled || scenes.is_empty() {
         return None;
     }

@@ -1,0 +1,561 @@
+//! Closed-loop evaluation in the synthetic world (`lcdrive sim`): the planner drives, the agents
+//! react. Every clip's world is rebuilt at t0 from its generator seed and scenario
+//! ([`rebuild`]: the rebuilt observation must equal the stored clip, or the clip is refused), then
+//! stepped for `closed_loop.horizon_s`. Every `1 / closed_loop.replan_hz` seconds the planner gets
+//! the observation a clip would hold at that instant — cameras, ego history, the agents' past —
+//! and returns a 6.4 s plan that the ego follows ([`tracker`]: its 10 Hz poses directly) until
+//! the next replan; the other road users keep their IDM / lane-change / crossing behaviour and
+//! react to the ego as to each other. The runs are scored by [`metrics`] (NC, DAC, TLC, EP,
+//! TTC, comfort, and a PDM-style score).
+//!
+//! Drivers: `expert` is the world's own reactive expert at every simulation step (it reproduces
+//! the recorded clip: the test that the rebuilt world is the synthesised one); `gt-replay`
+//! replays the expert's poses through the tracker whatever happens (log replay, non-reactive);
+//! every [`Planner`] (constant velocity, trained models) plans on observations.
+//!
+//! Clips run in lockstep batches of `eval.batch_size` (a model plans a batch at once with its
+//! KV-cached generator), the worlds step in parallel (rayon), and clip i replans with its own
+//! RNG stream `rng_for(seed, "closed-loop", i)`: results depend on the seed and the clip's
+//! position only, not on batching, sharding or threads.
+pub mod metrics;
+pub mod rebuild;
+#[cfg(test)]
+mod tests;
+pub mod tracker;
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::evaluate::ShardSpec;
+use super::model::{poses_json, ModelPlanner, ModelRow};
+use super::planner::{ConstantVelocity, Planner};
+use crate::config::{ClosedLoopConfig, Config, LwmSource};
+use crate::data::clip::{Clip, DT, FUT, HIST, T0};
+use crate::data::Split;
+use crate::geometry::Pose2;
+use crate::model::sequence::Variant;
+use crate::rng::{rng_for, Rng};
+use crate::world::scene::Scene;
+use crate::world::sim::{Frame, World};
+use metrics::{Scores, Summary, Thresholds, Trace};
+use rebuild::{check_matches, generator_config, observation, rebuild, stream_index};
+use tracker::Tracker;
+
+/// Who drives the ego.
+#[derive(Clone, Copy)]
+pub enum Driver<'a> {
+    /// The world's own reactive expert, at every simulation step (privileged: it sees the world).
+    Expert,
+    /// The expert's closed-loop poses, replayed through the tracker whatever happens.
+    LogReplay,
+    /// A planner on the observation at every replan; `cameras`: whether it looks at the cameras
+    /// (they are rendered only then).
+    Planner { planner: &'a dyn Planner, cameras: bool },
+}
+
+impl Driver<'_> {
+    pub fn name(&self) -> String {
+        match self {
+            Driver::Expert => SimPlanner::Expert.name(),
+            Driver::LogReplay => SimPlanner::GtReplay.name(),
+            Driver::Planner { planner, .. } => planner.name(),
+        }
+    }
+}
+
+/// The drivers `lcdrive sim --planner` names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SimPlanner {
+    /// The world's reactive expert (the driver that recorded the clips).
+    Expert,
+    /// Log replay: the expert's poses, followed whatever the others do.
+    GtReplay,
+    /// Straight ahead at the observed speed, replanned.
+    ConstantVelocity,
+    /// A trained run (needs `--run`).
+    Model,
+}
+
+impl SimPlanner {
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).expect("every planner has a name").get_name().to_string()
+    }
+}
+
+/// 10 Hz steps of a run and between replans.
+fn schedule(c: &ClosedLoopConfig) -> (usize, usize) {
+    ((c.horizon_s / DT).round() as usize, 10 / c.replan_hz)
+}
+
+/// One replan: the 10 Hz step it happened at (0 = t0) and the plan, in rig(t0).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Replan {
+    pub step: usize,
+    pub poses: serde_json::Value,
+}
+
+/// One clip's closed-loop result, as written to closed_loop.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClipRun {
+    /// Position of the clip in its split (after `--limit`): its RNG stream and its merge order.
+    pub index: usize,
+    pub id: String,
+    pub scenario: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent_dependence: Option<f64>,
+    #[serde(flatten)]
+    pub scores: Scores,
+    /// Largest distance between a plan's position and where the road frame put the ego (m).
+    pub track_residual_m: f64,
+    /// The ego's closed-loop poses t0 + 0.1 … t0 + H in rig(t0), `[x, y, yaw]`.
+    pub ego: serde_json::Value,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub replans: Vec<Replan>,
+}
+
+/// One clip's world while it runs.
+struct Run<'c> {
+    index: usize,
+    stored: &'c Clip,
+    world: World,
+    /// The 16 instants before t0, then every closed-loop instant.
+    frames: Vec<Frame>,
+    scenes: VecDeque<(Scene, Pose2)>,
+    /// The reactive expert's instants t0 + 0.1 … t0 + H (EP's route, log replay's poses).
+    reference: Vec<Frame>,
+    tracker: Tracker,
+    replans: Vec<Replan>,
+    rng: Rng,
+}
+
+/// The expert's `steps` instants after `world`'s, stepped exactly as `data synth` records them.
+fn expert_frames(gen: &Config, world: &World, steps: usize) -> Vec<Frame> {
+    let mut w = world.clone();
+    let sub = gen.world.sim_hz / 10;
+    let dt = 1.0 / gen.world.sim_hz as f64;
+    (0..steps)
+        .map(|_| {
+            for _ in 0..sub {
+                w.step(dt);
+            }
+            w.frame()
+        })
+        .collect()
+}
+
+impl<'c> Run<'c> {
+    fn start(
+        gen: &Config,
+        split: &str,
+        stored: &'c Clip,
+        index: usize,
+        steps: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        let stream = stream_index(gen, split, &stored.id)?;
+        let r = rebuild(gen, stored.scenario, stream);
+        check_matches(
+            stored,
+            &observation(gen, &stored.id, stored.scenario, &r.history, &r.world, &r.scenes),
+        )?;
+        Ok(Run {
+            index,
+            stored,
+            reference: expert_frames(gen, &r.world, steps),
+            tracker: Tracker::new(&r.world.ego),
+            world: r.world,
+            frames: r.history,
+            scenes: r.scenes,
+            replans: Vec::new(),
+            rng: rng_for(seed, "closed-loop", index as u64),
+        })
+    }
+
+    fn now(&self) -> Pose2 {
+        self.frames.last().expect("history").ego
+    }
+
+    fn observe(&self, gen: &Config) -> Clip {
+        let h = &self.frames[self.frames.len() - HIST..];
+        observation(gen, &self.stored.id, self.stored.scenario, h, &self.world, &self.scenes)
+    }
+
+    /// Record the instant just reached (`k` steps after t0); keep its camera scene when a replan
+    /// within the camera's frames will need it.
+    fn record(&mut self, gen: &Config, k: usize, interval: usize, cameras: bool) {
+        self.frames.push(self.world.frame());
+        let to_replan = (interval - k % interval) % interval;
+        if cameras && gen.camera.enabled && to_replan < gen.camera.frames {
+            self.scenes.push_back((self.world.scene(), self.world.ego.pose(&self.world.road)));
+            while self.scenes.len() > gen.camera.frames {
+                self.scenes.pop_front();
+            }
+        }
+    }
+
+    /// Drive `n` 10 Hz steps from step `k`: by the expert (`plan` = None) or along `plan` (poses
+    /// in the frame of the current pose).
+    fn advance(
+        &mut self,
+        gen: &Config,
+        plan: Option<&[Pose2]>,
+        k: usize,
+        n: usize,
+        interval: usize,
+        cameras: bool,
+    ) {
+        let sub = gen.world.sim_hz / 10;
+        let dt = 1.0 / gen.world.sim_hz as f64;
+        let Some(plan) = plan else {
+            for j in 1..=n {
+                for _ in 0..sub {
+                    self.world.step(dt);
+                }
+                self.record(gen, k + j, interval, cameras);
+            }
+            return;
+        };
+        let now = self.now();
+        let t0 = self.frames[T0].ego.inverse();
+        self.replans.push(Replan {
+            step: k,
+            poses: poses_json(&plan.iter().map(|p| t0.compose(&now.compose(p))).collect::<Vec<_>>()),
+        });
+        self.tracker.replan(&mut self.world.ego, &self.world.road, &now, plan);
+        let mut from = (now.x, now.y);
+        for (j, p) in plan.iter().take(n).enumerate() {
+            let to = now.to_world(p.x, p.y);
+            let a = self.tracker.step_speed(&self.world.ego, &self.world.road, from, to);
+            for m in 1..=sub {
+                let u = m as f64 / sub as f64;
+                let (x, y) = (from.0 + u * (to.0 - from.0), from.1 + u * (to.1 - from.1));
+                let tr = &mut self.tracker;
+                self.world.step_driven(dt, |ego, road, _, _, dt, _| tr.place(ego, road, x, y, dt, a));
+            }
+            from = to;
+            self.record(gen, k + j + 1, interval, cameras);
+        }
+    }
+
+    fn finish(self, th: &Thresholds) -> ClipRun {
+        let t0 = self.frames[T0].ego.inverse();
+        let run = &self.frames[T0 + 1..];
+        let scores = metrics::score(
+            &Trace {
+                road: &self.world.road,
+                agents: &self.world.agents,
+                ego_dims: self.world.ego.dims,
+                ego_path: self.world.ego.path,
+                history: &self.frames[..=T0],
+                frames: run,
+                reference: &self.reference,
+            },
+            th,
+        );
+        ClipRun {
+            index: self.index,
+            id: self.stored.id.clone(),
+            scenario: self.stored.scenario.name().to_string(),
+            agent_dependence: self.stored.agent_dependence.map(f64::from),
+            scores,
+            track_residual_m: self.tracker.max_residual,
+            ego: poses_json(&run.iter().map(|f| t0.compose(&f.ego)).collect::<Vec<_>>()),
+            replans: self.replans,
+        }
+    }
+}
+
+fn check_plan(plan: &[Vec<Pose2>], name: &str, clip: &Clip, step: usize) -> Result<Vec<Pose2>> {
+    let what = || format!("planner {name}, clip {}, replan at t0 + {:.1} s", clip.id, step as f64 * DT);
+    let t = plan.first().with_context(|| format!("{}: no trajectory", what()))?;
+    if t.len() != FUT {
+        bail!("{}: {} poses, expected {FUT}", what(), t.len());
+    }
+    if let Some(i) = t.iter().position(|p| !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite())) {
+        bail!("{}: non-finite pose at step {}", what(), i + 1);
+    }
+    Ok(t.clone())
+}
+
+/// Drive `clips` (synthetic clips of `split`, at positions `index` of it) closed loop with
+/// `driver`; `gen` is the dataset's generator config. Rows come back in the clips' order.
+#[allow(clippy::too_many_arguments)]
+pub fn simulate(
+    gen: &Config,
+    split: &str,
+    clips: &[Clip],
+    index: &[usize],
+    driver: Driver,
+    cfg: &ClosedLoopConfig,
+    batch_size: usize,
+    seed: u64,
+) -> Result<Vec<ClipRun>> {
+    if index.len() != clips.len() {
+        bail!("simulate: {} indices for {} clips", index.len(), clips.len());
+    }
+    if batch_size == 0 {
+        bail!("eval.batch_size must be at least 1");
+    }
+    let (steps, interval) = schedule(cfg);
+    let replans = steps.div_ceil(interval);
+    let th = Thresholds { ttc_s: cfg.ttc_s, min_progress_m: cfg.min_progress_m };
+    let name = driver.name();
+    let cameras = matches!(driver, Driver::Planner { cameras: true, .. });
+    let pb = indicatif::ProgressBar::new((clips.len() * replans) as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} replans [{elapsed} < {eta}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    pb.set_message(format!("sim {name}"));
+    let mut out = Vec::with_capacity(clips.len());
+    for (chunk, idx) in clips.chunks(batch_size).zip(index.chunks(batch_size)) {
+        let mut runs: Vec<Run> = chunk
+            .par_iter()
+            .zip(idx.par_iter())
+            .map(|(c, &i)| Run::start(gen, split, c, i, steps, seed))
+            .collect::<Result<_>>()?;
+        for r in 0..replans {
+            let k = r * interval;
+            let n = interval.min(steps - k);
+            let plans: Vec<Option<Vec<Pose2>>> = match driver {
+                Driver::Expert => vec![None; runs.len()],
+                Driver::LogReplay => runs
+                    .iter()
+                    .map(|run| {
+                        let now = run.now().inverse();
+                        Some(run.reference[k..].iter().map(|f| now.compose(&f.ego)).collect())
+                    })
+                    .collect(),
+                Driver::Planner { planner, .. } => {
+                    let obs: Vec<Clip> = runs.par_iter().map(|run| run.observe(gen)).collect();
+                    let refs: Vec<&Clip> = obs.iter().collect();
+                    let mut rngs: Vec<Rng> = runs.iter().map(|run| run.rng.clone()).collect();
+                    let plans = planner.plan_batch(&refs, 1, &mut rngs)?;
+                    if plans.len() != runs.len() {
+                        bail!("planner {name}: {} plans for {} clips", plans.len(), runs.len());
+                    }
+                    for (run, rng) in runs.iter_mut().zip(rngs) {
+                        run.rng = rng;
+                    }
+                    plans
+                        .iter()
+                        .zip(&obs)
+                        .map(|(p, c)| check_plan(&p.trajectories, &name, c, k).map(Some))
+                        .collect::<Result<_>>()?
+                }
+            };
+            runs.par_iter_mut()
+                .zip(plans.par_iter())
+                .for_each(|(run, plan)| run.advance(gen, plan.as_deref(), k, n, interval, cameras));
+            pb.inc(runs.len() as u64);
+        }
+        out.extend(runs.into_par_iter().map(|r| r.finish(&th)).collect::<Vec<_>>());
+    }
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScenarioSummary {
+    pub scenario: String,
+    #[serde(flatten)]
+    pub summary: Summary,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InteractiveSummary {
+    pub threshold_m: f64,
+    /// Clips of unknown agent dependence: in neither subset.
+    pub unknown_clips: usize,
+    #[serde(flatten)]
+    pub summary: Summary,
+}
+
+/// The closed-loop evaluation of one driver.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClosedLoopEval {
+    pub planner: String,
+    pub seed: u64,
+    pub replan_hz: usize,
+    pub horizon_s: f64,
+    pub overall: Summary,
+    pub interactive: InteractiveSummary,
+    /// In the paper's Table-2 order; scenarios without clips are left out.
+    pub per_scenario: Vec<ScenarioSummary>,
+    pub clips: Vec<ClipRun>,
+}
+
+impl ClosedLoopEval {
+    pub fn from_rows(
+        planner: String,
+        seed: u64,
+        cfg: &ClosedLoopConfig,
+        threshold_m: f64,
+        rows: Vec<ClipRun>,
+    ) -> Self {
+        let per_scenario = metrics::scenario_order()
+            .filter_map(|sc| {
+                let sel: Vec<&Scores> = rows.iter().filter(|r| r.scenario == sc).map(|r| &r.scores).collect();
+                (!sel.is_empty())
+                    .then(|| ScenarioSummary { scenario: sc.to_string(), summary: Summary::of(sel) })
+            })
+            .collect();
+        let interactive = InteractiveSummary {
+            threshold_m,
+            unknown_clips: rows.iter().filter(|r| r.agent_dependence.is_none()).count(),
+            summary: Summary::of(
+                rows.iter()
+                    .filter(|r| r.agent_dependence.is_some_and(|d| d > threshold_m))
+                    .map(|r| &r.scores),
+            ),
+        };
+        ClosedLoopEval {
+            planner,
+            seed,
+            replan_hz: cfg.replan_hz,
+            horizon_s: cfg.horizon_s,
+            overall: Summary::of(rows.iter().map(|r| &r.scores)),
+            interactive,
+            per_scenario,
+            clips: rows,
+        }
+    }
+
+    /// The overall, interactive and per-scenario rows as Markdown.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "Closed loop, {} ({} clips, replanning at {} Hz over {:.1} s): score = NC · DAC · TLC · (5·EP + 5·TTC + 2·C) / 12; rates in % of clips.\n\n",
+            self.planner, self.overall.clips, self.replan_hz, self.horizon_s
+        );
+        s.push_str("| Clips | Score ↑ | NC ↑ | DAC ↑ | TLC ↑ | EP ↑ | TTC ↑ | C ↑ | At-fault coll ↓ | Off-road ↓ | Red light ↓ | Dist. to expert (m) |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+        let row = |label: &str, m: &Summary| {
+            if m.clips == 0 {
+                return format!("| {label} (0) | – | – | – | – | – | – | – | – | – | – | – |\n");
+            }
+            format!(
+                "| {label} ({}) | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1} | {:.1} | {:.1} | {:.2} |\n",
+                m.clips, m.score, m.nc, m.dac, m.tlc, m.ep, m.ttc, m.comfort, m.at_fault_collision, m.offroad, m.red_light, m.ade_to_expert
+            )
+        };
+        s.push_str(&row("**Overall**", &self.overall));
+        s.push_str(&row("**Interactive**", &self.interactive.summary));
+        for p in &self.per_scenario {
+            s.push_str(&row(&p.scenario, &p.summary));
+        }
+        s
+    }
+}
+
+/// What `lcdrive sim` writes: the evaluation plus where it came from.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClosedLoopFile {
+    pub data: PathBuf,
+    pub split: String,
+    pub config: Config,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelRow>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardSpec>,
+    #[serde(flatten)]
+    pub eval: ClosedLoopEval,
+}
+
+/// What `lcdrive sim` drives and on which clips.
+pub struct SimArgs<'a> {
+    pub data: &'a Path,
+    pub split: Split,
+    pub planner: SimPlanner,
+    /// `--planner model`: the run and where its LWM tokens come from.
+    pub run: Option<(&'a Path, LwmSource)>,
+    pub shard: Option<ShardSpec>,
+    pub limit: Option<usize>,
+    pub out: &'a Path,
+}
+
+/// `lcdrive sim`: drive a planner closed loop, write OUT/closed_loop.json, return the tables.
+pub fn run(cfg: &Config, a: &SimArgs) -> Result<String> {
+    let ds = crate::data::Dataset::open_with(a.data, &cfg.data.limits)?;
+    let gen = generator_config(&ds)?;
+    let mut clips = ds.load_split(a.split.name())?;
+    if let Some(n) = a.limit {
+        clips.truncate(n);
+    }
+    if clips.is_empty() {
+        bail!("{}: split `{}` has no clips", a.data.display(), a.split);
+    }
+    let split_clips = clips.len();
+    let (clips, index): (Vec<Clip>, Vec<usize>) = match a.shard {
+        Some(s) => {
+            clips.into_iter().enumerate().filter(|(i, _)| i % s.count == s.index).map(|(i, c)| (c, i)).unzip()
+        }
+        None => clips.into_iter().enumerate().map(|(i, c)| (c, i)).unzip(),
+    };
+    if clips.is_empty() {
+        bail!("--shard: no clips (the split has {split_clips})");
+    }
+    let model = match (a.planner, a.run) {
+        (SimPlanner::Model, Some((run, lwm))) => {
+            let m = ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?;
+            if m.row.variant == Variant::Latent && lwm == LwmSource::Gt {
+                bail!(
+                    "{}: --lwm gt: a latent-CoT model encodes LWM_t+1 from the agents' future boxes, which a \
+                     closed-loop run does not have (only LWM_0, from the past: use --lwm pred, or a `lwm0` run)",
+                    run.display()
+                );
+            }
+            m.check_clips(&clips, &format!("{} split `{}`", a.data.display(), a.split))?;
+            Some(m)
+        }
+        (SimPlanner::Model, None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
+        (p, Some((run, _))) => {
+            bail!("--run {} is for --planner model (got --planner {})", run.display(), p.name())
+        }
+        _ => None,
+    };
+    let driver = match (a.planner, &model) {
+        (SimPlanner::Expert, _) => Driver::Expert,
+        (SimPlanner::GtReplay, _) => Driver::LogReplay,
+        (SimPlanner::ConstantVelocity, _) => Driver::Planner { planner: &ConstantVelocity, cameras: false },
+        (SimPlanner::Model, Some(m)) => Driver::Planner { planner: m, cameras: true },
+        (SimPlanner::Model, None) => unreachable!("checked above"),
+    };
+    let t = std::time::Instant::now();
+    let rows = simulate(
+        &gen,
+        a.split.name(),
+        &clips,
+        &index,
+        driver,
+        &cfg.closed_loop,
+        cfg.eval.batch_size,
+        cfg.seed,
+    )?;
+    let secs = t.elapsed().as_secs_f64();
+    let ev = ClosedLoopEval::from_rows(
+        driver.name(),
+        cfg.seed,
+        &cfg.closed_loop,
+        cfg.eval.interactive_threshold_m,
+        rows,
+    );
+    let mut out = ev.table();
+    out.push_str(&format!("\n{} clips in {secs:.1} s\n", clips.len()));
+    let file = ClosedLoopFile {
+        data: a.data.to_path_buf(),
+        split: a.split.name().to_string(),
+        config: cfg.clone(),
+        model: model.as_ref().map(|m| m.row.clone()),
+        shard: a.shard.map(|s| ShardSpec { split_clips, ..s }),
+        eval: ev,
+    };
+    std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let p = a.out.join("closed_loop.json");
+    crate::fsutil::atomic_write(&p, serde_json::to_string(&file)?.as_bytes())
+        .with_context(|| format!("writing {}", p.display()))?;
+    Ok(format!("{out}\nwrote {}\n", p.display()))
+}

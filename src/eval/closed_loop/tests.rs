@@ -1,0 +1,323 @@
+use std::path::Path;
+
+use rand::Rng as _;
+
+use super::metrics::*;
+use super::*;
+use crate::data::clip::STEPS;
+use crate::data::AgentClass;
+use crate::eval::planner::{GroundTruth, Plan};
+use crate::world::agents::{Agent, Motion, Walker};
+use crate::world::road::Road;
+
+/// A synthetic val split with every scenario (tiny cameras), and its generator config.
+fn dataset(val: usize, cameras: bool) -> (tempfile::TempDir, Config, Vec<Clip>) {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = Config::load(
+        Some(&Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/tiny.toml")),
+        &[
+            "data.train_clips=0".into(),
+            format!("data.val_clips={val}"),
+            "world.general_fraction=0".into(),
+            format!("camera.enabled={cameras}"),
+        ],
+    )
+    .unwrap();
+    crate::world::synth::synth(&cfg, d.path()).unwrap();
+    let ds = crate::data::Dataset::open(d.path()).unwrap();
+    let gen = generator_config(&ds).unwrap();
+    assert_eq!(gen, cfg);
+    let clips = ds.load_split("val").unwrap();
+    (d, gen, clips)
+}
+
+fn sim(gen: &Config, clips: &[Clip], driver: Driver, batch: usize, seed: u64) -> Vec<ClipRun> {
+    let index: Vec<usize> = (0..clips.len()).collect();
+    simulate(gen, "val", clips, &index, driver, &ClosedLoopConfig::default(), batch, seed).unwrap()
+}
+
+/// The world rebuilt from a stored clip's stream is the synthesised one: the observation at t0
+/// equals the clip's past (history, agents, map, cameras), the expert stepped on from it records
+/// the clip's future, and a clip that does not match is refused, naming the field.
+#[test]
+fn rebuilt_world_equals_the_stored_clip() {
+    let (_d, gen, clips) = dataset(15, true);
+    for c in &clips {
+        let r = rebuild(&gen, c.scenario, stream_index(&gen, "val", &c.id).unwrap());
+        let obs = observation(&gen, &c.id, c.scenario, &r.history, &r.world, &r.scenes);
+        check_matches(c, &obs).unwrap();
+        assert_eq!(obs.ego_hist, c.ego_hist, "{}", c.id);
+        assert_eq!(obs.cameras, c.cameras, "{}", c.id);
+        let fut = expert_frames(&gen, &r.world, FUT);
+        let rig = r.history[T0].ego.inverse();
+        for (k, f) in fut.iter().enumerate() {
+            let p = rig.compose(&f.ego);
+            assert_eq!([p.x as f32, p.y as f32, p.yaw as f32], c.ego_future[k], "{} step {k}", c.id);
+        }
+        // The future is unknown to the observation.
+        assert!(obs.ego_future.iter().flatten().all(|v| v.is_nan()));
+        assert!(obs.agents.iter().all(|a| a.valid[T0 + 1..].iter().all(|v| !v)));
+    }
+    let mut bad = clips[3].clone();
+    bad.agents[0].states[T0 - 2][1] += 0.01;
+    let r = rebuild(&gen, bad.scenario, stream_index(&gen, "val", &bad.id).unwrap());
+    let e = check_matches(&bad, &observation(&gen, &bad.id, bad.scenario, &r.history, &r.world, &r.scenes))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&bad.id) && e.contains("agent_states"), "{e}");
+    assert!(stream_index(&gen, "val", "val-000099").unwrap_err().to_string().contains("beyond"));
+    assert!(stream_index(&gen, "val", "c7").is_err());
+}
+
+/// The expert driving closed loop scores no at-fault collision, full progress, and stays on the
+/// road and at the lights (on every scenario); it is the recorded clip, step for step. Constant
+/// velocity, replanned, is measurably worse. Log replay through the tracker stays on the expert.
+#[test]
+fn expert_scores_full_marks_and_constant_velocity_is_worse() {
+    let (_d, gen, clips) = dataset(45, false);
+    let ex = sim(&gen, &clips, Driver::Expert, 8, 0);
+    for r in &ex {
+        let s = &r.scores;
+        assert!(s.collisions.iter().all(|c| !c.at_fault), "{}: {:?}", r.id, s.collisions);
+        assert_eq!((s.nc, s.ep, s.dac, s.tlc), (1.0, 1.0, 1.0, 1.0), "{}: {s:?}", r.id);
+        assert_eq!(s.ade_to_expert, 0.0, "{}", r.id);
+    }
+    let cv = sim(&gen, &clips, Driver::Planner { planner: &ConstantVelocity, cameras: false }, 8, 0);
+    let replay = sim(&gen, &clips, Driver::LogReplay, 8, 0);
+    let line = |name: &str, rows: &[ClipRun]| {
+        let s = Summary::of(rows.iter().map(|r| &r.scores));
+        println!(
+            "{name}: score {:.3} NC {:.3} DAC {:.3} TLC {:.3} EP {:.3} TTC {:.3} C {:.3} at-fault {:.1} % dist {:.3} m",
+            s.score, s.nc, s.dac, s.tlc, s.ep, s.ttc, s.comfort, s.at_fault_collision, s.ade_to_expert
+        );
+        s
+    };
+    let (e, c, g) = (line("expert", &ex), line("constant-velocity", &cv), line("gt-replay", &replay));
+    assert!(c.score < e.score - 0.1, "constant velocity {:.3} vs expert {:.3}", c.score, e.score);
+    assert!(c.at_fault_collision + c.offroad + c.red_light > 10.0, "{c:?}");
+    assert!(c.ep < 0.95 && c.ade_to_expert > 1.0, "{c:?}");
+    // The tracker puts the ego on the log's poses (to the road frame's inversion) and the agents
+    // react to it as to the expert: replay stays within centimetres of the expert.
+    assert!(
+        replay.iter().all(|r| r.track_residual_m < 1e-6),
+        "{:?}",
+        replay.iter().map(|r| r.track_residual_m).collect::<Vec<_>>()
+    );
+    assert!(g.ade_to_expert < 0.05 && g.ep > 0.99 && g.nc == 1.0, "{g:?}");
+}
+
+/// A planner that samples (so its RNG stream matters) around constant velocity.
+struct Wobbly;
+impl Planner for Wobbly {
+    fn name(&self) -> String {
+        "wobbly".into()
+    }
+    fn plan(&self, clip: &Clip, samples: usize, rng: &mut Rng) -> Result<Plan> {
+        let v = clip.ego_hist[T0][3] as f64 * rng.random_range(0.7..1.2);
+        let lat = rng.random_range(-0.3..0.3);
+        let traj =
+            (1..=FUT).map(|i| Pose2::new(v * DT * i as f64, lat * (i as f64 / FUT as f64), 0.0)).collect();
+        Ok(Plan { trajectories: vec![traj; samples], ..Default::default() })
+    }
+}
+
+/// Same seed, same rows, whatever the batch size or the thread count; another seed differs.
+#[test]
+fn runs_do_not_depend_on_batching_or_threads() {
+    let (_d, gen, clips) = dataset(7, true);
+    let wobbly = Driver::Planner { planner: &Wobbly, cameras: true };
+    let a = sim(&gen, &clips, wobbly, 3, 5);
+    let b = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap()
+        .install(|| sim(&gen, &clips, wobbly, 7, 5));
+    let c = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap()
+        .install(|| sim(&gen, &clips, wobbly, 1, 5));
+    assert_eq!(a, b);
+    assert_eq!(a, c);
+    assert_eq!(a[0].replans.len(), 13);
+    let other = sim(&gen, &clips, wobbly, 3, 6);
+    assert_ne!(a, other);
+}
+
+/// What a planner sees at a replan: the synthesiser's clip of that instant, with the closed-loop
+/// past (the last history pose is the origin) and no future; a planner that reads the future gets
+/// NaN and is refused.
+#[test]
+fn observations_hold_the_closed_loop_past_and_no_future() {
+    struct Spy(std::sync::Mutex<Vec<Clip>>);
+    impl Planner for Spy {
+        fn name(&self) -> String {
+            "spy".into()
+        }
+        fn plan(&self, clip: &Clip, samples: usize, rng: &mut Rng) -> Result<Plan> {
+            self.0.lock().unwrap().push(clip.clone());
+            Wobbly.plan(clip, samples, rng)
+        }
+    }
+    let (_d, gen, clips) = dataset(2, true);
+    let spy = Spy(Default::default());
+    let rows = sim(&gen, &clips[..1], Driver::Planner { planner: &spy, cameras: true }, 1, 0);
+    let seen = spy.0.into_inner().unwrap();
+    assert_eq!(seen.len(), 13);
+    check_matches(&clips[0], &seen[0]).unwrap();
+    for (r, o) in seen.iter().enumerate() {
+        assert!(o.ego_future.iter().flatten().all(|v| v.is_nan()), "replan {r}");
+        assert!(o.agents.iter().all(|a| a.valid[T0 + 1..STEPS].iter().all(|v| !v)));
+        assert!(o.ego_hist[T0][..3].iter().all(|v| v.abs() < 1e-9), "replan {r}: {:?}", o.ego_hist[T0]);
+        assert!(o.cameras.is_some());
+    }
+    // Replan 1 sees the first 0.5 s of the run as the end of its history.
+    let ego = rows[0].ego.as_array().unwrap();
+    let p5 = ego[4].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>();
+    let rig5 = Pose2::new(p5[0], p5[1], p5[2]);
+    let h = seen[1].history_poses();
+    let p0 = rig5.inverse().compose(&Pose2::IDENTITY);
+    assert!((h[T0 - 5].x - p0.x).hypot(h[T0 - 5].y - p0.y) < 0.01, "{:?} vs {p0:?}", h[T0 - 5]);
+    let e = simulate(
+        &gen,
+        "val",
+        &clips[..1],
+        &[0],
+        Driver::Planner { planner: &GroundTruth, cameras: false },
+        &ClosedLoopConfig::default(),
+        1,
+        0,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("non-finite") && e.contains(&clips[0].id), "{e}");
+}
+
+fn walker(class: AgentClass, length: f64, width: f64) -> Agent {
+    Agent {
+        class,
+        length,
+        width,
+        height: 1.5,
+        color: [0; 3],
+        motion: Motion::Walker(Walker {
+            x: 0.0,
+            y: 0.0,
+            heading: 0.0,
+            speed: 0.0,
+            start_t: 0.0,
+            remaining: 0.0,
+        }),
+    }
+}
+
+/// Ego along the right lane (y = −1.75) of a straight two-lane road at `v(k)`, one agent whose
+/// box centre is `agent(k)` (x, y, vx).
+fn trace_frames(
+    v: impl Fn(usize) -> f64,
+    agent: impl Fn(usize) -> (f64, f64, f64),
+    n: usize,
+) -> (Vec<Frame>, Vec<Frame>) {
+    let mut x = 0.0;
+    let mut frames = Vec::new();
+    for k in 0..HIST + n {
+        let (ax, ay, avx) = agent(k);
+        frames.push(Frame {
+            t: k as f64 * DT,
+            ego: Pose2::new(x, -1.75, 0.0),
+            ego_s: x + 250.0,
+            ego_v: v(k),
+            ego_a: 0.0,
+            agents: vec![(Pose2::new(ax, ay, 0.0), avx, 0.0)],
+        });
+        x += v(k) * DT;
+    }
+    let run = frames.split_off(HIST);
+    (frames, run)
+}
+
+fn score_of(class: AgentClass, v: impl Fn(usize) -> f64, agent: impl Fn(usize) -> (f64, f64, f64)) -> Scores {
+    let road = Road::carriageway(2, 0, 3.5, 15.0, None);
+    let agents = vec![walker(class, 4.5, 1.9)];
+    let (history, frames) = trace_frames(&v, &agent, 40);
+    let reference = frames.clone();
+    score(
+        &Trace {
+            road: &road,
+            agents: &agents,
+            ego_dims: crate::geometry::EgoBox::default(),
+            ego_path: 0,
+            history: &history,
+            frames: &frames,
+            reference: &reference,
+        },
+        &Thresholds { ttc_s: 1.0, min_progress_m: 5.0 },
+    )
+}
+
+/// nuPlan's at-fault rules: driving into a car ahead is the ego's fault, a car rear-ending the
+/// ego is not (moving or stopped), a static obstacle costs half; TTC sees it coming.
+#[test]
+fn collisions_are_classified_as_nuplan_does() {
+    // The ego at 10 m/s drives into a car standing 30 m ahead.
+    let s = score_of(AgentClass::Vehicle, |_| 10.0, |_| (30.0, -1.75, 0.0));
+    assert_eq!(s.collisions.len(), 1);
+    assert_eq!((s.collisions[0].kind, s.collisions[0].at_fault), (CollisionKind::StoppedTrack, true));
+    assert_eq!(s.nc, 0.0);
+    assert!(s.ttc_step.unwrap() < s.collisions[0].step, "{s:?}");
+    // Into a slower car ahead: active front.
+    let s = score_of(AgentClass::Vehicle, |_| 10.0, |k| (20.0 + 5.0 * DT * k as f64, -1.75, 5.0));
+    assert_eq!((s.collisions[0].kind, s.nc), (CollisionKind::ActiveFront, 0.0));
+    // A faster car from behind: rear, not at fault; the same into a standing ego: stopped ego.
+    let s = score_of(AgentClass::Vehicle, |_| 5.0, |k| (-20.0 + 15.0 * DT * k as f64, -1.75, 15.0));
+    assert_eq!(
+        (s.collisions[0].kind, s.collisions[0].at_fault, s.nc),
+        (CollisionKind::ActiveRear, false, 1.0)
+    );
+    let s = score_of(AgentClass::Vehicle, |_| 0.0, |k| (-20.0 + 10.0 * DT * k as f64, -1.75, 10.0));
+    assert_eq!((s.collisions[0].kind, s.nc), (CollisionKind::StoppedEgo, 1.0));
+    // A parked obstacle (class Static): half.
+    let s = score_of(AgentClass::Static, |_| 10.0, |_| (30.0, -1.75, 0.0));
+    assert_eq!((s.collisions[0].party, s.nc), (Party::Static, 0.5));
+    assert!((s.score - 0.5 * (5.0 * s.ep + 5.0 * s.ttc + 2.0 * s.comfort) / 12.0).abs() < 1e-12);
+    // A car in the next lane that stays there: nothing.
+    let s = score_of(AgentClass::Vehicle, |_| 10.0, |_| (30.0, -5.25, 0.0));
+    assert!(s.collisions.is_empty() && s.ttc_step.is_none() && s.nc == 1.0);
+    assert_eq!((s.dac, s.comfort, s.ep), (1.0, 1.0, 1.0));
+}
+
+/// Comfort and progress: a steady drive is comfortable; a 1 s stop from 10 m/s is not; stopping
+/// halfway along the expert's route is half the progress.
+#[test]
+fn comfort_and_progress() {
+    let steady: Vec<Pose2> = (0..60).map(|k| Pose2::new(k as f64, 0.0, 0.0)).collect();
+    let pk = comfort_peaks(&steady, 16);
+    assert!(pk.within(&COMFORT) && pk.max_lon_accel.abs() < 1e-9, "{pk:?}");
+    let mut x = 0.0;
+    let stop: Vec<Pose2> = (0..60)
+        .map(|k| {
+            let v = if k < 30 { 10.0 } else { (10.0 - 10.0 * (k - 29) as f64 * DT).max(0.0) };
+            x += v * DT;
+            Pose2::new(x, 0.0, 0.0)
+        })
+        .collect();
+    let pk = comfort_peaks(&stop, 16);
+    assert!(!pk.within(&COMFORT) && pk.min_lon_accel < -8.0, "{pk:?}");
+    let road = Road::carriageway(2, 0, 3.5, 15.0, None);
+    let agents = vec![walker(AgentClass::Vehicle, 4.5, 1.9)];
+    let (history, frames) =
+        trace_frames(|k| if k < HIST + 20 { 10.0 } else { 0.0 }, |_| (-100.0, -5.25, 0.0), 40);
+    let (_, reference) = trace_frames(|_| 10.0, |_| (-100.0, -5.25, 0.0), 40);
+    let t = Trace {
+        road: &road,
+        agents: &agents,
+        ego_dims: crate::geometry::EgoBox::default(),
+        ego_path: 0,
+        history: &history,
+        frames: &frames,
+        reference: &reference,
+    };
+    let s = score(&t, &Thresholds { ttc_s: 1.0, min_progress_m: 5.0 });
+    assert!((s.ep - 0.5).abs() < 0.03, "{s:?}");
+    assert_eq!(s.comfort, 0.0);
+}
