@@ -151,7 +151,9 @@ pub fn generate_text(
             _ => false,
         };
         let (mut tc, mut tl, mut ac, mut al) = (vec![], vec![], vec![], vec![]);
-        if slots.iter().any(sampled) {
+        // Every row draws at every step, whether or not its slot samples: a row's draws then
+        // follow its own position, never the phases of the rows batched with it.
+        if !slots.is_empty() {
             let logits = vla.decoder.logits(&last)?; // (n, V)
             let text = Tensor::cat(
                 &[

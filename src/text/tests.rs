@@ -181,17 +181,36 @@ fn cached_text_generation_matches_teacher_forcing() {
 #[test]
 fn per_row_streams_make_rows_independent() {
     let t = tiny();
-    let streams = |n: usize| (0..n).map(|i| crate::rng::rng_for(9, "row", i as u64)).collect::<Vec<_>>();
-    let four = rollouts(&t, 2, 6, &mut Sampler::per_row(0.8, 0.95, streams(4)));
-    // The same streams, rows 0 and 1 only (clip "a"), in a call of one clip.
     let dev = Device::Cpu;
-    let clips: Vec<&Clip> = t.clips[..1].iter().collect();
-    let images = image_batch(&clips, &dev).unwrap();
-    let ego = ego_batch(&clips, 4, &dev).unwrap();
-    let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples: 2, max_len: 6 };
-    let two =
-        generate_text(&t.vla, &x, &word_tokenizer(), &mut Sampler::per_row(0.8, 0.95, streams(2))).unwrap();
-    for (a, b) in two.iter().zip(&four) {
-        assert_eq!((&a.text, &a.codes, a.ended), (&b.text, &b.codes, b.ended));
+    let mut lengths = std::collections::BTreeSet::new();
+    // Several seeds, so that rows of one call end their text at different steps.
+    for seed in 0..6u64 {
+        let streams = |n: usize, from: usize| {
+            (from..from + n).map(|i| crate::rng::rng_for(seed, "row", i as u64)).collect::<Vec<_>>()
+        };
+        let four = rollouts(&t, 2, 6, &mut Sampler::per_row(1.5, 1.0, streams(4, 0)));
+        lengths.extend(four.iter().map(|r| r.text.len()));
+        // The same streams, each clip's two rows alone, in a call of one clip.
+        for c in 0..2 {
+            let clips: Vec<&Clip> = t.clips[c..c + 1].iter().collect();
+            let images = image_batch(&clips, &dev).unwrap();
+            let ego = ego_batch(&clips, 4, &dev).unwrap();
+            let x = TextGenInputs { clips: &clips, images: &images, ego: &ego, samples: 2, max_len: 6 };
+            let two = generate_text(
+                &t.vla,
+                &x,
+                &word_tokenizer(),
+                &mut Sampler::per_row(1.5, 1.0, streams(2, 2 * c)),
+            )
+            .unwrap();
+            for (a, b) in two.iter().zip(&four[2 * c..]) {
+                assert_eq!(
+                    (&a.text, &a.codes, a.ended),
+                    (&b.text, &b.codes, b.ended),
+                    "seed {seed} clip {c}"
+                );
+            }
+        }
     }
+    assert!(lengths.len() > 1, "every row wrote as much text: {lengths:?}");
 }
