@@ -144,12 +144,6 @@ pub fn generate_text(
     loop {
         let slots: Vec<Option<Slot>> =
             row_len.iter().map(|&l| layouts[l].as_ref().expect("built").slots.get(pos).copied()).collect();
-        // A text token below the length limit and a code are sampled; [/TXT] at the limit is not.
-        let sampled = |slot: &Option<Slot>| match slot {
-            Some(Slot::Token(TokenRef::Text { i })) => *i < x.max_len,
-            Some(Slot::Token(TokenRef::Final { .. })) => true,
-            _ => false,
-        };
         let (mut tc, mut tl, mut ac, mut al) = (vec![], vec![], vec![], vec![]);
         // Every row draws at every step, whether or not its slot samples: a row's draws then
         // follow its own position, never the phases of the rows batched with it.
