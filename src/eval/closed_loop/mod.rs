@@ -281,6 +281,36 @@ fn check_plan(plan: &[Vec<Pose2>], name: &str, clip: &Clip, step: usize) -> Resu
     Ok(t.clone())
 }
 
+/// Where a closed-loop evaluation spent its wall time (s): rebuilding the worlds at t0 and
+/// running the expert's reference, building observations (cameras rendered), planning, and
+/// stepping the world along the plans; with the 10 Hz steps simulated.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timing {
+    pub rebuild_s: f64,
+    pub observe_s: f64,
+    pub plan_s: f64,
+    pub step_s: f64,
+    pub score_s: f64,
+    pub steps: usize,
+}
+
+impl Timing {
+    pub fn describe(&self) -> String {
+        let total = self.rebuild_s + self.observe_s + self.plan_s + self.step_s + self.score_s;
+        format!(
+            "wall time {total:.1} s: rebuild at t0 + expert reference {:.1} s, observations (incl. cameras) {:.1} s, \
+             planner {:.1} s, world stepping {:.1} s, scoring {:.1} s; {} closed-loop 10 Hz steps, {:.0} steps/s\n",
+            self.rebuild_s,
+            self.observe_s,
+            self.plan_s,
+            self.step_s,
+            self.score_s,
+            self.steps,
+            self.steps as f64 / total.max(1e-9)
+        )
+    }
+}
+
 /// Drive `clips` (synthetic clips of `split`, at positions `index` of it) closed loop with
 /// `driver`; `gen` is the dataset's generator config. Rows come back in the clips' order.
 #[allow(clippy::too_many_arguments)]
@@ -294,6 +324,21 @@ pub fn simulate(
     batch_size: usize,
     seed: u64,
 ) -> Result<Vec<ClipRun>> {
+    Ok(simulate_timed(gen, split, clips, index, driver, cfg, batch_size, seed)?.0)
+}
+
+/// [`simulate`], with where the time went.
+#[allow(clippy::too_many_arguments)]
+pub fn simulate_timed(
+    gen: &Config,
+    split: &str,
+    clips: &[Clip],
+    index: &[usize],
+    driver: Driver,
+    cfg: &ClosedLoopConfig,
+    batch_size: usize,
+    seed: u64,
+) -> Result<(Vec<ClipRun>, Timing)> {
     if index.len() != clips.len() {
         bail!("simulate: {} indices for {} clips", index.len(), clips.len());
     }
@@ -312,12 +357,16 @@ pub fn simulate(
     );
     pb.set_message(format!("sim {name}"));
     let mut out = Vec::with_capacity(clips.len());
+    let mut tm = Timing { steps: clips.len() * steps, ..Default::default() };
+    let clock = std::time::Instant::now;
     for (chunk, idx) in clips.chunks(batch_size).zip(index.chunks(batch_size)) {
+        let t = clock();
         let mut runs: Vec<Run> = chunk
             .par_iter()
             .zip(idx.par_iter())
             .map(|(c, &i)| Run::start(gen, split, c, i, steps, seed))
             .collect::<Result<_>>()?;
+        tm.rebuild_s += t.elapsed().as_secs_f64();
         for r in 0..replans {
             let k = r * interval;
             let n = interval.min(steps - k);
@@ -331,7 +380,10 @@ pub fn simulate(
                     })
                     .collect(),
                 Driver::Planner { planner, .. } => {
+                    let t = clock();
                     let obs: Vec<Clip> = runs.par_iter().map(|run| run.observe(gen)).collect();
+                    tm.observe_s += t.elapsed().as_secs_f64();
+                    let t = clock();
                     let refs: Vec<&Clip> = obs.iter().collect();
                     let mut rngs: Vec<Rng> = runs.iter().map(|run| run.rng.clone()).collect();
                     let plans = planner.plan_batch(&refs, 1, &mut rngs)?;
@@ -341,6 +393,7 @@ pub fn simulate(
                     for (run, rng) in runs.iter_mut().zip(rngs) {
                         run.rng = rng;
                     }
+                    tm.plan_s += t.elapsed().as_secs_f64();
                     plans
                         .iter()
                         .zip(&obs)
@@ -348,15 +401,19 @@ pub fn simulate(
                         .collect::<Result<_>>()?
                 }
             };
+            let t = clock();
             runs.par_iter_mut()
                 .zip(plans.par_iter())
                 .for_each(|(run, plan)| run.advance(gen, plan.as_deref(), k, n, interval, cameras));
+            tm.step_s += t.elapsed().as_secs_f64();
             pb.inc(runs.len() as u64);
         }
+        let t = clock();
         out.extend(runs.into_par_iter().map(|r| r.finish(&th)).collect::<Vec<_>>());
+        tm.score_s += t.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
-    Ok(out)
+    Ok((out, tm))
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -524,8 +581,7 @@ pub fn run(cfg: &Config, a: &SimArgs) -> Result<String> {
         (SimPlanner::Model, Some(m)) => Driver::Planner { planner: m, cameras: true },
         (SimPlanner::Model, None) => unreachable!("checked above"),
     };
-    let t = std::time::Instant::now();
-    let rows = simulate(
+    let (rows, timing) = simulate_timed(
         &gen,
         a.split.name(),
         &clips,
@@ -535,7 +591,6 @@ pub fn run(cfg: &Config, a: &SimArgs) -> Result<String> {
         cfg.eval.batch_size,
         cfg.seed,
     )?;
-    let secs = t.elapsed().as_secs_f64();
     let ev = ClosedLoopEval::from_rows(
         driver.name(),
         cfg.seed,
@@ -544,7 +599,8 @@ pub fn run(cfg: &Config, a: &SimArgs) -> Result<String> {
         rows,
     );
     let mut out = ev.table();
-    out.push_str(&format!("\n{} clips in {secs:.1} s\n", clips.len()));
+    out.push('\n');
+    out.push_str(&timing.describe());
     let file = ClosedLoopFile {
         data: a.data.to_path_buf(),
         split: a.split.name().to_string(),
