@@ -73,7 +73,7 @@ pub struct VlaConfig {
     /// Largest B any checkpoint of this config may use ([BR_i] tokens reserved).
     pub max_branches: usize,
     /// Beyond the paper: give every ego token the clip's route command (left / straight /
-    /// right, [`crate::data::clip::RouteCommand`]) as a one-hot. Off reproduces the paper's
+    /// right, `RouteCommand` of the data layer) as a one-hot. Off reproduces the paper's
     /// inputs.
     pub route_command: bool,
 }
@@ -89,14 +89,6 @@ impl Default for VlaConfig {
             max_branches: 4,
             route_command: false,
         }
-    }
-}
-
-impl VlaConfig {
-    /// Features of one ego token: its history samples' features, then the command one-hot.
-    pub fn ego_token_features(&self) -> usize {
-        use crate::data::clip::{RouteCommand, EGO_HIST_FEATS, HIST};
-        HIST / self.ego_tokens * EGO_HIST_FEATS + if self.route_command { RouteCommand::COUNT } else { 0 }
     }
 }
 

@@ -50,14 +50,19 @@ fn scaled(row: &[f32; EGO_HIST_FEATS]) -> [f32; EGO_HIST_FEATS] {
     [row[0] / 10.0, row[1] / 10.0, row[2], row[3] / 10.0, row[4], row[5] / 3.0]
 }
 
-/// Egomotion history as `(B, ego_tokens, vla.ego_token_features())`: consecutive history
+/// Features of one ego token: its history samples' features, then the command one-hot.
+pub fn ego_token_features(vla: &VlaConfig) -> usize {
+    HIST / vla.ego_tokens * EGO_HIST_FEATS + if vla.route_command { RouteCommand::COUNT } else { 0 }
+}
+
+/// Egomotion history as `(B, ego_tokens, ego_token_features(vla))`: consecutive history
 /// samples grouped into `ego_tokens` tokens (speed, yaw rate, acceleration and past motion),
 /// each followed by the route command one-hot when `vla.route_command` is on.
 pub fn ego_batch(clips: &[&Clip], vla: &VlaConfig, device: &Device) -> Result<Tensor> {
     let tokens = vla.ego_tokens;
     assert!(tokens > 0 && HIST % tokens == 0, "ego_tokens must divide {HIST}");
     let per = HIST / tokens;
-    let f = vla.ego_token_features();
+    let f = ego_token_features(vla);
     let mut data = Vec::with_capacity(clips.len() * tokens * f);
     for c in clips {
         let mut command = [0f32; RouteCommand::COUNT];

@@ -146,7 +146,7 @@ impl Vla {
         let v = vb.pp("vla");
         let std = dcfg.initializer_range;
         let init = candle_nn::Init::Randn { mean: 0.0, stdev: std };
-        let ego_feat = spec.vla.ego_token_features();
+        let ego_feat = super::inputs::ego_token_features(&spec.vla);
         Ok(Self {
             vit: Vit::new(&spec.vit, vb.pp("vit"))?.with_dtype(spec.dtype),
             img_adapter: Linear::new(v.pp("img_adapter"), dv * r * r, d, true, std)?,
