@@ -10,6 +10,7 @@ use crate::config::{Config, DeviceSpec, LwmSource};
 use crate::data::Split;
 use crate::eval::evaluate::{EvalPlanner, ShardSpec};
 use crate::eval::planner::PlannerKind;
+use crate::model::privileged::PrivilegedInputs;
 use crate::model::sequence::Variant;
 
 #[derive(Debug, Parser)]
@@ -160,6 +161,8 @@ pub enum Stage {
     /// Stage 2: GRPO.
     #[value(name = "2")]
     S2,
+    /// A privileged reference planner: no camera, ground-truth inputs (`--inputs`).
+    Privileged,
 }
 
 #[derive(Debug, Args)]
@@ -193,6 +196,10 @@ pub struct TrainArgs {
     /// Frozen Stage-0 run that samples the Stage-1 proposal bank (default: `--init`).
     #[arg(long)]
     pub teacher: Option<PathBuf>,
+    /// `--stage privileged`: the ground truth it reads, `ego` (history) or `ego-agents` (and
+    /// the other road users' history).
+    #[arg(long, value_enum)]
+    pub inputs: Option<PrivilegedInputs>,
 }
 
 impl TrainArgs {
@@ -413,7 +420,35 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", crate::codebook::run_fit(&cfg, &data, &out, export_points.as_deref())?);
             Ok(())
         }
+        Command::Train(a) if a.stage == Stage::Privileged => {
+            let inputs = a.inputs.ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--stage privileged needs --inputs ego|ego-agents (what ground truth it reads)"
+                )
+            })?;
+            if a.variant.is_some()
+                || a.codebook.is_some()
+                || a.lwm_dir.is_some()
+                || a.init.is_some()
+                || a.teacher.is_some()
+            {
+                bail!("--stage privileged takes only --inputs, --data, --out and --resume (no --variant, --codebook, --lwm-dir, --init, --teacher)");
+            }
+            let cfg = a.cfg.load()?;
+            let args = crate::train::privileged::PrivilegedArgs {
+                inputs,
+                data: &a.data,
+                out: &a.out,
+                resume: a.resume,
+            };
+            print!("{}", crate::train::privileged::run_privileged(&cfg, &args)?);
+            Ok(())
+        }
+        Command::Train(a) if a.inputs.is_some() => {
+            bail!("--inputs is for --stage privileged")
+        }
         Command::Train(a) => match a.stage {
+            Stage::Privileged => unreachable!("dispatched above"),
             Stage::Lwm => {
                 if let Some(v) = a.variant {
                     bail!("`train --stage lwm` has no variants (got `--variant {}`)", v.name());

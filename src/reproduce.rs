@@ -20,6 +20,7 @@ use crate::config::Config;
 use crate::config::LwmSource;
 use crate::data::Split;
 use crate::eval::planner::PlannerKind;
+use crate::model::privileged::PrivilegedInputs;
 use crate::model::sequence::Variant;
 use crate::report::input::StepTime;
 use crate::report::input::Timings;
@@ -84,6 +85,8 @@ pub struct Step {
 /// Seconds per optimiser step of each training stage, and per evaluation, measured on the demo
 /// config (2-core machine, two processes side by side); other steps count 1 s.
 const EST_STEP_S: [f64; 3] = [0.2, 0.55, 2.0];
+/// The same for a privileged planner's step.
+const EST_PRIVILEGED_STEP_S: f64 = 0.02;
 const EST_EVAL_S: f64 = 20.0;
 
 /// Per step, the expected seconds of the longest chain of steps that starts with it: its own
@@ -212,6 +215,19 @@ impl Planner<'_> {
         Ok(())
     }
 
+    /// A privileged reference planner reading `inputs`, trained with `[train.stage0]` into `name`.
+    fn train_privileged(&mut self, name: &str, inputs: PrivilegedInputs, seed: u64) -> Result<()> {
+        let run = self.out(name);
+        let mut c =
+            vec!["train".into(), "--stage".into(), "privileged".into(), "--inputs".into(), inputs.name()];
+        c.extend(self.cfg_args(Some(seed), &[]));
+        c.extend(["--data".into(), s(self.out("data")), "--out".into(), s(&run), "--resume".into()]);
+        let steps = self.steps_of(0, &[])?;
+        self.push(name, "privileged", vec![c], Done::Checkpoint { run, steps }, &["synth"]);
+        self.steps.last_mut().expect("pushed").estimate_s = steps as f64 * EST_PRIVILEGED_STEP_S;
+        Ok(())
+    }
+
     /// A model evaluation of run `run` with `lwm` (pred | gt) into `eval/<name>/`.
     fn eval_model(&mut self, name: &str, run: &str, lwm: LwmSource, seed: u64, extra: &[String]) {
         let r = &self.cfg.reproduce;
@@ -307,6 +323,12 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         if cfg.reproduce.matched_baselines {
             p.train(&r("s0-none-matched"), 0, Variant::None, seed, None, &matched, pre)?;
             p.eval_model(&r("none-matched"), &r("s0-none-matched"), LwmSource::Pred, seed, &matched);
+        }
+        // What knowing the world is worth: the privileged reference planners at None's budget.
+        for inputs in [PrivilegedInputs::Ego, PrivilegedInputs::EgoAgents] {
+            let name = format!("privileged-{}", inputs.name());
+            p.train_privileged(&r(&name), inputs, seed)?;
+            p.eval_model(&r(&name), &r(&name), LwmSource::Pred, seed, &[]);
         }
         if !first {
             continue;

@@ -1,6 +1,6 @@
 //! The main job end to end on `configs/tiny.toml` (cut further to seconds): every step runs, a
 //! rerun skips every finished step, a removed artefact is rebuilt alone, and RESULTS.md has every
-//! row of Table 1, the reference rows, both seeds and the figures.
+//! row of Table 1, the reference rows, the privileged pair, both seeds and the figures.
 use std::path::Path;
 use std::process::Command;
 
@@ -92,6 +92,9 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "## Learning curves",
         "](results/learning_curves.png)",
         "| Latent CoT | 4 |",
+        "## What the world knowledge is worth here",
+        "| privileged (ego, 2 steps) | GT ego history | 2 | 0, 1 |",
+        "| privileged (ego + agents, 2 steps) | GT ego + agent history | 2 | 0, 1 |",
     ] {
         assert!(md.contains(row), "RESULTS.md lacks `{row}`:\n{md}");
     }

@@ -53,6 +53,9 @@ pub struct Config {
     pub text: TextConfig,
     #[serde(default)]
     pub reproduce: ReproduceConfig,
+    /// Left out of the stored config when default, so runs from before the section resume unchanged.
+    #[serde(default, skip_serializing_if = "PrivilegedConfig::is_default")]
+    pub privileged: PrivilegedConfig,
 }
 
 /// The VLA's own knobs (the backbone shapes come from `[model]`).
@@ -679,6 +682,41 @@ impl Default for ReproduceConfig {
     }
 }
 
+/// The privileged reference planners (`lcdrive train --stage privileged`): no camera; the
+/// ground-truth ego history and, with `--inputs ego-agents`, the other road users' observed
+/// history regress the future poses. Their schedule is `[train.stage0]` (None's budget).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PrivilegedConfig {
+    /// Width of the ego token and of the agent tokens.
+    pub d: usize,
+    /// N: nearest agents read, each over the 1.0 s history window of LWM_0.
+    pub agents: usize,
+    /// Attention heads of the agent encoder's temporal pooling and of the fusion.
+    pub heads: usize,
+    /// Residual MLP blocks of the ego encoder and of the per-agent encoder.
+    pub mlp_blocks: usize,
+    /// Fusion layers: the ego token attends to itself and every agent token, then an MLP (the
+    /// ego-only planner keeps the MLPs).
+    pub layers: usize,
+    /// Feed-forward width as a multiple of `d`.
+    pub ffn_mult: usize,
+    /// Metres of loss per radian of heading error (the positions' loss is their ADE).
+    pub yaw_weight: f64,
+}
+
+impl Default for PrivilegedConfig {
+    fn default() -> Self {
+        Self { d: 64, agents: 32, heads: 4, mlp_blocks: 2, layers: 2, ffn_mult: 2, yaw_weight: 1.0 }
+    }
+}
+
+impl PrivilegedConfig {
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -693,6 +731,7 @@ impl Default for Config {
             codebook: CodebookConfig::default(),
             eval: EvalConfig::default(),
             reproduce: ReproduceConfig::default(),
+            privileged: PrivilegedConfig::default(),
             vla: Default::default(),
             train: TrainConfig::default(),
             sampling: SamplingConfig::default(),
@@ -842,6 +881,16 @@ impl Config {
         check(x.vocab_size >= 256, "text.vocab_size", "must be >= 256 (the byte alphabet)")?;
         check(x.max_len > 0, "text.max_len", "must be > 0")?;
         check(x.loss_weight >= 0.0 && x.loss_weight.is_finite(), "text.loss_weight", "must be >= 0")?;
+        let p = &self.privileged;
+        check(
+            p.heads > 0 && p.d % p.heads == 0,
+            "privileged.d",
+            "must be a positive multiple of privileged.heads",
+        )?;
+        check(p.agents > 0, "privileged.agents", "must be > 0")?;
+        check(p.layers > 0, "privileged.layers", "must be > 0")?;
+        check(p.ffn_mult > 0, "privileged.ffn_mult", "must be > 0")?;
+        check(p.yaw_weight >= 0.0 && p.yaw_weight.is_finite(), "privileged.yaw_weight", "must be >= 0")?;
         let r = &self.reproduce;
         check(r.seeds >= 1, "reproduce.seeds", "must be >= 1")?;
         check(r.eval_shards >= 1, "reproduce.eval_shards", "must be >= 1")?;
@@ -991,6 +1040,30 @@ mod tests {
         assert_eq!(Config::from_toml_str(&toml::to_string(&c).unwrap(), "u").unwrap(), c);
         let msg = format!("{:#}", Config::from_toml_str("[model]\ndtype = \"f16\"\n", "t.toml").unwrap_err());
         assert!(msg.contains("model.dtype") && msg.contains("bf16"), "{msg}");
+    }
+
+    /// `[privileged]` parses key by key over its defaults, refuses unknown keys and bad values
+    /// naming them, and stays out of the stored config when default (older runs hash as before).
+    #[test]
+    fn privileged_section_parses_and_names_its_keys() {
+        let d = Config::default();
+        assert!(!toml::to_string(&d).unwrap().contains("privileged"));
+        let c = Config::from_toml_str("[privileged]\nd = 32\nlayers = 3\n", "p.toml").unwrap();
+        assert_eq!((c.privileged.d, c.privileged.layers), (32, 3));
+        assert_eq!(c.privileged.agents, PrivilegedConfig::default().agents);
+        assert_eq!(Config::from_toml_str(&toml::to_string(&c).unwrap(), "u").unwrap(), c);
+        let mut t = toml::Table::new();
+        apply_set(&mut t, "privileged.yaw_weight=0.5").unwrap();
+        assert_eq!(Config::from_table(t, "x").unwrap().privileged.yaw_weight, 0.5);
+        for (text, key) in [
+            ("[privileged]\nwidth = 3\n", "privileged.width"),
+            ("[privileged]\nd = 30\nheads = 4\n", "privileged.d"),
+            ("[privileged]\nlayers = 0\n", "privileged.layers"),
+            ("[privileged]\nyaw_weight = -1.0\n", "privileged.yaw_weight"),
+        ] {
+            let msg = format!("{:#}", Config::from_toml_str(text, "p.toml").unwrap_err());
+            assert!(msg.contains(key) && msg.contains("p.toml"), "{msg}");
+        }
     }
 
     #[test]

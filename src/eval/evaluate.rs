@@ -395,6 +395,9 @@ pub struct EvalFile {
     /// `--planner file` rows: the predictions file (path, sha256, planner name).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub predictions: Option<PredictionsSource>,
+    /// Privileged reference planners: which run, inputs and training seed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub privileged: Option<super::privileged::PrivilegedRow>,
     #[serde(flatten)]
     pub eval: Evaluation,
 }
@@ -527,8 +530,15 @@ pub enum EvalPlanner<'a> {
 
 /// `lcdrive eval`: evaluate a planner, write OUT/eval.json, return the Markdown tables.
 pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
-    let (mut model, mut baseline, mut file) = (None, None, None);
+    let (mut model, mut baseline, mut file, mut privileged) = (None, None, None, None);
     match a.planner {
+        // A privileged run reads the ground truth itself: no LWM source applies.
+        EvalPlanner::Model { run, lwm } if crate::run::privileged::is_privileged_run(run) => {
+            if lwm != LwmSource::Pred {
+                bail!("{}: a privileged planner has no LWM tokens (leave out --lwm)", run.display());
+            }
+            privileged = Some(super::privileged::PrivilegedEval::load(run, &crate::run::device(cfg)?)?)
+        }
         EvalPlanner::Model { run, lwm } => {
             model = Some(ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?)
         }
@@ -538,10 +548,11 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
             baseline = Some(super::planner::reference(kind, codebook)?);
         }
     }
-    let planner: &dyn Planner = match (&model, &baseline, &file) {
-        (Some(m), _, _) => m,
-        (_, Some(b), _) => b.as_ref(),
-        (_, _, Some(f)) => f,
+    let planner: &dyn Planner = match (&model, &baseline, &file, &privileged) {
+        (Some(m), _, _, _) => m,
+        (_, Some(b), _, _) => b.as_ref(),
+        (_, _, Some(f), _) => f,
+        (_, _, _, Some(p)) => p,
         _ => unreachable!("one planner is built"),
     };
     // A predictions file sets the sample count (the written config says so too).
@@ -643,6 +654,7 @@ Reasoning–action analysis (App. B) — ADE (m) over the first H steps, mean ov
         cost,
         text,
         predictions: file.as_ref().map(|f| f.source.clone()),
+        privileged: privileged.as_ref().map(|p| p.row.clone()),
         eval: ev,
     };
     std::fs::create_dir_all(a.out).with_context(|| format!("creating {}", a.out.display()))?;

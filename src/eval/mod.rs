@@ -1,13 +1,15 @@
 //! Open-loop evaluation (paper §4.1): per-sample metrics, the sampling evaluator with its
 //! `Planner` interface, reference baselines and model planners, the reasoning–action analysis
 //! (App. B), the Text-CoT row ([`text`]), the cross-check export, predictions made elsewhere
-//! ([`predictions`]: `--planner file`), and the tables.
+//! ([`predictions`]: `--planner file`), the privileged reference planners ([`privileged`]), and
+//! the tables.
 pub mod evaluate;
 pub mod export;
 pub mod metrics;
 pub mod model;
 pub mod planner;
 pub mod predictions;
+pub mod privileged;
 pub mod reasoning;
 pub mod report;
 pub mod text;

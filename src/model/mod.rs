@@ -16,6 +16,7 @@
 //! - [`inputs`]: camera batches and egomotion features for the VLA.
 //! - [`sequence`]: token layouts of the VLA: which slot holds which token.
 //! - [`hf`]: `config.json` + `model.safetensors` in/out under HF names.
+//! - [`privileged`]: the privileged reference planners (no camera; GT ego and agent history).
 //!
 //! Layers and fused ops come from [`crate::nn`]. Build trainable models with
 //! `nn::params::seeded_varbuilder(&varmap, seed, &dev)`; the parameters are
@@ -26,6 +27,7 @@ pub mod generate;
 pub mod hf;
 pub mod inputs;
 pub mod kv_cache;
+pub mod privileged;
 pub mod sampling;
 pub mod sequence;
 pub mod vit;

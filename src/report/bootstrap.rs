@@ -176,6 +176,7 @@ mod tests {
             split: "val".into(),
             planner: "p".into(),
             model: None,
+            privileged: None,
             cost: None,
             config: serde_json::Value::Null,
             eval: Evaluation::from_rows("p".into(), 1, seed, ego, 1.0, rows).unwrap(),

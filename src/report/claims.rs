@@ -71,7 +71,7 @@ fn not_evaluated(claim: &'static str, paper: &'static str, why: impl Into<String
 /// The row's training budget (optimiser steps along its chain of runs).
 fn steps(row: &Row) -> u64 {
     match row.kind {
-        RowKind::Model { steps, .. } => steps,
+        RowKind::Model { steps, .. } | RowKind::Privileged { steps, .. } => steps,
         RowKind::Reference(_) => 0,
     }
 }

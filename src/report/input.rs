@@ -37,6 +37,18 @@ pub struct ModelInfo {
     pub train_steps: Option<u64>,
 }
 
+/// The `privileged` block of a privileged reference planner's eval.json.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct PrivilegedInfo {
+    pub run: PathBuf,
+    /// The checkpoint evaluated: its training steps.
+    #[serde(default)]
+    pub step: u64,
+    pub inputs: crate::model::privileged::PrivilegedInputs,
+    #[serde(default)]
+    pub run_seed: u64,
+}
+
 /// Batch-1 latency of a model row.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct LatencyInfo {
@@ -74,6 +86,7 @@ pub struct EvalInput {
     pub seed: u64,
     pub ego_box: crate::eval::EgoBoxUse,
     pub model: Option<ModelInfo>,
+    pub privileged: Option<PrivilegedInfo>,
     shard: Option<ShardInfo>,
     pub cost: Option<CostInfo>,
     /// The evaluation's config as written (JSON of [`crate::config::Config`]).
@@ -130,6 +143,7 @@ impl EvalInput {
             seed: required(&v, "seed", path)?,
             ego_box: required(&v, "ego_box", path)?,
             model: field(&v, "model", path)?,
+            privileged: field(&v, "privileged", path)?,
             shard: field(&v, "shard", path)?,
             cost: field(&v, "cost", path)?,
             config: v.get("config").cloned().unwrap_or(serde_json::Value::Null),
@@ -153,6 +167,8 @@ pub struct Member {
     pub split: String,
     pub planner: String,
     pub model: Option<ModelInfo>,
+    /// Privileged reference planners: which run and inputs.
+    pub privileged: Option<PrivilegedInfo>,
     pub cost: Option<CostInfo>,
     pub config: serde_json::Value,
     /// Summaries recomputed from the per-clip rows (App.-B analysis included).
@@ -162,9 +178,13 @@ pub struct Member {
 }
 
 impl Member {
-    /// The training seed (model rows) or the evaluation seed (reference planners).
+    /// The training seed (model and privileged rows) or the evaluation seed (reference planners).
     pub fn run_seed(&self) -> u64 {
-        self.model.as_ref().map(|m| m.run_seed).unwrap_or(self.eval.seed)
+        match (&self.model, &self.privileged) {
+            (Some(m), _) => m.run_seed,
+            (None, Some(p)) => p.run_seed,
+            (None, None) => self.eval.seed,
+        }
     }
 }
 
@@ -175,9 +195,10 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
     type Key = (String, String, String, String, String, u64, usize);
     let mut groups: BTreeMap<Key, Vec<EvalInput>> = BTreeMap::new();
     for e in inputs {
-        let (run, lwm) = match &e.model {
-            Some(m) => (m.run.display().to_string(), format!("{:?}", m.lwm)),
-            None => (String::new(), String::new()),
+        let (run, lwm) = match (&e.model, &e.privileged) {
+            (Some(m), _) => (m.run.display().to_string(), format!("{:?}", m.lwm)),
+            (None, Some(p)) => (p.run.display().to_string(), String::new()),
+            (None, None) => (String::new(), String::new()),
         };
         let key =
             (e.planner.clone(), run, lwm, e.split.clone(), e.data.display().to_string(), e.seed, e.samples);
@@ -220,6 +241,7 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
             split: first.split.clone(),
             planner: first.planner.clone(),
             model: first.model.clone(),
+            privileged: first.privileged.clone(),
             cost,
             config: first.config.clone(),
             text: crate::eval::text::TextEval::of(&rows).with_context(|| names(&g))?,

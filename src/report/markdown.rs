@@ -106,7 +106,7 @@ pub fn table1(res: &Results) -> String {
                 }
                 let ci = super::bootstrap::ade(row).map(|i| format!("[{:.3}, {:.3}]", i.lo, i.hi));
                 let steps = match row.kind {
-                    RowKind::Model { steps, .. } => steps.to_string(),
+                    RowKind::Model { steps, .. } | RowKind::Privileged { steps, .. } => steps.to_string(),
                     RowKind::Reference(_) => String::new(),
                 };
                 let _ = writeln!(
@@ -127,9 +127,13 @@ pub fn table1(res: &Results) -> String {
     s
 }
 
-/// The reference planners (no model): expert, tokenizer floor, constant velocity.
+/// The reference planners: expert, tokenizer floor, constant velocity, and the privileged ones.
 pub fn references(res: &Results) -> String {
-    let refs: Vec<&Row> = res.rows.iter().filter(|r| matches!(r.kind, RowKind::Reference(_))).collect();
+    let refs: Vec<&Row> = res
+        .rows
+        .iter()
+        .filter(|r| matches!(r.kind, RowKind::Reference(_) | RowKind::Privileged { .. }))
+        .collect();
     if refs.is_empty() {
         return "No reference planner was evaluated.\n".into();
     }
@@ -365,13 +369,17 @@ fn flatten(v: &serde_json::Value, prefix: &str, out: &mut BTreeMap<String, Strin
     }
 }
 
-/// The training config of a model row (its run.json) or else the evaluation's.
+/// The training config of a model row (its run.json), of a privileged row (its privileged.json),
+/// or else the evaluation's.
 fn row_config(m: &Member) -> serde_json::Value {
-    let from_run = m.model.as_ref().and_then(|mi| crate::run::RunInfo::read(&mi.run).ok());
-    from_run
-        .and_then(|info| info.config().ok())
-        .and_then(|c| serde_json::to_value(c).ok())
-        .unwrap_or_else(|| m.config.clone())
+    let from_run = match (&m.model, &m.privileged) {
+        (Some(mi), _) => crate::run::RunInfo::read(&mi.run).and_then(|i| i.config()).ok(),
+        (None, Some(p)) => {
+            crate::run::privileged::PrivilegedRunInfo::read(&p.run).and_then(|i| i.config()).ok()
+        }
+        (None, None) => None,
+    };
+    from_run.and_then(|c| serde_json::to_value(c).ok()).unwrap_or_else(|| m.config.clone())
 }
 
 fn config_diff(base: &BTreeMap<String, String>, v: &serde_json::Value) -> String {
@@ -427,17 +435,21 @@ pub fn provenance(res: &Results, base_cfg: &crate::config::Config, root: &Path) 
             } else {
                 files[0].clone()
             };
-            let (run, sampling) = match &m.model {
-                Some(mi) => (
+            let (run, sampling) = match (&m.model, &m.privileged) {
+                (None, Some(p)) => {
+                    (format!("{} (privileged, {})", rel(&p.run), p.step), "deterministic".into())
+                }
+                (Some(mi), _) => (
                     format!("{} ({}, {})", rel(&mi.run), mi.stage, mi.step),
                     match (mi.temperature, mi.top_p) {
                         (Some(t), Some(p)) => format!("{t} / {p}"),
                         _ => "n/a".into(),
                     },
                 ),
-                None => ("—".into(), "—".into()),
+                (None, None) => ("—".into(), "—".into()),
             };
-            let seed = if m.model.is_some() { m.run_seed().to_string() } else { "—".into() };
+            let trained = m.model.is_some() || m.privileged.is_some();
+            let seed = if trained { m.run_seed().to_string() } else { "—".into() };
             let _ = writeln!(
                 s,
                 "| {name} | {files} | {run} | {seed} | {} | {} × {} | {sampling} | {} |",
@@ -546,8 +558,13 @@ pub fn results_md(
     }
     s.push_str("## Table 1 — main results\n\n");
     s.push_str(&table1(res));
-    s.push_str("\nReference planners (no model), and predictions scored with `eval --planner file`:\n\n");
+    s.push_str(
+        "\nReference planners (no model; the privileged ones see no camera but the ground truth), and \
+         predictions scored with `eval --planner file`:\n\n",
+    );
     s.push_str(&references(res));
+    s.push_str("\n## What the world knowledge is worth here\n\n");
+    s.push_str(&super::headroom::markdown(res));
     s.push_str("\n## Table 2 — ADE by scenario\n\n");
     s.push_str(&table2(res));
     s.push_str("\n## Reasoning analysis (App. B)\n\n");

@@ -10,6 +10,7 @@
 pub mod bootstrap;
 pub mod claims;
 pub mod curves;
+pub mod headroom;
 pub mod input;
 pub mod markdown;
 pub mod plot;
@@ -35,6 +36,9 @@ pub enum RowKind {
     /// A trained model: variant, RL (stage 2), the LWM source at evaluation, (K, B) of latent
     /// rows, and its training budget (optimiser steps along its chain of runs).
     Model { variant: VariantKey, rl: bool, gt_lwm: bool, k: usize, b: usize, steps: u64 },
+    /// A privileged reference planner (no camera, ground-truth inputs): whether it reads the
+    /// agents, and its training steps.
+    Privileged { agents: bool, steps: u64 },
 }
 
 /// [`Variant`] with an order (Table 1's) for sorting.
@@ -158,6 +162,9 @@ impl Table1Row {
 
 impl RowKind {
     pub fn of(m: &Member) -> RowKind {
+        if let (None, Some(p)) = (&m.model, &m.privileged) {
+            return RowKind::Privileged { agents: p.inputs.agents(), steps: p.step };
+        }
         match &m.model {
             None => RowKind::Reference(m.planner.clone()),
             Some(mi) => {
@@ -178,6 +185,10 @@ impl RowKind {
     pub fn label(&self) -> String {
         match self {
             RowKind::Reference(n) => n.clone(),
+            RowKind::Privileged { agents, steps } => {
+                let inputs = if *agents { "ego + agents" } else { "ego" };
+                format!("privileged ({inputs}, {steps} steps)")
+            }
             RowKind::Model { variant, rl, gt_lwm, k, b, steps } => {
                 let v = match variant {
                     VariantKey::Lwm0 => "lwm0",
@@ -308,7 +319,7 @@ impl Results {
         v
     }
 
-    /// Rows that are neither in Table 1, nor reference planners, nor sweep points.
+    /// Rows that are neither in Table 1, nor reference or privileged planners, nor sweep points.
     pub fn others(&self) -> Vec<&Row> {
         let t1: Vec<RowKind> =
             Table1Row::ALL.iter().filter_map(|r| self.table1(*r)).map(|r| r.kind.clone()).collect();
@@ -316,7 +327,9 @@ impl Results {
         self.rows
             .iter()
             .filter(|r| {
-                !t1.contains(&r.kind) && !sweep.contains(&r.kind) && !matches!(r.kind, RowKind::Reference(_))
+                !t1.contains(&r.kind)
+                    && !sweep.contains(&r.kind)
+                    && !matches!(r.kind, RowKind::Reference(_) | RowKind::Privileged { .. })
             })
             .collect()
     }
@@ -391,6 +404,9 @@ pub fn run(a: &ReportArgs) -> Result<String> {
     }
     for c in &claims {
         s.push_str(&format!("claim: {} — {}\n", c.claim, c.verdict.word()));
+    }
+    for h in headroom::check(&res) {
+        s.push_str(&format!("headroom: {}\n", h.summary()));
     }
     Ok(s)
 }

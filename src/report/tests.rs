@@ -71,6 +71,7 @@ fn write_row(
         cost: None,
         text: None,
         predictions: None,
+        privileged: None,
         eval: ev,
     };
     let mut v = serde_json::to_value(&file).unwrap();
@@ -231,4 +232,88 @@ fn rows_seeds_tables_claims_and_figure() {
     // The efficiency curve is written and linked.
     assert!(figs.join("efficiency.png").is_file());
     assert!(md.contains("](results/efficiency.png)"), "{md}");
+}
+
+/// Write the eval.json of a privileged planner with ADE `d` on every clip.
+fn write_privileged(dir: &Path, name: &str, agents: bool, seed: u64, steps: u64, d: f64) -> PathBuf {
+    let p = write_row(dir, name, "none", false, None, (0, 0), seed, d, None);
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let o = v.as_object_mut().unwrap();
+    o.remove("model");
+    let inputs = if agents { "ego-agents" } else { "ego" };
+    o.insert(
+        "planner".into(),
+        json!(format!("privileged ({})", if agents { "ego + agents" } else { "ego" })),
+    );
+    o.insert(
+        "privileged".into(),
+        json!({"run": format!("/runs/{name}"), "step": steps, "inputs": inputs, "run_seed": seed}),
+    );
+    std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+    p
+}
+
+/// The privileged pairs become reference rows and the headroom section: per training budget,
+/// the paired gap and the verdict on "≥ 20 % better on the interactive clips" (25 % at 10 steps:
+/// met; 10 % at 20 steps: not met), seeds as members of one row.
+#[test]
+fn headroom_section_gives_the_gap_and_the_verdict() {
+    let d = tempfile::tempdir().unwrap();
+    let e = d.path().join("eval");
+    for seed in [0u64, 1] {
+        write_privileged(&e, &format!("pe{seed}"), false, seed, 10, 1.0);
+        write_privileged(&e, &format!("pa{seed}"), true, seed, 10, 0.75);
+        write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.2, None);
+    }
+    write_privileged(&e, "pe20", false, 0, 20, 1.0);
+    write_privileged(&e, "pa20", true, 0, 20, 0.9);
+    let out = d.path().join("RESULTS.md");
+    let cfg = Config::default();
+    let args = ReportArgs {
+        inputs: &[e.clone()],
+        out: &out,
+        figures: &d.path().join("results"),
+        config: &cfg,
+        config_name: "test",
+        timings: None,
+    };
+    let summary = run(&args).unwrap();
+    assert!(
+        summary.contains("headroom: interactive ADE ego 1.000 [1.000, 1.000] vs ego + agents 0.750"),
+        "{summary}"
+    );
+    assert!(summary.contains("25.0 % better (target ≥ 20 %) — met"), "{summary}");
+    assert!(summary.contains("(20 steps): 10.0 % better (target ≥ 20 %) — not met"), "{summary}");
+    let md = std::fs::read_to_string(&out).unwrap();
+    assert!(md.contains("## What the world knowledge is worth here"), "{md}");
+    assert!(
+        md.contains("| privileged (ego + agents, 10 steps) | GT ego + agent history | 10 | 0, 1 | 0.750 [0.750, 0.750] | 0.750 [0.750, 0.750] | 2 |"),
+        "{md}"
+    );
+    assert!(md.contains("| None | cameras + ego history | 10 | 0, 1 | 1.200 [1.200, 1.200] |"), "{md}");
+    assert!(md.contains("-0.250 [-0.250, -0.250] m over all clips"), "{md}");
+    assert!(
+        md.contains(
+            "Target ≥ 20 %: **met** (ADE(ego + agents) − 0.8 · ADE(ego) on the interactive clips: -0.050"
+        ),
+        "{md}"
+    );
+    assert!(md.contains("Target ≥ 20 %: **not met**"), "{md}");
+    // Reference rows too, and not "other rows".
+    assert!(md.contains("| privileged (ego, 20 steps) | 1.000 |"), "{md}");
+    assert!(!md.contains("## Other rows"), "{md}");
+    let res = Results::new(
+        input::merge_shards(
+            find_eval_files(&[e]).unwrap().iter().map(|f| EvalInput::read(f).unwrap()).collect(),
+        )
+        .unwrap(),
+        (5, 2),
+    );
+    let hs = headroom::check(&res);
+    assert_eq!(hs.len(), 2);
+    assert_eq!(hs[0].ego.members.len(), 2);
+    assert_eq!(
+        hs.iter().map(|h| h.verdict).collect::<Vec<_>>(),
+        [headroom::Verdict::Met, headroom::Verdict::NotMet]
+    );
 }

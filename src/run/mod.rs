@@ -3,9 +3,11 @@
 //! evaluation, reports and the main job read them.
 //!
 //! Run directory: `run.json`, `metrics.jsonl`, `checkpoints/step_*/` ([`checkpoint`]), and for a
-//! Stage-0 run used as a teacher `proposal_bank/*.safetensors`.
+//! Stage-0 run used as a teacher `proposal_bank/*.safetensors`. A privileged reference planner's
+//! run holds `privileged.json` instead of `run.json` ([`privileged`]).
 
 pub mod checkpoint;
+pub mod privileged;
 
 use std::path::{Path, PathBuf};
 
