@@ -1,8 +1,8 @@
 //! Open-loop evaluation (paper §4.1): per-sample metrics, the sampling evaluator with its
 //! `Planner` interface, reference baselines and model planners, the reasoning–action analysis
 //! (App. B), the Text-CoT row ([`text`]), the cross-check export, predictions made elsewhere
-//! ([`predictions`]: `--planner file`), the tables, and closed-loop evaluation in the synthetic
-//! world ([`closed_loop`]: `lcdrive sim`).
+//! ([`predictions`]: `--planner file`), the privileged reference planners ([`privileged`]), the
+//! tables, and closed-loop evaluation in the synthetic world ([`closed_loop`]: `lcdrive sim`).
 pub mod closed_loop;
 pub mod evaluate;
 pub mod export;
@@ -10,6 +10,7 @@ pub mod metrics;
 pub mod model;
 pub mod planner;
 pub mod predictions;
+pub mod privileged;
 pub mod reasoning;
 pub mod report;
 pub mod text;
