@@ -85,8 +85,8 @@ pub struct Step {
 /// Seconds per optimiser step of each training stage, and per evaluation, measured on the demo
 /// config (2-core machine, two processes side by side); other steps count 1 s.
 const EST_STEP_S: [f64; 3] = [0.2, 0.55, 2.0];
-/// The same for a privileged planner's step.
-const EST_PRIVILEGED_STEP_S: f64 = 0.02;
+/// The same for a privileged planner's step (the agent-aware one; the ego-only one is 10× faster).
+const EST_PRIVILEGED_STEP_S: f64 = 0.06;
 const EST_EVAL_S: f64 = 20.0;
 
 /// Per step, the expected seconds of the longest chain of steps that starts with it: its own
@@ -228,6 +228,27 @@ impl Planner<'_> {
         Ok(())
     }
 
+    /// A privileged planner's evaluation into `eval/<name>/`: one process (it is fast, and has no
+    /// LWM source or latency to time).
+    fn eval_privileged(&mut self, name: &str, run: &str, seed: u64) {
+        let out = self.out(&format!("eval/{name}"));
+        let mut c = vec!["eval".into()];
+        c.extend(self.cfg_args(Some(seed), &[]));
+        c.extend([
+            "--data".into(),
+            s(self.out("data")),
+            "--split".into(),
+            Split::Val.name().into(),
+            "--planner".into(),
+            PlannerKind::Model.name(),
+            "--run".into(),
+            s(self.out(run)),
+            "--out".into(),
+            s(&out),
+        ]);
+        self.push(&format!("eval/{name}"), "eval", vec![c], Done::Files(vec![out.join("eval.json")]), &[run]);
+    }
+
     /// A model evaluation of run `run` with `lwm` (pred | gt) into `eval/<name>/`.
     fn eval_model(&mut self, name: &str, run: &str, lwm: LwmSource, seed: u64, extra: &[String]) {
         let r = &self.cfg.reproduce;
@@ -328,7 +349,7 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         for inputs in [PrivilegedInputs::Ego, PrivilegedInputs::EgoAgents] {
             let name = format!("privileged-{}", inputs.name());
             p.train_privileged(&r(&name), inputs, seed)?;
-            p.eval_model(&r(&name), &r(&name), LwmSource::Pred, seed, &[]);
+            p.eval_privileged(&r(&name), &r(&name), seed);
         }
         if !first {
             continue;

@@ -1,5 +1,5 @@
 //! The privileged reference planners through the binary, on `configs/tiny.toml`: `train --stage
-//! privileged --inputs …` trains with `[train.stage0]`'s schedule and refuses flags that are not
+//! privileged --inputs …` trains with `[train.stage0]`'s schedule (at `privileged.lr`) and refuses flags that are not
 //! its own; `eval --planner model --run` recognises the run; a resume with other inputs is refused.
 mod common;
 
@@ -44,6 +44,10 @@ fn trains_evaluates_and_refuses_what_is_not_its_own() {
         serde_json::from_str(&std::fs::read_to_string(run.join("privileged.json")).unwrap()).unwrap();
     assert_eq!(info["inputs"], "ego-agents");
     assert_eq!(lcdrive::run::checkpoint::list(&run).unwrap().last(), Some(&12));
+    // Stage 0's steps and schedule at the planner's own peak lr (privileged.lr 1e-3, not 3e-3).
+    let lr = common::losses(&run, "lr");
+    let top = lr.iter().cloned().fold(0.0, f64::max);
+    assert!(top <= 1e-3 + 1e-12 && top > 5e-4, "{lr:?}");
     // Another run into the same directory needs --resume; resuming as the ego-only planner is refused.
     let o = train(&["--inputs", "ego-agents"]);
     assert!(!o.status.success() && text(&o).contains("--resume"), "{}", text(&o));

@@ -724,7 +724,8 @@ impl Default for ReproduceConfig {
 
 /// The privileged reference planners (`lcdrive train --stage privileged`): no camera; the
 /// ground-truth ego history and, with `--inputs ego-agents`, the other road users' observed
-/// history regress the future poses. Their schedule is `[train.stage0]` (None's budget).
+/// history regress the future poses. Their steps, batch and schedule are `[train.stage0]`'s
+/// (None's budget); only the peak learning rate is their own.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct PrivilegedConfig {
@@ -743,11 +744,14 @@ pub struct PrivilegedConfig {
     pub ffn_mult: usize,
     /// Metres of loss per radian of heading error (the positions' loss is their ADE).
     pub yaw_weight: f64,
+    /// Peak learning rate. Stage 0's 3e-3 suits the VLA; on the demo at 750 steps both inputs
+    /// reached their lowest val ADE at 1e-3 (of 3e-4, 1e-3, 3e-3, 1e-2; 2 seeds; README).
+    pub lr: f64,
 }
 
 impl Default for PrivilegedConfig {
     fn default() -> Self {
-        Self { d: 64, agents: 32, heads: 4, mlp_blocks: 2, layers: 2, ffn_mult: 2, yaw_weight: 1.0 }
+        Self { d: 64, agents: 32, heads: 4, mlp_blocks: 2, layers: 2, ffn_mult: 2, yaw_weight: 1.0, lr: 1e-3 }
     }
 }
 
@@ -947,6 +951,7 @@ impl Config {
         check(p.layers > 0, "privileged.layers", "must be > 0")?;
         check(p.ffn_mult > 0, "privileged.ffn_mult", "must be > 0")?;
         check(p.yaw_weight >= 0.0 && p.yaw_weight.is_finite(), "privileged.yaw_weight", "must be >= 0")?;
+        check(p.lr > 0.0 && p.lr.is_finite(), "privileged.lr", "must be a positive number")?;
         let r = &self.reproduce;
         check(r.seeds >= 1, "reproduce.seeds", "must be >= 1")?;
         check(r.eval_shards >= 1, "reproduce.eval_shards", "must be >= 1")?;
@@ -1116,6 +1121,7 @@ mod tests {
             ("[privileged]\nd = 30\nheads = 4\n", "privileged.d"),
             ("[privileged]\nlayers = 0\n", "privileged.layers"),
             ("[privileged]\nyaw_weight = -1.0\n", "privileged.yaw_weight"),
+            ("[privileged]\nlr = 0.0\n", "privileged.lr"),
         ] {
             let msg = format!("{:#}", Config::from_toml_str(text, "p.toml").unwrap_err());
             assert!(msg.contains(key) && msg.contains("p.toml"), "{msg}");

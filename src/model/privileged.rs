@@ -241,15 +241,7 @@ mod tests {
     use candle_nn::VarMap;
 
     fn cfg() -> PrivilegedConfig {
-        PrivilegedConfig {
-            d: 16,
-            agents: 4,
-            heads: 2,
-            mlp_blocks: 1,
-            layers: 2,
-            ffn_mult: 2,
-            yaw_weight: 1.0,
-        }
+        PrivilegedConfig { d: 16, agents: 4, heads: 2, mlp_blocks: 1, layers: 2, ..Default::default() }
     }
 
     fn planner(inputs: PrivilegedInputs) -> (PrivilegedPlanner, VarMap) {

@@ -209,7 +209,7 @@ pub fn markdown(res: &Results) -> String {
         if matches!(h.verdict, Verdict::NotMet | Verdict::Inconclusive) {
             s.push_str(
                 "Knowing the agents' history is not clearly worth the target on the clips whose expert depends \
-                 on them: on this benchmark a world model has too little to win yet.\n",
+                 on them: at this training budget, on this benchmark, a world model has too little to win.\n",
             );
         }
     }

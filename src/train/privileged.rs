@@ -1,6 +1,7 @@
 //! Training of the privileged reference planners (`lcdrive train --stage privileged --inputs
 //! ego|ego-agents`): on the train split, with `[train.stage0]` — None's steps, batch and
-//! schedule — through the shared runner (seeded batches, AdamW, atomic checkpoints, exact resume).
+//! schedule, at the planner's own peak lr (`privileged.lr`) — through the shared runner (seeded
+//! batches, AdamW, atomic checkpoints, exact resume).
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -75,8 +76,8 @@ impl Objective for PrivilegedFit<'_> {
 
 /// Train a privileged planner into `a.out`. Returns a short summary.
 pub fn run_privileged(cfg: &Config, a: &PrivilegedArgs) -> Result<String> {
-    let run_cfg = &cfg.train.stage0;
-    run_cfg.validate("train.stage0")?;
+    cfg.train.stage0.validate("train.stage0")?;
+    let run_cfg = &crate::config::RunConfig { lr: cfg.privileged.lr, ..cfg.train.stage0.clone() };
     let dev = crate::run::device(cfg)?;
     let (mut train, mut val) = super::stages::load_data(cfg, a.data)?;
     anyhow::ensure!(!train.is_empty(), "{}: the train split has no clips", a.data.display());
