@@ -473,7 +473,9 @@ fn box_loss_reaches_the_whole_lwm() {
     let tokens = m.encode(&batch(&[&w0, &w1])).unwrap();
     let grads = dec.loss(&tokens, &boxes, &present).unwrap().backward().unwrap();
     let ps = sorted_params(&vm);
-    assert!(ps.iter().any(|(n, _)| n.starts_with("aux.")) && ps.iter().any(|(n, _)| n.contains("compressor")));
+    assert!(
+        ps.iter().any(|(n, _)| n.starts_with("aux.")) && ps.iter().any(|(n, _)| n.contains("compressor"))
+    );
     for (name, v) in &ps {
         let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
         let mx = g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();

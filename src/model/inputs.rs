@@ -118,7 +118,9 @@ mod tests {
     #[test]
     fn route_command_from_the_horizon_offset() {
         let mut c = toy_clip("a", 8.0, 0.0, None);
-        for (y, want) in [(0.0, RouteCommand::Straight), (2.1, RouteCommand::Left), (-2.1, RouteCommand::Right)] {
+        for (y, want) in
+            [(0.0, RouteCommand::Straight), (2.1, RouteCommand::Left), (-2.1, RouteCommand::Right)]
+        {
             c.ego_future.last_mut().unwrap()[1] = y;
             assert_eq!(c.route_command(), want, "y = {y}");
         }
