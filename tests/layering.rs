@@ -115,3 +115,25 @@ fn the_parser_sees_groups_and_paths() {
     let got: Vec<String> = named_modules(src).into_iter().collect();
     assert_eq!(got, ["config", "data", "geometry", "nn"]);
 }
+
+/// The held-out split stays held out: no training or tuning code (the stages, the codebook fit,
+/// the LWM pretraining, the text tokenizer) names the test split; only evaluation reads it.
+#[test]
+fn no_training_code_reads_the_test_split() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut files = Vec::new();
+    for dir in ["train", "codebook", "lwm", "text"] {
+        rust_files(&src.join(dir), &mut files);
+    }
+    assert!(files.len() > 10, "found only {} files", files.len());
+    let mut offenders = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        let code: String =
+            text.lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n");
+        if code.contains("Split::Test") || code.contains("load_split(\"test\")") {
+            offenders.push(f.display().to_string());
+        }
+    }
+    assert!(offenders.is_empty(), "training or tuning code reads the test split: {offenders:?}");
+}

@@ -321,6 +321,8 @@ impl Default for SamplingConfig {
 pub struct DataConfig {
     pub train_clips: usize,
     pub val_clips: usize,
+    /// Held out: read by no training or tuning code, only by the final evaluations.
+    pub test_clips: usize,
     /// Clips per safetensors shard.
     pub shard_size: usize,
     /// Agent tracks stored per clip (nearest first); the LWM encoder selects its N from these.
@@ -334,6 +336,7 @@ impl Default for DataConfig {
         Self {
             train_clips: 256,
             val_clips: 64,
+            test_clips: 64,
             shard_size: 64,
             max_agents: 32,
             limits: DataLimits::default(),
@@ -688,8 +691,8 @@ impl Default for ClosedLoopConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ReproduceConfig {
-    /// Training seeds of the headline rows (None, Latent CoT, LCDrive): the master seed and the
-    /// next `seeds - 1`. The benchmark, codebook and LWM encoder are shared (master seed).
+    /// Seeds of the headline rows (None, LWM0-only*, Latent CoT, LCDrive, the privileged pair):
+    /// the master seed and the next `seeds - 1` (see `seed_scope`).
     pub seeds: usize,
     /// (K, B) points of the App.-C sweep (Stage 1, GT LWM, no RL) besides the main (vla.k, vla.b).
     pub kb_sweep: Vec<[usize; 2]>,
@@ -706,6 +709,21 @@ pub struct ReproduceConfig {
     /// Also train None (every seed) and LWM0-only* (first seed) for as many Stage-0 steps as the
     /// reasoning rows' Stage 0 + Stage 1: the matched-budget rows the claims compare against.
     pub matched_baselines: bool,
+    /// Also drive the reference drivers and the headline rows closed loop (`lcdrive sim`, first
+    /// seed, the evaluation split).
+    pub closed_loop: bool,
+    /// What a seed changes: `all` (its own synthetic benchmark, codebook, LWM pretraining,
+    /// training and evaluation sampling) or `training` (the master seed's benchmark, codebook
+    /// and LWM encoder are shared; only training and sampling change).
+    pub seed_scope: SeedScope,
+}
+
+/// What a seed of `lcdrive reproduce` replicates.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum SeedScope {
+    All,
+    Training,
 }
 
 impl Default for ReproduceConfig {
@@ -718,6 +736,8 @@ impl Default for ReproduceConfig {
             viz_per_scenario: 2,
             jobs: 0,
             matched_baselines: true,
+            closed_loop: true,
+            seed_scope: SeedScope::All,
         }
     }
 }
@@ -848,7 +868,7 @@ impl Config {
         check(sm.top_p > 0.0 && sm.top_p <= 1.0, "sampling.top_p", "must be in (0, 1]")?;
         let d = &self.data;
         check(d.shard_size > 0, "data.shard_size", "must be > 0")?;
-        check(d.train_clips + d.val_clips > 0, "data.train_clips", "no clips requested")?;
+        check(d.train_clips + d.val_clips + d.test_clips > 0, "data.train_clips", "no clips requested")?;
         check(d.max_agents > 0, "data.max_agents", "must be > 0")?;
         let lim = &d.limits;
         for (key, v) in [

@@ -13,11 +13,13 @@ pub use clip::{AgentClass, AgentTrack, CameraFrames, Clip, Scenario};
 pub use dependence::{DependenceStats, DependenceTable};
 pub use shard::{CameraShape, Dataset, Manifest, ShardWriter};
 
-/// The dataset splits a command reads.
+/// The dataset splits a command reads. Training and everything tuned read `train` and `val`;
+/// `test` is held out for the final rows (`lcdrive reproduce` reports on it).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Split {
     Train,
     Val,
+    Test,
 }
 
 impl Split {
@@ -26,6 +28,7 @@ impl Split {
         match self {
             Split::Train => "train",
             Split::Val => "val",
+            Split::Test => "test",
         }
     }
 }

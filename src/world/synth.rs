@@ -158,9 +158,14 @@ fn fill_rationale(
 /// Generate the dataset described by `cfg` into `out`.
 pub fn synth(cfg: &Config, out: &Path) -> Result<Manifest> {
     prepare_out(out)?;
-    let splits =
-        [("train", cfg.data.train_clips, 0u64), ("val", cfg.data.val_clips, cfg.data.train_clips as u64)];
-    let total = (cfg.data.train_clips + cfg.data.val_clips) as u64;
+    let d = &cfg.data;
+    // Generator seeds continue across splits, so adding a test split leaves train and val as they were.
+    let splits = [
+        ("train", d.train_clips, 0u64),
+        ("val", d.val_clips, d.train_clips as u64),
+        ("test", d.test_clips, (d.train_clips + d.val_clips) as u64),
+    ];
+    let total = (d.train_clips + d.val_clips + d.test_clips) as u64;
     let bar = ProgressBar::new(total);
     bar.set_style(
         ProgressStyle::with_template("synth {bar:40} {pos}/{len} clips [{elapsed_precise}<{eta_precise}]")
@@ -213,7 +218,7 @@ fn prepare_out(out: &Path) -> Result<()> {
                 out.display()
             );
         }
-        for split in ["train", "val"] {
+        for split in ["train", "val", "test"] {
             let p = out.join(split);
             if p.exists() {
                 std::fs::remove_dir_all(&p).with_context(|| format!("removing old {}", p.display()))?;
@@ -311,8 +316,9 @@ mod dependence_manifest_tests {
         let m = synth(&cfg, d.path()).unwrap();
         let ds = crate::data::Dataset::open(d.path()).unwrap();
         assert_eq!(ds.manifest, m);
-        for (split, base) in [("train", 0u64), ("val", 30)] {
+        for (split, base) in [("train", 0u64), ("val", 30), ("test", 45)] {
             let clips = ds.load_split(split).unwrap();
+            assert!(!clips.is_empty(), "{split}");
             for (i, c) in clips.iter().enumerate() {
                 let want = agent_dependence(&cfg, c.scenario, base + i as u64);
                 assert_eq!(c.agent_dependence, Some(want.all as f32), "{}", c.id);

@@ -36,7 +36,7 @@ pub fn generator_config(ds: &Dataset) -> Result<Config> {
 }
 
 /// The synthesiser's stream index of clip `id` of `split`: `data synth` names clip i of a split
-/// `{split}-{i:06}` and numbers the streams over train then val.
+/// `{split}-{i:06}` and numbers the streams over train, val, then test.
 pub fn stream_index(gen: &Config, split: &str, id: &str) -> Result<u64> {
     let i: u64 =
         id.strip_prefix(split).and_then(|r| r.strip_prefix('-')).and_then(|n| n.parse().ok()).with_context(
@@ -45,6 +45,7 @@ pub fn stream_index(gen: &Config, split: &str, id: &str) -> Result<u64> {
     let (n, base) = match split {
         "train" => (gen.data.train_clips as u64, 0),
         "val" => (gen.data.val_clips as u64, gen.data.train_clips as u64),
+        "test" => (gen.data.test_clips as u64, (gen.data.train_clips + gen.data.val_clips) as u64),
         _ => bail!("clip {id}: split `{split}` is not one `data synth` writes"),
     };
     if i >= n {

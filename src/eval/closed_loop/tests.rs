@@ -18,6 +18,7 @@ fn dataset(val: usize, cameras: bool) -> (tempfile::TempDir, Config, Vec<Clip>) 
         &[
             "data.train_clips=0".into(),
             format!("data.val_clips={val}"),
+            "data.test_clips=3".into(),
             "world.general_fraction=0".into(),
             format!("camera.enabled={cameras}"),
         ],
@@ -65,6 +66,14 @@ fn rebuilt_world_equals_the_stored_clip() {
         .unwrap_err()
         .to_string();
     assert!(e.contains(&bad.id) && e.contains("agent_states"), "{e}");
+    // The held-out split's streams follow val's: its clips rebuild too.
+    let ds = crate::data::Dataset::open(_d.path()).unwrap();
+    let test = ds.load_split("test").unwrap();
+    assert_eq!(test.len(), 3);
+    for c in &test {
+        let r = rebuild(&gen, c.scenario, stream_index(&gen, "test", &c.id).unwrap());
+        check_matches(c, &observation(&gen, &c.id, c.scenario, &r.history, &r.world, &r.scenes)).unwrap();
+    }
     assert!(stream_index(&gen, "val", "val-000099").unwrap_err().to_string().contains("beyond"));
     assert!(stream_index(&gen, "val", "c7").is_err());
 }
