@@ -17,8 +17,9 @@ use std::time::{Instant, SystemTime};
 use anyhow::{bail, Context, Result};
 
 use crate::config::Config;
-use crate::config::LwmSource;
+use crate::config::{LwmSource, SeedScope};
 use crate::data::Split;
+use crate::eval::closed_loop::SimPlanner;
 use crate::eval::planner::PlannerKind;
 use crate::model::privileged::PrivilegedInputs;
 use crate::model::sequence::Variant;
@@ -88,6 +89,8 @@ const EST_STEP_S: [f64; 3] = [0.2, 0.55, 2.0];
 /// The same for a privileged planner's step (the agent-aware one; the ego-only one is 10× faster).
 const EST_PRIVILEGED_STEP_S: f64 = 0.06;
 const EST_EVAL_S: f64 = 20.0;
+/// A closed-loop run of a model row over the val split (a reference driver: a tenth of it).
+const EST_SIM_S: f64 = 60.0;
 
 /// Per step, the expected seconds of the longest chain of steps that starts with it: its own
 /// time plus the longest chain among the steps that need it. `steps` is in plan order (every
@@ -128,9 +131,34 @@ struct Planner<'a> {
     a: &'a JobArgs<'a>,
     cfg: &'a Config,
     steps: Vec<Step>,
+    /// The benchmark, codebook and LWM encoder the steps being planned use.
+    inputs: SeedInputs,
+}
+
+/// One seed's benchmark, codebook and pretrained LWM encoder: the steps that make them and
+/// where they are. The master seed's are `OUT/data`, `OUT/codebook.safetensors`, `OUT/lwm`;
+/// with `reproduce.seed_scope = "all"` every other seed has its own under `OUT/seed<N>/`.
+#[derive(Clone, Default)]
+struct SeedInputs {
+    synth: String,
+    codebook: String,
+    lwm: String,
+    data: PathBuf,
+    codebook_file: PathBuf,
+    lwm_dir: PathBuf,
 }
 
 impl Planner<'_> {
+    /// Where the final rows are evaluated: the held-out test split (val only for a config
+    /// without one); training and tuning read train and val.
+    fn eval_split(&self) -> Split {
+        if self.cfg.data.test_clips > 0 {
+            Split::Test
+        } else {
+            Split::Val
+        }
+    }
+
     fn out(&self, rel: &str) -> PathBuf {
         self.a.out.join(rel)
     }
@@ -195,15 +223,15 @@ impl Planner<'_> {
         c.extend(self.cfg_args(Some(seed), extra));
         c.extend([
             "--data".into(),
-            s(self.out("data")),
+            s(&self.inputs.data),
             "--codebook".into(),
-            s(self.out("codebook.safetensors")),
+            s(&self.inputs.codebook_file),
             "--out".into(),
             s(&run),
             "--resume".into(),
         ]);
         if stage < 2 {
-            c.extend(["--lwm-dir".into(), s(self.out("lwm"))]);
+            c.extend(["--lwm-dir".into(), s(&self.inputs.lwm_dir)]);
         }
         if let Some(i) = init {
             c.extend(["--init".into(), s(self.out(i))]);
@@ -221,9 +249,10 @@ impl Planner<'_> {
         let mut c =
             vec!["train".into(), "--stage".into(), "privileged".into(), "--inputs".into(), inputs.name()];
         c.extend(self.cfg_args(Some(seed), &[]));
-        c.extend(["--data".into(), s(self.out("data")), "--out".into(), s(&run), "--resume".into()]);
+        c.extend(["--data".into(), s(&self.inputs.data), "--out".into(), s(&run), "--resume".into()]);
         let steps = self.steps_of(0, &[])?;
-        self.push(name, "privileged", vec![c], Done::Checkpoint { run, steps }, &["synth"]);
+        let synth = self.inputs.synth.clone();
+        self.push(name, "privileged", vec![c], Done::Checkpoint { run, steps }, &[&synth]);
         self.steps.last_mut().expect("pushed").estimate_s = steps as f64 * EST_PRIVILEGED_STEP_S;
         Ok(())
     }
@@ -236,9 +265,9 @@ impl Planner<'_> {
         c.extend(self.cfg_args(Some(seed), &[]));
         c.extend([
             "--data".into(),
-            s(self.out("data")),
+            s(&self.inputs.data),
             "--split".into(),
-            Split::Val.name().into(),
+            self.eval_split().name().into(),
             "--planner".into(),
             PlannerKind::Model.name(),
             "--run".into(),
@@ -262,9 +291,9 @@ impl Planner<'_> {
             c.extend(self.cfg_args(Some(seed), extra));
             c.extend([
                 "--data".into(),
-                s(self.out("data")),
+                s(&self.inputs.data),
                 "--split".into(),
-                Split::Val.name().into(),
+                self.eval_split().name().into(),
                 "--planner".into(),
                 PlannerKind::Model.name(),
                 "--run".into(),
@@ -285,27 +314,87 @@ impl Planner<'_> {
         }
         self.push(&format!("eval/{name}"), "eval", cmds, Done::Files(files), &[run]);
     }
+
+    /// A closed-loop run into `sim/<name>/`: `planner`, or model run `run` with `lwm`.
+    fn sim(
+        &mut self,
+        name: &str,
+        planner: SimPlanner,
+        run: Option<(&str, LwmSource)>,
+        seed: u64,
+        extra: &[String],
+    ) {
+        let out = self.out(&format!("sim/{name}"));
+        let mut c = vec!["sim".into()];
+        c.extend(self.cfg_args(Some(seed), extra));
+        c.extend([
+            "--data".into(),
+            s(&self.inputs.data),
+            "--split".into(),
+            self.eval_split().name().into(),
+            "--planner".into(),
+            planner.name(),
+            "--out".into(),
+            s(&out),
+        ]);
+        let needs = match run {
+            Some((r, lwm)) => {
+                c.extend(["--run".into(), s(self.out(r)), "--lwm".into(), lwm.name()]);
+                r.to_string()
+            }
+            None => self.inputs.synth.clone(),
+        };
+        let needs = [needs.as_str()];
+        self.push(
+            &format!("sim/{name}"),
+            "closed loop",
+            vec![c],
+            Done::Files(vec![out.join("closed_loop.json")]),
+            &needs,
+        );
+        self.steps.last_mut().expect("pushed").estimate_s =
+            if run.is_some() { EST_SIM_S } else { EST_SIM_S / 10.0 };
+    }
+
+    /// Push the steps that make `seed`'s benchmark, codebook and LWM encoder (`None`: the master
+    /// seed's, at the top of OUT) and return them.
+    fn seed_inputs(&mut self, seed: Option<u64>) -> SeedInputs {
+        let dir = seed.map(|n| format!("seed{n}/")).unwrap_or_default();
+        let step = |x: &str| format!("{dir}{x}");
+        let inputs = SeedInputs {
+            synth: step("synth"),
+            codebook: step("codebook"),
+            lwm: step("lwm"),
+            data: self.out(&format!("{dir}data")),
+            codebook_file: self.out(&format!("{dir}codebook.safetensors")),
+            lwm_dir: self.out(&format!("{dir}lwm")),
+        };
+        let (data, cb, lwm) = (&inputs.data, &inputs.codebook_file, &inputs.lwm_dir);
+        let mut c = vec!["data".into(), "synth".into()];
+        c.extend(self.cfg_args(seed, &[]));
+        c.extend(["--out".into(), s(data)]);
+        self.push(&inputs.synth, "synth", vec![c], Done::Files(vec![data.join("manifest.json")]), &[]);
+        let mut c = vec!["codebook".into(), "fit".into()];
+        c.extend(self.cfg_args(seed, &[]));
+        c.extend(["--data".into(), s(data), "--out".into(), s(cb)]);
+        self.push(&inputs.codebook, "codebook", vec![c], Done::Files(vec![cb.clone()]), &[&inputs.synth]);
+        let mut c = vec!["train".into(), "--stage".into(), "lwm".into()];
+        c.extend(self.cfg_args(seed, &[]));
+        c.extend(["--data".into(), s(data), "--out".into(), s(lwm), "--resume".into()]);
+        let done = Done::Files(vec![lwm.join("pretrain_report.json")]);
+        self.push(&inputs.lwm, "lwm pretrain", vec![c], done, &[&inputs.synth]);
+        inputs
+    }
 }
 
 /// The whole plan, in execution order.
 pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
-    let mut p = Planner { a, cfg, steps: Vec::new() };
+    let mut p = Planner { a, cfg, steps: Vec::new(), inputs: SeedInputs::default() };
     let base = cfg.seed;
-    let data = p.out("data");
-    let cb = p.out("codebook.safetensors");
-    let mut c = vec!["data".into(), "synth".into()];
-    c.extend(p.cfg_args(None, &[]));
-    c.extend(["--out".into(), s(&data)]);
-    p.push("synth", "synth", vec![c], Done::Files(vec![data.join("manifest.json")]), &[]);
-    let mut c = vec!["codebook".into(), "fit".into()];
-    c.extend(p.cfg_args(None, &[]));
-    c.extend(["--data".into(), s(&data), "--out".into(), s(&cb)]);
-    p.push("codebook", "codebook", vec![c], Done::Files(vec![cb.clone()]), &["synth"]);
-    let lwm = p.out("lwm");
-    let mut c = vec!["train".into(), "--stage".into(), "lwm".into()];
-    c.extend(p.cfg_args(None, &[]));
-    c.extend(["--data".into(), s(&data), "--out".into(), s(&lwm), "--resume".into()]);
-    p.push("lwm", "lwm pretrain", vec![c], Done::Files(vec![lwm.join("pretrain_report.json")]), &["synth"]);
+    let master = p.seed_inputs(None);
+    p.inputs = master.clone();
+    let data = master.data.clone();
+    let cb = master.codebook_file.clone();
     for kind in PlannerKind::REFERENCES {
         let planner = kind.name();
         let extra = match kind {
@@ -315,7 +404,8 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         let out = p.out(&format!("eval/ref/{planner}"));
         let mut c = vec!["eval".into()];
         c.extend(p.cfg_args(None, &[]));
-        c.extend(["--data".into(), s(&data), "--planner".into(), planner.clone(), "--out".into(), s(&out)]);
+        c.extend(["--data".into(), s(&data), "--split".into(), p.eval_split().name().into()]);
+        c.extend(["--planner".into(), planner.clone(), "--out".into(), s(&out)]);
         c.extend(extra);
         p.push(
             &format!("eval/ref/{planner}"),
@@ -333,7 +423,15 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         let first = i == 0;
         let d = format!("seed{seed}");
         let r = |x: &str| format!("{d}/{x}");
-        let pre: &[&str] = &["codebook", "lwm"];
+        // A seed is a whole replicate (its own benchmark, codebook and LWM encoder) unless
+        // `seed_scope = "training"` shares the master seed's.
+        p.inputs = if first || cfg.reproduce.seed_scope == SeedScope::Training {
+            master.clone()
+        } else {
+            p.seed_inputs(Some(seed))
+        };
+        let (codebook, lwm) = (p.inputs.codebook.clone(), p.inputs.lwm.clone());
+        let pre: &[&str] = &[&codebook, &lwm];
         p.train(&r("s0-none"), 0, Variant::None, seed, None, &[], pre)?;
         p.train(&r("s0-lwm0"), 0, Variant::Lwm0, seed, None, &[], pre)?;
         p.train(&r("s1-latent"), 1, Variant::Latent, seed, Some(&r("s0-lwm0")), &[], &[&r("s0-lwm0")])?;
@@ -351,13 +449,14 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             p.train_privileged(&r(&name), inputs, seed)?;
             p.eval_privileged(&r(&name), &r(&name), seed);
         }
+        // LWM0-only* at None's steps, every seed: the world-model check compares them per seed.
+        p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), LwmSource::Gt, seed, &[]);
         if !first {
             continue;
         }
         // The oracle rows and the rest of Table 1 (the first seed only, to fit the budget).
         let gt_rl = ["grpo.lwm=gt".to_string()];
         p.train(&r("s2-lwm0"), 2, Variant::Lwm0, seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
-        p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), LwmSource::Gt, seed, &[]);
         p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), LwmSource::Gt, seed, &[]);
         if cfg.reproduce.matched_baselines {
             p.train(&r("s0-lwm0-matched"), 0, Variant::Lwm0, seed, None, &matched, pre)?;
@@ -370,9 +469,9 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         let mut c = vec!["text-tokenizer".into(), "fit".into()];
         c.extend(p.cfg_args(None, &[]));
         c.extend(["--data".into(), s(&data), "--out".into(), s(&tok)]);
-        p.push("text-tokenizer", "text", vec![c], Done::Files(vec![tok.clone()]), &["synth"]);
+        p.push("text-tokenizer", "text", vec![c], Done::Files(vec![tok.clone()]), &[&master.synth]);
         let text = [format!("text.tokenizer={}", s(&tok))];
-        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &["codebook", "lwm", "text-tokenizer"])?;
+        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, "text-tokenizer"])?;
         p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
         // App. C: Stage 1 at other (K, B), from the same Stage-0 model (the proposal bank holds
         // B samples per clip; K only slices it), evaluated with GT LWM, no RL.
@@ -388,11 +487,34 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             p.train(&name, 1, Variant::Latent, seed, Some(&r("s0-lwm0")), &extra, needs)?;
             p.eval_model(&r(&format!("latent-k{kk}b{bb}-gt")), &name, LwmSource::Gt, seed, &extra);
         }
+        // Closed loop (first seed): the reference drivers and every headline row drive the
+        // evaluation split's clips. A latent row's GT LWM needs future boxes a closed-loop run does not have, so the
+        // starred latent rows are left out; LWM0-only* reads LWM_0, which the past gives.
+        if cfg.reproduce.closed_loop {
+            for planner in [SimPlanner::Expert, SimPlanner::GtReplay, SimPlanner::ConstantVelocity] {
+                p.sim(&format!("ref/{}", planner.name()), planner, None, seed, &[]);
+            }
+            let mut rows = vec![
+                ("none", "s0-none", LwmSource::Pred, vec![]),
+                ("lwm0-gt", "s0-lwm0", LwmSource::Gt, vec![]),
+                ("latent-pred", "s1-latent", LwmSource::Pred, vec![]),
+                ("lcdrive-pred", "s2-latent", LwmSource::Pred, vec![]),
+                ("text", "s0-text", LwmSource::Pred, text.to_vec()),
+            ];
+            if cfg.reproduce.matched_baselines {
+                rows.push(("none-matched", "s0-none-matched", LwmSource::Pred, matched.to_vec()));
+                rows.push(("lwm0-matched-gt", "s0-lwm0-matched", LwmSource::Gt, matched.to_vec()));
+            }
+            for (name, run, lwm, extra) in rows {
+                p.sim(&r(name), SimPlanner::Model, Some((&r(run), lwm)), seed, &extra);
+            }
+        }
     }
     let figures = p.out("results");
     let fig4 = figures.join("fig4");
     let lcdrive_eval = p.out(&format!("eval/seed{base}/lcdrive-pred"));
     let mut c = vec!["viz".into(), "run".into(), s(&lcdrive_eval), "--data".into(), s(&data)];
+    c.extend(["--split".into(), p.eval_split().name().into()]);
     c.extend(["--out".into(), s(&fig4), "--per-scenario".into(), cfg.reproduce.viz_per_scenario.to_string()]);
     let lcd_name = format!("eval/seed{base}/lcdrive-pred");
     p.push(
@@ -415,7 +537,19 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         s(p.out("timings.json")),
         s(p.out("eval")),
     ]);
-    let done = Done::NewerThan { out: results, inputs: p.out("eval"), also: vec![] };
+    let sims: Vec<PathBuf> = p
+        .steps
+        .iter()
+        .filter(|st| st.group == "closed loop")
+        .flat_map(|st| match &st.done {
+            Done::Files(f) => f.clone(),
+            _ => vec![],
+        })
+        .collect();
+    if !sims.is_empty() {
+        c.push(s(p.out("sim")));
+    }
+    let done = Done::NewerThan { out: results, inputs: p.out("eval"), also: sims };
     p.push("report", "report", vec![c], done, &[]);
     p.steps.last_mut().expect("pushed").refresh = true;
     Ok(p.steps)
@@ -704,5 +838,39 @@ mod tests {
         let pos = |i: usize| order.iter().position(|&o| o == i).unwrap();
         assert!(pos(s1) < pos(at("eval/seed0/none")));
         assert!(pos(at("synth")) == 0);
+    }
+
+    /// `seed_scope = "all"`: every seed after the master has its own benchmark, codebook and LWM
+    /// encoder, which its runs use; `"training"` shares the master's. The final rows are
+    /// evaluated on the test split, and the first seed's headline rows also drive closed loop.
+    #[test]
+    fn a_seed_replicates_the_benchmark_unless_told_otherwise() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("configs/demo.toml");
+        let out = Path::new("/nonexistent/demo");
+        let args = |c: &Step| c.commands.iter().flatten().cloned().collect::<Vec<String>>().join(" ");
+        for (scope, own) in [("all", true), ("training", false)] {
+            let sets = [format!("reproduce.seed_scope=\"{scope}\"")];
+            let cfg = Config::load(Some(&path), &sets).unwrap();
+            let steps = plan(&cfg, &JobArgs { config_path: &path, sets: &sets, out }).unwrap();
+            let find = |n: &str| steps.iter().find(|s| s.name == n);
+            for n in ["seed1/synth", "seed1/codebook", "seed1/lwm"] {
+                assert_eq!(find(n).is_some(), own, "{scope}: {n}");
+            }
+            let none1 = find("seed1/s0-none").unwrap();
+            assert_eq!(
+                args(none1).contains("/nonexistent/demo/seed1/data "),
+                own,
+                "{scope}: {}",
+                args(none1)
+            );
+            assert_eq!(none1.needs.contains(&"seed1/lwm".to_string()), own);
+            let none0 = find("seed0/s0-none").unwrap();
+            assert!(args(none0).contains("/nonexistent/demo/data "), "{}", args(none0));
+            let eval1 = find("eval/seed1/none").unwrap();
+            assert!(args(eval1).contains("--split test"), "{}", args(eval1));
+            assert!(find("sim/seed0/lcdrive-pred").is_some() && find("sim/seed1/none").is_none());
+            assert!(find("eval/seed1/lwm0-gt").is_some());
+        }
     }
 }

@@ -7,6 +7,7 @@ use std::process::Command;
 const SETS: &[&str] = &[
     "data.train_clips=16",
     "data.val_clips=8",
+    "data.test_clips=6",
     "lwm.pretrain.steps=4",
     "lwm.pretrain.val_every=4",
     "lwm.pretrain.checkpoint_every=4",
@@ -95,6 +96,17 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "## What the world knowledge is worth here",
         "| privileged (ego, 2 steps) | GT ego history | 2 | 0, 1 |",
         "| privileged (ego + agents, 2 steps) | GT ego + agent history | 2 | 0, 1 |",
+        // The final rows are test-split numbers.
+        "Split `test` of",
+        "**Does GT LWM₀ help the VLA?**",
+        "## Closed loop",
+        "| expert (reactive) | ",
+        "| gt-replay (log, non-reactive) |",
+        "| None |",
+        "| LWM0-only* |",
+        "| LCDrive |",
+        "Score by scenario:",
+        "Kendall's τ",
     ] {
         assert!(md.contains(row), "RESULTS.md lacks `{row}`:\n{md}");
     }
@@ -111,6 +123,14 @@ fn main_job_runs_resumes_and_reports_every_row() {
     assert!(out.join("results/efficiency.png").is_file());
     assert!(out.join("results/learning_curves.png").is_file());
     assert!(out.join("results/fig4/index.md").is_file());
+    // Both seeds of LWM0-only* are in the per-seed world-model check.
+    assert!(md.contains("\n| 0 | 2 |") && md.contains("\n| 1 | 2 |"), "{md}");
+    for sim in ["ref/expert", "ref/constant-velocity", "seed0/none", "seed0/lcdrive-pred"] {
+        let f = out.join(format!("sim/{sim}/closed_loop.json"));
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+        assert_eq!(v["split"], "test", "{}", f.display());
+        assert_eq!(v["clips"].as_array().unwrap().len(), 6, "{}", f.display());
+    }
 
     // A rerun skips every step.
     let second = statuses(&job(&out));

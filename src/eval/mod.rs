@@ -26,12 +26,27 @@ use anyhow::{bail, Context, Result};
 /// Every `eval.json` under `paths` (files are taken as given, directories searched recursively),
 /// sorted.
 pub fn find_eval_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
-    fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
+    find_named(paths, EVAL_FILE, CLOSED_LOOP_FILE)
+}
+
+/// What `lcdrive eval` and `lcdrive sim` write.
+pub const EVAL_FILE: &str = "eval.json";
+pub const CLOSED_LOOP_FILE: &str = "closed_loop.json";
+
+/// The closed_loop.json files among `paths` (files, or directories searched recursively).
+pub fn find_closed_loop_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    find_named(paths, CLOSED_LOOP_FILE, EVAL_FILE)
+}
+
+/// Files named `name` under the directories of `paths`, and the files of `paths` themselves
+/// unless they are named `other` (the other kind of result).
+fn find_named(paths: &[PathBuf], name: &str, other: &str) -> Result<Vec<PathBuf>> {
+    fn walk(dir: &Path, name: &str, out: &mut Vec<PathBuf>) -> Result<()> {
         for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
             let p = e?.path();
             if p.is_dir() {
-                walk(&p, out)?;
-            } else if p.file_name().is_some_and(|n| n == "eval.json") {
+                walk(&p, name, out)?;
+            } else if p.file_name().is_some_and(|n| n == name) {
                 out.push(p);
             }
         }
@@ -40,9 +55,11 @@ pub fn find_eval_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in paths {
         if p.is_dir() {
-            walk(p, &mut out)?;
+            walk(p, name, &mut out)?;
         } else if p.is_file() {
-            out.push(p.clone());
+            if p.file_name().is_none_or(|n| n != other) {
+                out.push(p.clone());
+            }
         } else {
             bail!("{}: no such file or directory", p.display());
         }

@@ -125,6 +125,21 @@ pub fn contrast(terms: &[(&Row, f64)], metric: fn(&ClipMetrics) -> f64, seed: u6
     Some(Interval { estimate, lo: q(0.025), hi: q(0.975) })
 }
 
+/// The mean of one set of per-clip values with its interval (clips drawn with replacement).
+pub fn mean(values: &[f64], seed: u64) -> Option<Interval> {
+    let n = values.len();
+    if n == 0 {
+        return None;
+    }
+    let estimate = values.iter().sum::<f64>() / n as f64;
+    let mut rng = crate::rng::rng_for(seed, "bootstrap", 0);
+    let mut reps: Vec<f64> =
+        (0..REPS).map(|_| (0..n).map(|_| values[rng.random_range(0..n)]).sum::<f64>() / n as f64).collect();
+    reps.sort_by(f64::total_cmp);
+    let q = |p: f64| reps[((p * REPS as f64) as usize).min(REPS - 1)];
+    Some(Interval { estimate, lo: q(0.025), hi: q(0.975) })
+}
+
 /// A row's mean ADE with its interval.
 pub fn ade(row: &Row) -> Option<Interval> {
     contrast(&[(row, 1.0)], |c| c.ade, 0)

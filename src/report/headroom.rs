@@ -213,5 +213,102 @@ pub fn markdown(res: &Results) -> String {
             );
         }
     }
+    s.push('\n');
+    s.push_str(&lwm0_check_markdown(res));
+    s
+}
+
+/// The gain LWM0-only* must show over None on the interactive clips, per training seed.
+pub const LWM0_TARGET: f64 = 0.10;
+/// ... by more than this many bootstrap standard errors of the paired difference.
+pub const LWM0_SE: f64 = 3.0;
+
+/// LWM0-only* (GT LWM₀) against None at the same training steps, on one seed's interactive clips.
+#[derive(Debug, Clone)]
+pub struct Lwm0Check {
+    pub seed: u64,
+    pub steps: u64,
+    /// ADE(LWM0-only*) − ADE(None), paired over the interactive clips.
+    pub diff: Interval,
+    /// 1 − ADE(LWM0-only*) / ADE(None).
+    pub relative: f64,
+    /// The difference in bootstrap standard errors ((hi − lo) / 3.92 for a 95 % interval).
+    pub z: f64,
+    pub met: bool,
+}
+
+fn steps_of(r: &Row) -> Option<u64> {
+    match r.kind {
+        RowKind::Model { steps, .. } => Some(steps),
+        _ => None,
+    }
+}
+
+/// One [`Lwm0Check`] per seed that both None and LWM0-only* were evaluated for, at equal steps.
+pub fn lwm0_check(res: &Results) -> Vec<Lwm0Check> {
+    let (Some(none), Some(star)) = (res.table1(Table1Row::None), res.table1(Table1Row::Lwm0Star)) else {
+        return vec![];
+    };
+    if steps_of(none) != steps_of(star) {
+        return vec![];
+    }
+    let (none, star) = (interactive_row(none), interactive_row(star));
+    let mut out = Vec::new();
+    for m in &none.members {
+        let seed = m.run_seed();
+        let pick = |r: &Row| Row {
+            kind: r.kind.clone(),
+            members: r.members.iter().filter(|x| x.run_seed() == seed).cloned().collect(),
+        };
+        let (n, l) = (pick(&none), pick(&star));
+        if l.members.is_empty() || !has_clips(&n) || !has_clips(&l) {
+            continue;
+        }
+        let (Some(diff), Some(an), Some(al)) =
+            (bootstrap::ade_difference(&l, &n), bootstrap::ade(&n), bootstrap::ade(&l))
+        else {
+            continue;
+        };
+        let se = (diff.hi - diff.lo) / 3.92;
+        let z = if se > 0.0 { -diff.estimate / se } else { 0.0 };
+        let relative = 1.0 - al.estimate / an.estimate;
+        out.push(Lwm0Check {
+            seed,
+            steps: steps_of(&n).unwrap_or(0),
+            diff,
+            relative,
+            z,
+            met: relative >= LWM0_TARGET && z > LWM0_SE,
+        });
+    }
+    out
+}
+
+fn lwm0_check_markdown(res: &Results) -> String {
+    let cs = lwm0_check(res);
+    if cs.is_empty() {
+        return "LWM0-only* vs None: not evaluated (both rows, at equal training steps and a common seed, are \
+                needed).\n"
+            .into();
+    }
+    let mut s = format!(
+        "**Does GT LWM₀ help the VLA?** LWM0-only* against None, same training steps, per training seed, on \
+         the interactive clips (target: ≥ {:.0} % lower ADE and a paired difference beyond {:.0} bootstrap \
+         standard errors):\n\n| seed | steps | ADE(LWM0-only*) − ADE(None) [95 %] | gain | z | target |\n|---|---|---|---|---|---|\n",
+        100.0 * LWM0_TARGET,
+        LWM0_SE
+    );
+    for c in &cs {
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} m | {:.1} % | {:.1} | {} |",
+            c.seed,
+            c.steps,
+            c.diff.fmt_signed(3),
+            100.0 * c.relative,
+            c.z,
+            if c.met { "met" } else { "not met" }
+        );
+    }
     s
 }

@@ -494,6 +494,7 @@ pub fn results_md(
     figures: &[(&str, PathBuf)],
     curves: Option<&(PathBuf, String)>,
     timings: Option<&Timings>,
+    closed: &[super::closed_loop::Driven],
 ) -> Result<String> {
     let root = a.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let rel = |p: &Path| p.strip_prefix(root).unwrap_or(p).display().to_string();
@@ -516,6 +517,20 @@ pub fn results_md(
             m.eval.overall.clips,
             m.eval.samples
         );
+        let mut datasets: Vec<String> =
+            res.rows.iter().flat_map(|r| &r.members).map(|m| relative_to(&m.data, root)).collect();
+        datasets.sort();
+        datasets.dedup();
+        if datasets.len() > 1 {
+            let _ = writeln!(
+                s,
+                "The seeds are whole replicates: {} benchmarks ({}), each with its own codebook and LWM \
+                 encoder; a row's seeds are evaluated on their own benchmark's split, and intervals draw \
+                 clips within each seed.\n",
+                datasets.len(),
+                datasets.iter().map(|d| format!("`{d}`")).collect::<Vec<_>>().join(", ")
+            );
+        }
         let _ = writeln!(
             s,
             "{}. `*`: GT LWM tokens \
@@ -565,6 +580,8 @@ pub fn results_md(
     s.push_str(&references(res));
     s.push_str("\n## What the world knowledge is worth here\n\n");
     s.push_str(&super::headroom::markdown(res));
+    s.push_str("\n## Closed loop\n\n");
+    s.push_str(&super::closed_loop::markdown(closed, root));
     s.push_str("\n## Table 2 — ADE by scenario\n\n");
     s.push_str(&table2(res));
     s.push_str("\n## Reasoning analysis (App. B)\n\n");

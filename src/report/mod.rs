@@ -9,6 +9,7 @@
 //! become that row's seeds and are reported as mean ± s.d.
 pub mod bootstrap;
 pub mod claims;
+pub mod closed_loop;
 pub mod curves;
 pub mod headroom;
 pub mod input;
@@ -386,10 +387,11 @@ pub fn run(a: &ReportArgs) -> Result<String> {
     }
     let timings = a.timings.filter(|p| p.exists()).map(crate::report::input::Timings::read).transpose()?;
     let curves = curves::write(&res, a.figures)?;
+    let driven = closed_loop::read(&crate::eval::find_closed_loop_files(a.inputs)?, &res)?;
     if let Some((p, _)) = &curves {
         figures_written.push(p.clone());
     }
-    let md = markdown::results_md(&res, a, &figures, curves.as_ref(), timings.as_ref())?;
+    let md = markdown::results_md(&res, a, &figures, curves.as_ref(), timings.as_ref(), &driven)?;
     crate::fsutil::atomic_write(a.out, md.as_bytes())?;
     let claims = claims::check(&res);
     let mut s = format!(
@@ -407,6 +409,20 @@ pub fn run(a: &ReportArgs) -> Result<String> {
     }
     for h in headroom::check(&res) {
         s.push_str(&format!("headroom: {}\n", h.summary()));
+    }
+    for c in headroom::lwm0_check(&res) {
+        s.push_str(&format!(
+            "lwm0* vs none, seed {} ({} steps), interactive: {} m, {:.1} % better, z {:.1} — {}\n",
+            c.seed,
+            c.steps,
+            c.diff.fmt_signed(3),
+            100.0 * c.relative,
+            c.z,
+            if c.met { "met" } else { "not met" }
+        ));
+    }
+    for d in &driven {
+        s.push_str(&format!("closed loop: {} score {}\n", d.label, d.score.fmt(3)));
     }
     Ok(s)
 }
