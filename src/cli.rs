@@ -395,6 +395,25 @@ pub enum VizCommand {
         #[arg(long, default_value_t = 2)]
         per_scenario: usize,
     },
+    /// A closed-loop rollout (`lcdrive sim`) as a BEV strip per clip: where the ego drove, the
+    /// plan it followed at each instant and the road users' reactions, for a few clips per
+    /// scenario.
+    Sim {
+        /// A closed_loop.json, or a directory of them (shards of one run).
+        sim: PathBuf,
+        /// Dataset directory the run drove (default: the one closed_loop.json names).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Output directory (PNGs and index.md).
+        #[arg(long)]
+        out: PathBuf,
+        /// Clips per scenario category.
+        #[arg(long, default_value_t = 2)]
+        per_scenario: usize,
+        /// Instants per strip, spread evenly from t0 to the end of the run.
+        #[arg(long, default_value_t = 5)]
+        panels: usize,
+    },
 }
 
 /// `--planner`, `--run`, `--predictions`, `--lwm` and `--codebook` of `lcdrive eval` as one typed
@@ -446,6 +465,10 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Viz(VizCommand::Run { eval, data, split, out, per_scenario }) => {
             print!("{}", crate::viz::viz_run(&eval, &data, split, &out, per_scenario)?);
+            Ok(())
+        }
+        Command::Viz(VizCommand::Sim { sim, data, out, per_scenario, panels }) => {
+            print!("{}", crate::viz::viz_sim(&sim, data.as_deref(), &out, per_scenario, panels)?);
             Ok(())
         }
         Command::Codebook(CodebookCommand::Fit { cfg, data, out, export_points }) => {

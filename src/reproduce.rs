@@ -525,6 +525,22 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         &[&lcd_name],
     );
     p.steps.last_mut().expect("pushed").refresh = true;
+    let lcdrive_sim = p.out(&format!("sim/seed{base}/lcdrive-pred"));
+    if cfg.reproduce.closed_loop {
+        let rollouts = figures.join("closed-loop");
+        let mut c = vec!["viz".into(), "sim".into(), s(&lcdrive_sim), "--data".into(), s(&data)];
+        c.extend([
+            "--out".into(),
+            s(&rollouts),
+            "--per-scenario".into(),
+            cfg.reproduce.viz_per_scenario.to_string(),
+        ]);
+        let needs = format!("sim/seed{base}/lcdrive-pred");
+        let also = vec![lcdrive_sim.join("closed_loop.json")];
+        let done = Done::NewerThan { out: rollouts.join("index.md"), inputs: lcdrive_sim, also };
+        p.push("viz-closed-loop", "report", vec![c], done, &[&needs]);
+        p.steps.last_mut().expect("pushed").refresh = true;
+    }
     let results = p.out("RESULTS.md");
     let mut c = vec!["report".into()];
     c.extend(p.cfg_args(None, &[]));

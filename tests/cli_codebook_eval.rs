@@ -73,9 +73,13 @@ fn fit_then_eval_every_baseline() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("'oracle'"), "{err}");
     assert!(err.contains("gt, codebook-gt, constant-velocity, model"), "the choices are listed: {err}");
+    let o = lcdrive(&["eval", "--data", d, "--split", "holdout", "--planner", "gt", "--out", "/tmp/x"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("'holdout'") && err.contains("train, val, test"), "{err}");
+    // A dataset written without a test split says so, with the splits it has.
     let o = lcdrive(&["eval", "--data", d, "--split", "test", "--planner", "gt", "--out", "/tmp/x"]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("'test'") && err.contains("train, val"), "{err}");
+    assert!(!o.status.success() && err.contains("no split `test` (has: train, val)"), "{err}");
     let o = lcdrive(&["eval", "--data", d, "--planner", "gt", "--run", d, "--out", "/tmp/x"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("--run is for --planner model (got --planner gt)"), "{err}");

@@ -5,7 +5,9 @@ use std::path::Path;
 use std::process::Command;
 
 use lcdrive::config::{Config, LwmSource};
-use lcdrive::eval::closed_loop::{run, ClosedLoopFile, SimArgs, SimPlanner};
+use lcdrive::data::clip::T0;
+use lcdrive::eval::closed_loop::{run, ClosedLoopFile, SimArgs, SimPlanner, SNAPSHOT_RANGE_M};
+use lcdrive::geometry::OrientedBox;
 use lcdrive::model::sequence::Variant;
 use lcdrive::train::stages::{run_grpo, run_sft, GrpoArgs, SftArgs};
 
@@ -120,6 +122,44 @@ fn every_row_drives_closed_loop_and_rows_do_not_depend_on_batching() {
     let ex = sim(&cfg, SimPlanner::Expert, None, "ex").unwrap();
     assert_eq!((ex.eval.overall.nc, ex.eval.overall.ep), (1.0, 1.0));
     assert_eq!(ex.eval.planner, "expert");
+    // The road users' snapshots: the expert reproduces the clip, so every stored agent is where
+    // the clip's log has it at every snapshot (t0 … t0 + 6.4 s, every replan instant).
+    let val = lcdrive::data::Dataset::open(&data).unwrap().load_split("val").unwrap();
+    let mut compared = 0;
+    for run in &ex.eval.clips {
+        assert_eq!(run.snapshots, (0..=60).step_by(5).chain([64]).collect::<Vec<usize>>());
+        let clip = val.iter().find(|c| c.id == run.id).unwrap();
+        let snaps: Vec<Vec<[f64; 3]>> =
+            run.agents.iter().map(|a| serde_json::from_value(a.poses.clone()).unwrap()).collect();
+        for a in &clip.agents {
+            let Some(b0) = a.box_at(T0) else { continue };
+            let near = |p: &[f64; 3], b: &OrientedBox| (p[0] - b.cx).hypot(p[1] - b.cy);
+            let Some(m) = snaps.iter().find(|s| near(&s[0], &b0) < 0.01) else {
+                assert!(
+                    b0.cx.hypot(b0.cy) > SNAPSHOT_RANGE_M - 0.01,
+                    "{}: agent at t0 ({:.2}, {:.2}) not in the snapshots",
+                    run.id,
+                    b0.cx,
+                    b0.cy
+                );
+                continue;
+            };
+            for (j, &k) in run.snapshots.iter().enumerate() {
+                if let Some(b) = a.box_at(T0 + k) {
+                    assert!(
+                        near(&m[j], &b) < 0.01,
+                        "{}: t0 + {k}: {:?} vs ({}, {})",
+                        run.id,
+                        m[j],
+                        b.cx,
+                        b.cy
+                    );
+                    compared += 1;
+                }
+            }
+        }
+    }
+    assert!(compared > 50, "{compared} agent boxes compared");
 
     // The binary: `lcdrive sim` writes closed_loop.json; the same seed gives the same file.
     let bin = |out: &str| {
@@ -139,4 +179,34 @@ fn every_row_drives_closed_loop_and_rows_do_not_depend_on_batching() {
     let cv = read(&root.join("cv1"));
     assert_eq!(cv.eval.planner, "constant-velocity");
     assert!(cv.eval.overall.score < ex.eval.overall.score || cv.eval.overall.clips < 5);
+
+    // `lcdrive viz sim`: one BEV strip per scenario of LCDrive's rollouts, and an index.
+    let lcd = sim(&cfg, SimPlanner::Model, Some((&lcdrive_run, LwmSource::Pred)), "lcd").unwrap();
+    let pics = root.join("rollouts");
+    let st = Command::new(env!("CARGO_BIN_EXE_lcdrive"))
+        .args(["viz", "sim", "--per-scenario", "1", "--panels", "4", "--out"])
+        .arg(&pics)
+        .arg(root.join("lcd"))
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let mut scenarios: Vec<&str> = lcd.eval.clips.iter().map(|c| c.scenario.as_str()).collect();
+    scenarios.sort();
+    scenarios.dedup();
+    let index = std::fs::read_to_string(pics.join("index.md")).unwrap();
+    let shown: Vec<&str> = index.lines().filter(|l| l.starts_with("- ")).collect();
+    assert_eq!(shown.len(), scenarios.len(), "{index}");
+    for line in shown {
+        let name = line.rsplit_once('(').unwrap().1.trim_end_matches(')');
+        let png = lcdrive::viz::decode_png(&std::fs::read(pics.join(name)).unwrap()).unwrap();
+        assert_eq!(png.0, 4 * (260 + 4) + 4, "{name}: four panels side by side");
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_lcdrive"))
+        .args(["viz", "sim", "--out"])
+        .arg(root.join("x"))
+        .arg(root.join("s0-none"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no closed_loop.json"), "{err}");
 }

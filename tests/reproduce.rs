@@ -92,6 +92,7 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "](results/efficiency.png)",
         "## Learning curves",
         "](results/learning_curves.png)",
+        "closed-loop rollouts, a few clips per scenario: [results/closed-loop/index.md](results/closed-loop/index.md)",
         "| Latent CoT | 4 |",
         "## What the world knowledge is worth here",
         "| privileged (ego, 2 steps) | GT ego history | 2 | 0, 1 |",
@@ -123,6 +124,11 @@ fn main_job_runs_resumes_and_reports_every_row() {
     assert!(out.join("results/efficiency.png").is_file());
     assert!(out.join("results/learning_curves.png").is_file());
     assert!(out.join("results/fig4/index.md").is_file());
+    let rollouts = std::fs::read_to_string(out.join("results/closed-loop/index.md")).unwrap();
+    assert!(
+        rollouts.starts_with("# Closed loop, latent + RL (pred LWM):") && rollouts.contains(".png)"),
+        "{rollouts}"
+    );
     // Both seeds of LWM0-only* are in the per-seed world-model check.
     assert!(md.contains("\n| 0 | 2 |") && md.contains("\n| 1 | 2 |"), "{md}");
     for sim in ["ref/expert", "ref/constant-velocity", "seed0/none", "seed0/lcdrive-pred"] {
@@ -139,7 +145,7 @@ fn main_job_runs_resumes_and_reports_every_row() {
     // A lost artefact is rebuilt alone; the pictures and the report follow it.
     std::fs::remove_file(out.join("eval/seed1/none/shard0/eval.json")).unwrap();
     let third = statuses(&job(&out));
-    assert_eq!(ran(&third), ["eval/seed1/none", "viz", "report"]);
+    assert_eq!(ran(&third), ["eval/seed1/none", "viz", "viz-closed-loop", "report"]);
     let timings: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("timings.json")).unwrap()).unwrap();
     assert_eq!(timings["steps"].as_array().unwrap().len(), first.len());

@@ -582,6 +582,14 @@ pub fn results_md(
     s.push_str(&super::headroom::markdown(res));
     s.push_str("\n## Closed loop\n\n");
     s.push_str(&super::closed_loop::markdown(closed, root));
+    for (dir, what) in
+        [("fig4", "Fig. 4 (open loop, LCDrive)"), ("closed-loop", "LCDrive's closed-loop rollouts")]
+    {
+        let index = a.figures.join(dir).join("index.md");
+        if index.exists() {
+            let _ = writeln!(s, "\n{what}, a few clips per scenario: [{}]({}).", rel(&index), rel(&index));
+        }
+    }
     s.push_str("\n## Table 2 — ADE by scenario\n\n");
     s.push_str(&table2(res));
     s.push_str("\n## Reasoning analysis (App. B)\n\n");

@@ -19,7 +19,7 @@ pub const ROAD: [u8; 3] = [196, 197, 202];
 pub const EGO: [u8; 3] = [0, 128, 120];
 pub const EGO_HISTORY: [u8; 3] = [70, 70, 80];
 pub const GT_FUTURE: [u8; 3] = [20, 160, 50];
-const INK: [u8; 3] = [30, 30, 34];
+pub(super) const INK: [u8; 3] = [30, 30, 34];
 
 pub fn class_color(c: AgentClass) -> [u8; 3] {
     match c {
@@ -32,7 +32,7 @@ pub fn class_color(c: AgentClass) -> [u8; 3] {
     }
 }
 
-fn faded(c: [u8; 3], t: f32) -> [u8; 3] {
+pub(super) fn faded(c: [u8; 3], t: f32) -> [u8; 3] {
     c.map(|x| (x as f32 + (255.0 - x as f32) * t).round() as u8)
 }
 
@@ -72,18 +72,18 @@ impl BevFrame {
     }
 }
 
-fn box_px(f: &BevFrame, b: &OrientedBox) -> Vec<(f64, f64)> {
+pub(super) fn box_px(f: &BevFrame, b: &OrientedBox) -> Vec<(f64, f64)> {
     b.corners().iter().map(|&(x, y)| f.to_px(x, y)).collect()
 }
 
-fn outline(c: &mut Canvas, pts: &[(f64, f64)], width: f64, color: [u8; 3]) {
+pub(super) fn outline(c: &mut Canvas, pts: &[(f64, f64)], width: f64, color: [u8; 3]) {
     let mut closed = pts.to_vec();
     closed.push(pts[0]);
     c.polyline(&closed, width, color);
 }
 
 /// A filled box with a dark outline and a heading tick from the centre to the front.
-fn draw_box(c: &mut Canvas, f: &BevFrame, b: &OrientedBox, fill: [u8; 3]) {
+pub(super) fn draw_box(c: &mut Canvas, f: &BevFrame, b: &OrientedBox, fill: [u8; 3]) {
     let pts = box_px(f, b);
     c.fill_polygon(std::slice::from_ref(&pts), fill, 1.0);
     outline(c, &pts, 1.0, INK);
@@ -152,8 +152,17 @@ pub fn bev_plot(clip: &Clip, overlays: &[Trajectory], w: usize, h: usize) -> (Ca
 
 /// Legend (top-left) and a 10 m scale bar (bottom-left).
 fn legend(c: &mut Canvas, f: &BevFrame, overlays: &[Trajectory]) {
-    let mut entries: Vec<(&str, [u8; 3])> =
-        vec![("ego", EGO), ("history", EGO_HISTORY), ("gt future (1 s dots)", GT_FUTURE)];
+    let entries = vec![("ego", EGO), ("history", EGO_HISTORY), ("gt future (1 s dots)", GT_FUTURE)];
+    legend_with(c, f, entries, overlays);
+}
+
+/// [`legend`] with its own fixed entries first.
+pub(super) fn legend_with<'a>(
+    c: &mut Canvas,
+    f: &BevFrame,
+    mut entries: Vec<(&'a str, [u8; 3])>,
+    overlays: &'a [Trajectory],
+) {
     // Unlabelled overlays (e.g. the other samples of one labelled group) get no entry of their own.
     entries.extend(overlays.iter().filter(|o| !o.label.is_empty()).map(|o| (o.label.as_str(), o.color)));
     let wmax = entries.iter().map(|e| text_width(e.0, 1)).max().unwrap_or(0);

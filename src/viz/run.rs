@@ -32,7 +32,7 @@ struct Shown {
     proposals: Vec<Vec<Vec<Pose2>>>,
 }
 
-fn poses(v: &serde_json::Value) -> Option<Vec<Pose2>> {
+pub(super) fn poses(v: &serde_json::Value) -> Option<Vec<Pose2>> {
     v.as_array()?
         .iter()
         .map(|p| {
@@ -104,7 +104,7 @@ fn overlays(r: &Shown) -> Vec<Trajectory> {
     o
 }
 
-fn slug(s: &str) -> String {
+pub(super) fn slug(s: &str) -> String {
     let mut out: String =
         s.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect();
     while out.contains("--") {

@@ -34,7 +34,7 @@ use super::evaluate::ShardSpec;
 use super::model::{poses_json, ModelPlanner, ModelRow};
 use super::planner::{ConstantVelocity, Planner};
 use crate::config::{ClosedLoopConfig, Config, LwmSource};
-use crate::data::clip::{Clip, DT, FUT, HIST, T0};
+use crate::data::clip::{AgentClass, Clip, DT, FUT, HIST, T0};
 use crate::data::Split;
 use crate::geometry::Pose2;
 use crate::model::sequence::Variant;
@@ -115,6 +115,26 @@ pub struct ClipRun {
     pub ego: serde_json::Value,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub replans: Vec<Replan>,
+    /// The 10 Hz steps (0 = t0) at which `agents` holds the road users' boxes: every replan
+    /// instant and the last step.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub snapshots: Vec<usize>,
+    /// The road users that came within [`SNAPSHOT_RANGE_M`] of the ego, as they moved in this
+    /// run (they react to the ego, so they differ from the clip's logged future).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<AgentRun>,
+}
+
+/// How close (m) a road user must come to the ego at a snapshot to be kept in [`ClipRun::agents`].
+pub const SNAPSHOT_RANGE_M: f64 = 60.0;
+
+/// One road user's closed-loop box centre poses in rig(t0), at [`ClipRun::snapshots`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentRun {
+    pub class: AgentClass,
+    pub length: f64,
+    pub width: f64,
+    pub poses: serde_json::Value,
 }
 
 /// One clip's world while it runs.
@@ -241,9 +261,34 @@ impl<'c> Run<'c> {
         }
     }
 
-    fn finish(self, th: &Thresholds) -> ClipRun {
+    fn finish(self, th: &Thresholds, interval: usize) -> ClipRun {
         let t0 = self.frames[T0].ego.inverse();
         let run = &self.frames[T0 + 1..];
+        let mut snapshots: Vec<usize> = (0..=run.len()).step_by(interval).collect();
+        if snapshots.last() != Some(&run.len()) {
+            snapshots.push(run.len());
+        }
+        let at = |k: usize| &self.frames[T0 + k];
+        let agents = self
+            .world
+            .agents
+            .iter()
+            .enumerate()
+            .filter(|&(i, _)| {
+                snapshots.iter().any(|&k| {
+                    let (a, e) = (at(k).agents[i].0, at(k).ego);
+                    (a.x - e.x).hypot(a.y - e.y) < SNAPSHOT_RANGE_M
+                })
+            })
+            .map(|(i, a)| AgentRun {
+                class: a.class,
+                length: a.length,
+                width: a.width,
+                poses: poses_json(
+                    &snapshots.iter().map(|&k| t0.compose(&at(k).agents[i].0)).collect::<Vec<_>>(),
+                ),
+            })
+            .collect();
         let scores = metrics::score(
             &Trace {
                 road: &self.world.road,
@@ -265,6 +310,8 @@ impl<'c> Run<'c> {
             track_residual_m: self.tracker.max_residual,
             ego: poses_json(&run.iter().map(|f| t0.compose(&f.ego)).collect::<Vec<_>>()),
             replans: self.replans,
+            snapshots,
+            agents,
         }
     }
 }
@@ -409,7 +456,7 @@ pub fn simulate_timed(
             pb.inc(runs.len() as u64);
         }
         let t = clock();
-        out.extend(runs.into_par_iter().map(|r| r.finish(&th)).collect::<Vec<_>>());
+        out.extend(runs.into_par_iter().map(|r| r.finish(&th, interval)).collect::<Vec<_>>());
         tm.score_s += t.elapsed().as_secs_f64();
     }
     pb.finish_and_clear();
