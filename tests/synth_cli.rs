@@ -40,13 +40,18 @@ fn synth_then_inspect_and_determinism() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     println!("{text}");
-    assert!(text.contains("split train: 48 clips") && text.contains("split val: 16 clips"), "{text}");
+    assert!(
+        text.contains("split train: 48 clips")
+            && text.contains("split val: 16 clips")
+            && text.contains("split test: 16 clips"),
+        "{text}"
+    );
     assert!(text.contains("all validated") && text.contains("General Driving"), "{text}");
     // The agent-dependence table of each split, as the manifest records it.
-    assert_eq!(text.matches("agent dependence (expert ADE").count(), 2, "{text}");
+    assert_eq!(text.matches("agent dependence (expert ADE").count(), 3, "{text}");
     assert!(text.contains("interactive: > 1 m"), "{text}");
     let overall: Vec<&str> = text.lines().filter(|l| l.trim_start().starts_with("Overall")).collect();
-    assert_eq!(overall.len(), 2, "{text}");
+    assert_eq!(overall.len(), 3, "{text}");
     assert!(
         overall[0].split_whitespace().nth(1) == Some("48")
             && overall[1].split_whitespace().nth(1) == Some("16"),

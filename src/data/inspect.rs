@@ -27,7 +27,11 @@ pub fn inspect(dir: &Path, limits: &DataLimits, threshold_m: f64) -> Result<Stri
         m.seed
     )?;
     writeln!(out, "cameras: {}", m.camera_names.join(", "))?;
-    for (split, info) in &m.splits {
+    // train, val, test first (in that order), then any other split a converter wrote.
+    let rank = |name: &str| ["train", "val", "test"].iter().position(|s| *s == name).unwrap_or(3);
+    let mut splits: Vec<_> = m.splits.iter().collect();
+    splits.sort_by_key(|(name, _)| rank(name));
+    for (split, info) in splits {
         let clips = ds.load_split(split)?;
         let mut per: BTreeMap<usize, usize> = BTreeMap::new();
         let (mut agents, mut with_map, mut with_cam, mut with_text) = (0usize, 0usize, 0usize, 0usize);
