@@ -36,6 +36,35 @@ impl Verdict {
         }
     }
 
+    /// The verdict on "`d` is positive".
+    fn positive(d: &Interval) -> Self {
+        Self::negative(&Interval { estimate: -d.estimate, lo: -d.hi, hi: -d.lo })
+    }
+
+    /// The verdict on "the two are on par": the difference's interval lies inside ±`band`
+    /// (holds), outside it (fails), or straddles its edge (inconclusive).
+    fn on_par(d: &Interval, band: f64) -> Self {
+        if d.lo > -band && d.hi < band {
+            Verdict::Holds
+        } else if d.lo >= band || d.hi <= -band {
+            Verdict::Fails
+        } else {
+            Verdict::Inconclusive
+        }
+    }
+
+    /// The verdict on "no gain": the gain (a negative difference) is smaller than `band` for
+    /// certain (holds), larger for certain (fails), or either (inconclusive).
+    fn no_gain(d: &Interval, band: f64) -> Self {
+        if d.lo > -band {
+            Verdict::Holds
+        } else if d.hi <= -band {
+            Verdict::Fails
+        } else {
+            Verdict::Inconclusive
+        }
+    }
+
     /// Several differences claimed together: all hold → holds, any fails → fails.
     fn all(vs: impl IntoIterator<Item = Verdict>) -> Self {
         let vs: Vec<Verdict> = vs.into_iter().collect();
@@ -116,7 +145,7 @@ fn less(res: &Results, a: Table1Row, b: Table1Row, claim: &'static str, paper: &
 
 fn rl_gain(res: &Results) -> Claim {
     let claim = "RL helps Latent CoT more than it helps the LWM0-only baseline";
-    let paper = "Table 1: Latent CoT* 1.268 → 1.197 with RL (−0.071); LWM0-only* 1.393 → 1.397 (+0.004)";
+    let paper = "§4.2: “Note that RL is beneficial only when the model conducts reasoning” (Latent CoT* 1.268 → 1.197 with RL, −0.071; LWM0-only* 1.393 → 1.397, +0.004)";
     let (Some(l0), Some(l0rl)) = (res.table1(Table1Row::Lwm0Star), res.table1(Table1Row::Lwm0StarRl)) else {
         return not_evaluated(
             claim,
@@ -191,7 +220,7 @@ fn kb(r: &Row) -> (usize, usize) {
 
 fn deeper(res: &Results) -> Claim {
     let claim = "Deeper reasoning (larger K) lowers ADE";
-    let paper = "App. C, Fig. 6: ADE falls as (K, B) grows, most from K = 1, 2 to K = 3–5 (GT LWM, no RL)";
+    let paper = "App. C, Fig. 6: “As we increase (K, B), performance improves smoothly … The largest gains are obtained when moving from shallow reasoning (e.g., K = 1, 2) to larger reasoning depth (K = 3–5)” (GT LWM, no RL)";
     let b = res.main_kb.1;
     let pts: Vec<&Row> = res.sweep().into_iter().filter(|r| kb(r).1 == b).collect();
     if pts.len() < 2 {
@@ -229,7 +258,7 @@ fn deeper(res: &Results) -> Claim {
 
 fn wider(res: &Results) -> Claim {
     let claim = "Wider reasoning (more branches B at the same K) lowers ADE";
-    let paper = "App. C: (K, B) = (5, 2) beats (5, 1)";
+    let paper = "App. C: “Models with multiple branches (e.g., K = 5, B = 2) outperform the one with the same depth but fewer branches (e.g., K = 5, B = 1)”";
     let sweep = res.sweep();
     let mut pairs = Vec::new();
     for a in &sweep {
@@ -267,7 +296,7 @@ fn wider(res: &Results) -> Claim {
 
 fn any_reasoning_beats_baseline(res: &Results) -> Claim {
     let claim = "Every latent-CoT budget beats the non-reasoning LWM0-only* baseline";
-    let paper = "App. C: even (K, B) = (1, 2) with 24 tokens clearly reduces ADE";
+    let paper = "App. C: “Introducing even a minimal amount of latent reasoning (e.g., K = 1, B = 2 with 24 tokens) produces a clear reduction in ADE”";
     let base_row = baseline(res, Table1Row::Lwm0StarMatched, Table1Row::Lwm0Star);
     let (Some(base), sweep) = (res.table1(base_row), res.sweep()) else {
         return Claim {
@@ -308,7 +337,7 @@ fn any_reasoning_beats_baseline(res: &Results) -> Claim {
 
 fn final_beats_proposals(res: &Results) -> Claim {
     let claim = "The final action beats the proposals (Final-Action Quality < Reasoning Quality)";
-    let paper = "App. B, Table 3: 0.784 < 0.976 without RL, 0.749 < 0.961 with RL (GT LWM)";
+    let paper = "App. B: “the final action lies closer to one of the reasoning proposals than either proposal lies to the ground truth” (Table 3: Final-Action 0.784 < Quality 0.976 without RL, 0.749 < 0.961 with RL; GT LWM)";
     let rows: Vec<(Table1Row, &Row)> =
         [Table1Row::LatentStar, Table1Row::LatentStarRl, Table1Row::Latent, Table1Row::LcDrive]
             .into_iter()
@@ -350,6 +379,87 @@ fn final_beats_proposals(res: &Results) -> Claim {
     Claim { claim, paper, verdict: Verdict::all(verdicts), evidence: ev.join("; ") }
 }
 
+/// A per-clip metric a claim compares, by name.
+type Metric = (&'static str, fn(&crate::eval::ClipMetrics) -> f64);
+
+const ADE: Metric = ("ADE", |c| c.ade);
+const OFFROAD_2_5: Metric = ("OffRoad₂.₅ (%)", |c| 100.0 * c.offroad_2_5.unwrap_or(0.0));
+const OFFROAD_5_0: Metric = ("OffRoad₅.₀ (%)", |c| 100.0 * c.offroad_5_0.unwrap_or(0.0));
+const COLL_5_0: Metric = ("Coll₅.₀ (%)", |c| 100.0 * c.coll_5_0);
+const QUALITY: Metric = ("Reasoning Quality", |c| c.reasoning.as_ref().map_or(0.0, |r| r.quality));
+const ALIGNMENT: Metric =
+    ("Reasoning-Action Alignment", |c| c.reasoning.as_ref().map_or(0.0, |r| r.alignment));
+const DIVERSITY: Metric =
+    ("Reasoning Diversity", |c| c.reasoning.as_ref().and_then(|r| r.diversity).unwrap_or(0.0));
+
+/// How close two ADEs must be to count as "on par" / "no gain": 5 % of the reference row's.
+const PAR_BAND: f64 = 0.05;
+
+/// What a claim says about `a − b` on a metric.
+#[derive(Clone, Copy)]
+enum Direction {
+    Lower,
+    Higher,
+    /// |a − b| < PAR_BAND · metric(b).
+    OnPar,
+    /// a − b > −PAR_BAND · metric(b): `a` is not better than `b` by more than the band.
+    NoGain,
+}
+
+/// "`a` is `dir` than `b` on each of `metrics`" (all must hold), from paired intervals. A
+/// comparison of rows trained for different step counts says so first.
+fn compare(
+    res: &Results,
+    a: Table1Row,
+    b: Table1Row,
+    dir: Direction,
+    metrics: &[Metric],
+    claim: &'static str,
+    paper: &'static str,
+) -> Claim {
+    let (Some(x), Some(y)) = (res.table1(a), res.table1(b)) else {
+        return not_evaluated(claim, paper, missing(res, &[a, b]).unwrap_or_default());
+    };
+    if metrics.iter().any(|m| m.0.starts_with("Reasoning"))
+        && !x.members.iter().chain(&y.members).all(|m| m.eval.reasoning.is_some())
+    {
+        return not_evaluated(claim, paper, "a row carries no reasoning analysis");
+    }
+    let mut verdicts = Vec::new();
+    let mut ev = Vec::new();
+    if steps(x) != steps(y) {
+        ev.push(format!("**unmatched budgets** ({} vs {} training steps)", steps(x), steps(y)));
+    }
+    for &(name, f) in metrics {
+        let Some(d) = bootstrap::contrast(&[(x, 1.0), (y, -1.0)], f, 0) else {
+            return not_evaluated(claim, paper, "the rows share no clips");
+        };
+        let mean = |r: &Row| {
+            bootstrap::contrast(&[(r, 1.0)], f, 0).map(|i| i.fmt(3)).unwrap_or_else(|| "n/a".into())
+        };
+        let band = PAR_BAND * bootstrap::contrast(&[(y, 1.0)], f, 0).map_or(0.0, |i| i.estimate.abs());
+        verdicts.push(match dir {
+            Direction::Lower => Verdict::negative(&d),
+            Direction::Higher => Verdict::positive(&d),
+            Direction::OnPar => Verdict::on_par(&d, band),
+            Direction::NoGain => Verdict::no_gain(&d, band),
+        });
+        let band_note = match dir {
+            Direction::OnPar | Direction::NoGain => format!(" (band ±{band:.3})"),
+            _ => String::new(),
+        };
+        ev.push(format!(
+            "{name} {} {} vs {} {}, difference {}{band_note}",
+            a.short(),
+            mean(x),
+            b.short(),
+            mean(y),
+            d.fmt_signed(3)
+        ));
+    }
+    Claim { claim, paper, verdict: Verdict::all(verdicts), evidence: ev.join("; ") }
+}
+
 /// Every paper claim this report checks, in the order RESULTS.md lists them.
 pub fn check(res: &Results) -> Vec<Claim> {
     vec![
@@ -358,7 +468,7 @@ pub fn check(res: &Results) -> Vec<Claim> {
             Table1Row::LatentStar,
             baseline(res, Table1Row::Lwm0StarMatched, Table1Row::Lwm0Star),
             "Latent CoT* beats LWM0-only* in ADE",
-            "Table 1: 1.268 vs 1.393",
+            "§4.2: “Latent CoT* substantially outperforms simply conditioning on the history state (LWM0-only*): ADE improves from 1.393 to 1.268”",
         ),
         rl_gain(res),
         less(
@@ -366,19 +476,118 @@ pub fn check(res: &Results) -> Vec<Claim> {
             Table1Row::LcDrive,
             baseline(res, Table1Row::NoneMatched, Table1Row::None),
             "LCDrive beats None in ADE",
-            "Table 1: 1.626 vs 1.762",
+            "§4.2: “LCDrive outperforms the non-reasoning baseline by a clear margin (ADE 1.626 vs. 1.762 …)”",
         ),
         less(
             res,
             Table1Row::Latent,
             baseline(res, Table1Row::NoneMatched, Table1Row::None),
             "Latent CoT (predicted LWM, no RL) beats None in ADE",
-            "Table 1: 1.668 vs 1.762",
+            "§4.2: “the interleaved Latent CoT yields consistent gains over the non-reasoning policy” (Table 1: 1.668 vs 1.762)",
         ),
         deeper(res),
         wider(res),
         any_reasoning_beats_baseline(res),
         final_beats_proposals(res),
+        compare(
+            res,
+            Table1Row::LcDrive,
+            Table1Row::TextCot,
+            Direction::Lower,
+            &[ADE],
+            "LCDrive beats Text CoT in ADE",
+            "§4.2: “After RL, LCDrive achieves 1.626 ADE and lower risk … despite Text CoT being trained on a much larger, CoT-annotated dataset” (Text CoT 1.650)",
+        ),
+        compare(
+            res,
+            Table1Row::LcDrive,
+            Table1Row::TextCot,
+            Direction::Lower,
+            &[OFFROAD_2_5, COLL_5_0],
+            "LCDrive has lower risk than Text CoT",
+            "§4.2: “lower risk (OffRoad2.5 1.219 vs. 1.391; Coll5 0.836 vs. 0.905)”",
+        ),
+        compare(
+            res,
+            Table1Row::Latent,
+            Table1Row::TextCot,
+            Direction::OnPar,
+            &[ADE],
+            "Latent CoT without RL is on par with Text CoT (latent vs text reasoning)",
+            "§4.2: “Before RL, LCDrive (ADE 1.668) is on par with Text CoT (1.650)”",
+        ),
+        compare(
+            res,
+            Table1Row::Lwm0StarRl,
+            Table1Row::Lwm0Star,
+            Direction::NoGain,
+            &[ADE],
+            "RL gives the non-reasoning LWM0-only* no ADE gain",
+            "§4.2: “adding RL to LWM0-only* yields no gain in ADE” (1.393 → 1.397)",
+        ),
+        compare(
+            res,
+            Table1Row::Lwm0StarRl,
+            Table1Row::Lwm0Star,
+            Direction::Higher,
+            &[OFFROAD_5_0],
+            "RL worsens LWM0-only*'s OffRoad₅.₀",
+            "§4.2: “… and worsens OffRoad5” (3.104 → 4.218)",
+        ),
+        compare(
+            res,
+            Table1Row::LatentStarRl,
+            Table1Row::LatentStar,
+            Direction::Lower,
+            &[COLL_5_0],
+            "RL on Latent CoT* improves safety (Coll₅.₀)",
+            "§4.2: “RL further reduces it to 1.197 while also improving safety (e.g., reducing Coll5.0 …)” (Latent CoT* 0.905 → 0.867)",
+        ),
+        compare(
+            res,
+            Table1Row::LcDrive,
+            Table1Row::Latent,
+            Direction::Lower,
+            &[ADE, COLL_5_0],
+            "RL on predicted LWM improves accuracy and safety (LCDrive vs Latent CoT)",
+            "§4.2: “adding RL on top of predicted LWM further improves accuracy and safety” (ADE 1.668 → 1.626, Coll5 1.591 → 0.836)",
+        ),
+        compare(
+            res,
+            Table1Row::LcDrive,
+            baseline(res, Table1Row::NoneMatched, Table1Row::None),
+            Direction::Lower,
+            &[OFFROAD_2_5, COLL_5_0],
+            "LCDrive has lower risk than None",
+            "§4.2: “OffRoad2.5 1.219 vs. 1.753; Coll5 0.836 vs. 2.207”",
+        ),
+        compare(
+            res,
+            Table1Row::LatentStarRl,
+            Table1Row::LatentStar,
+            Direction::Lower,
+            &[QUALITY],
+            "RL improves proposal quality (GT LWM)",
+            "App. B: “RL makes exploration more targeted towards better proposal quality (0.976 → 0.961)”",
+        ),
+        compare(
+            res,
+            Table1Row::LatentStarRl,
+            Table1Row::LatentStar,
+            Direction::Lower,
+            &[ALIGNMENT],
+            "RL improves reasoning-action alignment (GT LWM)",
+            "App. B: “After RL, the alignment improves (0.614 → 0.581)”",
+        ),
+        compare(
+            res,
+            Table1Row::LatentStarRl,
+            Table1Row::LatentStar,
+            Direction::Lower,
+            &[DIVERSITY],
+            "RL slightly reduces reasoning diversity (GT LWM)",
+            "App. B: “RL slightly reduces diversity (0.412 → 0.353)”",
+        ),
     ]
 }
 

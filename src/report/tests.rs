@@ -220,6 +220,24 @@ fn rows_seeds_tables_claims_and_figure() {
     assert_eq!(verdict("Wider"), Holds); // (5,1) 0.55 > (5,2) 0.5
     assert_eq!(verdict("Every latent-CoT budget"), Holds); // all < 0.9
     assert_eq!(verdict("final action beats"), Holds);
+    // The rest of §4.2 and App. B: no Text CoT row here; RL on LWM0-only* worsens ADE by 0.05
+    // (no gain holds); RL lowers Latent CoT*'s Reasoning Quality 1.0 → 0.9, leaves alignment and
+    // diversity equal; LCDrive (1.25) is worse than Latent CoT (0.85).
+    assert_eq!(verdict("LCDrive beats Text CoT"), NotEvaluated);
+    let text = claims.iter().find(|c| c.claim.contains("on par with Text CoT")).unwrap();
+    assert!(text.evidence.contains("rows not evaluated: Text CoT"), "{}", text.evidence);
+    assert_eq!(verdict("RL gives the non-reasoning"), Holds);
+    assert_eq!(verdict("RL improves proposal quality"), Holds);
+    assert_eq!(verdict("RL improves reasoning-action alignment"), Inconclusive);
+    assert_eq!(verdict("RL slightly reduces reasoning diversity"), Inconclusive);
+    assert_eq!(verdict("RL on predicted LWM improves"), Fails);
+    let nogain = claims.iter().find(|c| c.claim.contains("RL gives the non-reasoning")).unwrap();
+    assert!(
+        nogain.evidence.contains("difference +0.050 [+0.050, +0.050] (band ±0.045)"),
+        "{}",
+        nogain.evidence
+    );
+    assert!(claims.iter().all(|c| c.paper.contains('“')), "every claim quotes the paper");
     let lcd = claims.iter().find(|c| c.claim.contains("LCDrive beats None")).unwrap();
     // Seeds 0 and 1 resampled: the row's interval spans the two seeds; the paired difference is
     // the same 0.2 m at both seeds, so its interval is that point.
