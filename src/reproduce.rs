@@ -463,7 +463,18 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             p.eval_model(&r("lwm0-matched-gt"), &r("s0-lwm0-matched"), LwmSource::Gt, seed, &matched);
         }
         p.eval_model(&r("latent-gt"), &r("s1-latent"), LwmSource::Gt, seed, &[]);
-        p.eval_model(&r("lcdrive-gt"), &r("s2-latent"), LwmSource::Gt, seed, &[]);
+        // Latent CoT* + RL: its own GRPO run on GT-LWM rollouts, the regime of LWM0-only* + RL,
+        // so the two sides of the RL-gain claim are trained alike.
+        p.train(
+            &r("s2-latent-gt"),
+            2,
+            Variant::Latent,
+            seed,
+            Some(&r("s1-latent")),
+            &gt_rl,
+            &[&r("s1-latent")],
+        )?;
+        p.eval_model(&r("latent-rl-gt"), &r("s2-latent-gt"), LwmSource::Gt, seed, &[]);
         // Text CoT: a BPE on the train rationales, Stage 0 on text + actions (same backbone).
         let tok = p.out("text-tokenizer.json");
         let mut c = vec!["text-tokenizer".into(), "fit".into()];
