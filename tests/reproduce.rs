@@ -98,7 +98,9 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "| privileged (ego, 2 steps) | GT ego history | 2 | 0, 1 |",
         "| privileged (ego + agents, 2 steps) | GT ego + agent history | 2 | 0, 1 |",
         // The final rows are test-split numbers.
-        "Split `test` of",
+        "Split `test` of `data`:",
+        // Each seed's benchmark has its own interactive clips, counted apart.
+        " clips (per benchmark, in the order above) whose agent dependence",
         "**Does GT LWM₀ help the VLA?**",
         "## Closed loop",
         "| expert (reactive) | ",

@@ -427,7 +427,15 @@ fn compare(
     }
     let mut verdicts = Vec::new();
     let mut ev = Vec::new();
-    if steps(x) != steps(y) {
+    // An RL row against the row its Stage 2 started from differs by the Stage-2 steps by design;
+    // any other pair of budgets should match.
+    let rl_of = matches!(
+        (&x.kind, &y.kind),
+        (RowKind::Model { variant: va, rl: true, .. }, RowKind::Model { variant: vb, rl: false, .. }) if va == vb
+    );
+    if rl_of {
+        ev.push(format!("{} + {} Stage-2 steps", steps(y), steps(x).saturating_sub(steps(y))));
+    } else if steps(x) != steps(y) {
         ev.push(format!("**unmatched budgets** ({} vs {} training steps)", steps(x), steps(y)));
     }
     for &(name, f) in metrics {

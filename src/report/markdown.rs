@@ -44,12 +44,27 @@ fn interactive(m: &Member) -> Option<&Summary> {
     m.eval.interactive.as_ref().and_then(|i| i.nonempty())
 }
 
-/// The interactive clip count of a row (its first member's: every member scores the same split).
-fn interactive_clips(r: &Row) -> String {
-    match r.members[0].eval.interactive.as_ref() {
-        Some(i) => i.summary.clips.to_string(),
-        None => "–".into(),
+/// The interactive clip counts of `members`, one per benchmark (seeds that replicate the
+/// benchmark score different clips), in the order of the benchmarks' paths: `139` or `139 / 147`.
+fn interactive_counts<'m>(members: impl IntoIterator<Item = &'m Member>) -> String {
+    let mut seen: Vec<(&Path, usize)> = Vec::new();
+    for m in members {
+        if let Some(i) = m.eval.interactive.as_ref() {
+            if !seen.iter().any(|(d, _)| *d == m.data.as_path()) {
+                seen.push((m.data.as_path(), i.summary.clips));
+            }
+        }
     }
+    if seen.is_empty() {
+        return "–".into();
+    }
+    seen.sort_by_key(|(d, _)| *d);
+    seen.iter().map(|(_, n)| n.to_string()).collect::<Vec<_>>().join(" / ")
+}
+
+/// The interactive clip count of a row (per benchmark when its seeds have their own).
+fn interactive_clips(r: &Row) -> String {
+    interactive_counts(&r.members)
 }
 
 fn seeds(r: &Row) -> String {
@@ -203,8 +218,8 @@ pub fn table2(res: &Results) -> String {
         let _ = write!(s, " {} |", res.table1(r).map(|row| row.ade().fmt(3)).unwrap_or_else(|| "–".into()));
     }
     s.push('\n');
-    let n = res.rows.iter().flat_map(|r| &r.members).filter_map(interactive).map(|i| i.clips).max();
-    let _ = write!(s, "| **Interactive** ({}) |", n.unwrap_or(0));
+    let n = interactive_counts(res.rows.iter().flat_map(|r| &r.members));
+    let _ = write!(s, "| **Interactive** ({n}) |");
     for r in TABLE2 {
         let st = res.table1(r).and_then(|row| row.stat(|m| interactive(m).map(|i| i.ade)));
         let _ = write!(s, " {} |", st.map(|x| x.fmt(3)).unwrap_or_else(|| "–".into()));
@@ -513,7 +528,7 @@ pub fn results_md(
             res.main_kb.0,
             res.main_kb.1,
             m.split,
-            m.data.display(),
+            relative_to(&m.data, root),
             m.eval.overall.clips,
             m.eval.samples
         );
@@ -542,9 +557,12 @@ pub fn results_md(
         if let Some(i) = &m.eval.interactive {
             let _ = write!(
                 s,
-                "Interactive: the {} of {} clips whose agent dependence — the expert's ADE between its \
+                "Interactive: the {} of {} clips{} whose agent dependence — the expert's ADE between its \
                  recorded future and the one re-simulated with the other road users hidden — exceeds {} m",
-                i.summary.clips, m.eval.overall.clips, i.threshold_m
+                interactive_counts(res.rows.iter().flat_map(|r| &r.members)),
+                m.eval.overall.clips,
+                if datasets.len() > 1 { " (per benchmark, in the order above)" } else { "" },
+                i.threshold_m
             );
             if i.unknown_clips > 0 {
                 let _ = write!(s, " ({} clips of unknown dependence are excluded)", i.unknown_clips);
