@@ -449,12 +449,9 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             p.train_privileged(&r(&name), inputs, seed)?;
             p.eval_privileged(&r(&name), &r(&name), seed);
         }
-        // LWM0-only* at None's steps, every seed: the world-model check compares them per seed.
+        // LWM0-only* at None's steps: the world-model check compares them per seed.
         p.eval_model(&r("lwm0-gt"), &r("s0-lwm0"), LwmSource::Gt, seed, &[]);
-        if !first {
-            continue;
-        }
-        // The oracle rows and the rest of Table 1 (the first seed only, to fit the budget).
+        // The oracle rows and the rest of Table 1, every seed.
         let gt_rl = ["grpo.lwm=gt".to_string()];
         p.train(&r("s2-lwm0"), 2, Variant::Lwm0, seed, Some(&r("s0-lwm0")), &gt_rl, &[&r("s0-lwm0")])?;
         p.eval_model(&r("lwm0-rl-gt"), &r("s2-lwm0"), LwmSource::Gt, seed, &[]);
@@ -475,15 +472,20 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             &[&r("s1-latent")],
         )?;
         p.eval_model(&r("latent-rl-gt"), &r("s2-latent-gt"), LwmSource::Gt, seed, &[]);
-        // Text CoT: a BPE on the train rationales, Stage 0 on text + actions (same backbone).
-        let tok = p.out("text-tokenizer.json");
+        // Text CoT: a BPE on the seed's train rationales, Stage 0 on text + actions (same backbone).
+        let dir = p.inputs.synth.strip_suffix("synth").unwrap_or_default().to_string();
+        let (tok_step, tok) = (format!("{dir}text-tokenizer"), p.out(&format!("{dir}text-tokenizer.json")));
         let mut c = vec!["text-tokenizer".into(), "fit".into()];
-        c.extend(p.cfg_args(None, &[]));
-        c.extend(["--data".into(), s(&data), "--out".into(), s(&tok)]);
-        p.push("text-tokenizer", "text", vec![c], Done::Files(vec![tok.clone()]), &[&master.synth]);
+        c.extend(p.cfg_args(if dir.is_empty() { None } else { Some(seed) }, &[]));
+        c.extend(["--data".into(), s(&p.inputs.data), "--out".into(), s(&tok)]);
+        let synth = p.inputs.synth.clone();
+        p.push(&tok_step, "text", vec![c], Done::Files(vec![tok.clone()]), &[&synth]);
         let text = [format!("text.tokenizer={}", s(&tok))];
-        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, "text-tokenizer"])?;
+        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, &tok_step])?;
         p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
+        if !first {
+            continue;
+        }
         // App. C: Stage 1 at other (K, B), from the same Stage-0 model (the proposal bank holds
         // B samples per clip; K only slices it), evaluated with GT LWM, no RL.
         for &[kk, bb] in &cfg.reproduce.kb_sweep {
@@ -898,6 +900,20 @@ mod tests {
             assert!(args(eval1).contains("--split test"), "{}", args(eval1));
             assert!(find("sim/seed0/lcdrive-pred").is_some() && find("sim/seed1/none").is_none());
             assert!(find("eval/seed1/lwm0-gt").is_some());
+            // Every Table-1 row in every seed (the demo has three); the App.-C sweep on the first.
+            for row in [
+                "lwm0-gt",
+                "lwm0-rl-gt",
+                "lwm0-matched-gt",
+                "latent-gt",
+                "latent-rl-gt",
+                "text",
+                "none-matched",
+            ] {
+                assert!(find(&format!("eval/seed2/{row}")).is_some(), "{scope}: {row}");
+            }
+            assert_eq!(find("seed2/text-tokenizer").is_some(), own, "{scope}");
+            assert!(find("seed0/s1-latent-k1b2").is_some() && find("seed1/s1-latent-k1b2").is_none());
         }
     }
 }
