@@ -99,6 +99,7 @@ fn main_job_runs_resumes_and_reports_every_row() {
         "| privileged (ego + agents, 2 steps) | GT ego + agent history | 2 | 0, 1 |",
         // The final rows are test-split numbers.
         "Split `test` of `data`:",
+        "What Text CoT is taught that no latent row is given:",
         // Each seed's benchmark has its own interactive clips, counted apart.
         " clips (per benchmark, in the order above) whose agent dependence",
         "**Does GT LWM₀ help the VLA?**",

@@ -502,6 +502,16 @@ fn timings_section(t: &Timings) -> String {
     s
 }
 
+/// What the Text CoT row was taught that the latent rows are not given.
+const TEXT_COT_NOTE: &str = "What Text CoT is taught that no latent row is given: its training rationales are the \
+    synthesiser's templates (`world::scenarios`), which name the scenario's coming event (a lead vehicle that will \
+    brake to a stop, a car that will cut in, a pedestrian that will cross), the manoeuvre the expert will make (turn \
+    left or right at the intersection, change to the left or right lane: the route, which the cameras and the ego \
+    history do not reveal), and the driver's hidden desired speed, the speed limit times its style factor (\"keep lane at \
+    about 15 m/s\"). At test time it \
+    writes its own rationale from the inputs, but it was trained to predict these: read its row as a model \
+    supervised on the expert's intent.";
+
 /// The whole RESULTS.md.
 pub fn results_md(
     res: &Results,
@@ -591,6 +601,9 @@ pub fn results_md(
     }
     s.push_str("## Table 1 — main results\n\n");
     s.push_str(&table1(res));
+    if res.table1(Table1Row::TextCot).is_some() {
+        let _ = writeln!(s, "\n{TEXT_COT_NOTE}");
+    }
     s.push_str(
         "\nReference planners (no model; the privileged ones see no camera but the ground truth), and \
          predictions scored with `eval --planner file`:\n\n",
