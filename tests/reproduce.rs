@@ -134,6 +134,8 @@ fn main_job_runs_resumes_and_reports_every_row() {
     );
     // Both seeds of LWM0-only* are in the per-seed world-model check.
     assert!(md.contains("\n| 0 | 2 |") && md.contains("\n| 1 | 2 |"), "{md}");
+    // ... and the matched-budget pair (Stage 0 + Stage 1 = 4 steps).
+    assert!(md.contains("\n| 0 | 4 |") && md.contains("\n| 1 | 4 |"), "{md}");
     for sim in ["ref/expert", "ref/constant-velocity", "seed0/none", "seed0/lcdrive-pred"] {
         let f = out.join(format!("sim/{sim}/closed_loop.json"));
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();

@@ -160,7 +160,7 @@ pub fn markdown(res: &Results) -> String {
         RowKind::Model { steps, .. } | RowKind::Privileged { steps, .. } => steps.to_string(),
         RowKind::Reference(_) => String::new(),
     };
-    let clips = |r: &Row| interactive_row(r).members[0].eval.clips.len();
+    let clips = |r: &Row| super::interactive_counts(&r.members);
     let mut line = |name: &str, reads: &str, r: &Row| {
         let (o, i) = ades(r);
         let _ = writeln!(
@@ -244,11 +244,21 @@ fn steps_of(r: &Row) -> Option<u64> {
     }
 }
 
-/// One [`Lwm0Check`] per seed that both None and LWM0-only* were evaluated for, at equal steps.
+/// One [`Lwm0Check`] per seed and budget that both None and LWM0-only* were evaluated for at
+/// equal steps: Stage 0's, then the matched-budget pair (Stage 0 + Stage 1 steps) where trained.
 pub fn lwm0_check(res: &Results) -> Vec<Lwm0Check> {
-    let (Some(none), Some(star)) = (res.table1(Table1Row::None), res.table1(Table1Row::Lwm0Star)) else {
-        return vec![];
-    };
+    let mut out = Vec::new();
+    for (none, star) in
+        [(Table1Row::None, Table1Row::Lwm0Star), (Table1Row::NoneMatched, Table1Row::Lwm0StarMatched)]
+    {
+        if let (Some(none), Some(star)) = (res.table1(none), res.table1(star)) {
+            out.extend(lwm0_check_pair(none, star));
+        }
+    }
+    out
+}
+
+fn lwm0_check_pair(none: &Row, star: &Row) -> Vec<Lwm0Check> {
     if steps_of(none) != steps_of(star) {
         return vec![];
     }
@@ -270,7 +280,14 @@ pub fn lwm0_check(res: &Results) -> Vec<Lwm0Check> {
             continue;
         };
         let se = (diff.hi - diff.lo) / 3.92;
-        let z = if se > 0.0 { -diff.estimate / se } else { 0.0 };
+        // A difference the same on every clip has no spread: it is beyond any number of errors.
+        let z = if se > 0.0 {
+            -diff.estimate / se
+        } else if diff.estimate < 0.0 {
+            f64::INFINITY
+        } else {
+            0.0
+        };
         let relative = 1.0 - al.estimate / an.estimate;
         out.push(Lwm0Check {
             seed,
@@ -292,8 +309,8 @@ fn lwm0_check_markdown(res: &Results) -> String {
             .into();
     }
     let mut s = format!(
-        "**Does GT LWM₀ help the VLA?** LWM0-only* against None, same training steps, per training seed, on \
-         the interactive clips (target: ≥ {:.0} % lower ADE and a paired difference beyond {:.0} bootstrap \
+        "**Does GT LWM₀ help the VLA?** LWM0-only* against None, same training steps (Stage 0's, and the \
+         matched-budget pair), per training seed, on the interactive clips (target: ≥ {:.0} % lower ADE and a paired difference beyond {:.0} bootstrap \
          standard errors):\n\n| seed | steps | ADE(LWM0-only*) − ADE(None) [95 %] | gain | z | target |\n|---|---|---|---|---|---|\n",
         100.0 * LWM0_TARGET,
         LWM0_SE

@@ -7,7 +7,7 @@ use anyhow::Result;
 
 use super::claims;
 use super::input::Member;
-use super::{reasoning_tokens, ReportArgs, Results, Row, RowKind, Stat, Table1Row};
+use super::{interactive_counts, reasoning_tokens, ReportArgs, Results, Row, RowKind, Stat, Table1Row};
 use crate::data::clip::Scenario;
 use crate::eval::reasoning::Reasoning;
 use crate::eval::Summary;
@@ -42,24 +42,6 @@ const INTERACTIVE: [Metric; 2] =
 /// The interactive subset of one evaluation, when it has clips.
 fn interactive(m: &Member) -> Option<&Summary> {
     m.eval.interactive.as_ref().and_then(|i| i.nonempty())
-}
-
-/// The interactive clip counts of `members`, one per benchmark (seeds that replicate the
-/// benchmark score different clips), in the order of the benchmarks' paths: `139` or `139 / 147`.
-fn interactive_counts<'m>(members: impl IntoIterator<Item = &'m Member>) -> String {
-    let mut seen: Vec<(&Path, usize)> = Vec::new();
-    for m in members {
-        if let Some(i) = m.eval.interactive.as_ref() {
-            if !seen.iter().any(|(d, _)| *d == m.data.as_path()) {
-                seen.push((m.data.as_path(), i.summary.clips));
-            }
-        }
-    }
-    if seen.is_empty() {
-        return "–".into();
-    }
-    seen.sort_by_key(|(d, _)| *d);
-    seen.iter().map(|(_, n)| n.to_string()).collect::<Vec<_>>().join(" / ")
 }
 
 /// The interactive clip count of a row (per benchmark when its seeds have their own).

@@ -367,6 +367,24 @@ pub struct ReportArgs<'a> {
     pub timings: Option<&'a Path>,
 }
 
+/// The interactive clip counts of `members`, one per benchmark (seeds that replicate the
+/// benchmark score different clips), in the order of the benchmarks' paths: `139` or `139 / 147`.
+pub fn interactive_counts<'m>(members: impl IntoIterator<Item = &'m Member>) -> String {
+    let mut seen: Vec<(&Path, usize)> = Vec::new();
+    for m in members {
+        if let Some(i) = m.eval.interactive.as_ref() {
+            if !seen.iter().any(|(d, _)| *d == m.data.as_path()) {
+                seen.push((m.data.as_path(), i.summary.clips));
+            }
+        }
+    }
+    if seen.is_empty() {
+        return "–".into();
+    }
+    seen.sort_by_key(|(d, _)| *d);
+    seen.iter().map(|(_, n)| n.to_string()).collect::<Vec<_>>().join(" / ")
+}
+
 /// `lcdrive report`: read, merge, write RESULTS.md and the figures. Returns a summary.
 pub fn run(a: &ReportArgs) -> Result<String> {
     let files = find_eval_files(a.inputs)?;

@@ -335,3 +335,34 @@ fn headroom_section_gives_the_gap_and_the_verdict() {
         [headroom::Verdict::Met, headroom::Verdict::NotMet]
     );
 }
+
+/// LWM0-only* against None per seed, at Stage 0's steps (10: 5 % better, not enough) and at the
+/// matched budget (20: 20 % better on every interactive clip, beyond any number of errors).
+#[test]
+fn gt_lwm0_check_per_seed_and_budget() {
+    let d = tempfile::tempdir().unwrap();
+    let e = d.path().join("eval");
+    let set_steps = |p: PathBuf, steps: u64| {
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        v["model"]["train_steps"] = json!(steps);
+        std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+    };
+    for seed in [0u64, 1] {
+        write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.0, None);
+        write_row(&e, &format!("lwm0{seed}"), "lwm0", false, Some("gt"), (0, 0), seed, 0.95, None);
+        let p = write_row(&e, &format!("nonem{seed}"), "none", false, None, (0, 0), seed, 1.0, None);
+        set_steps(p, 20);
+        let p = write_row(&e, &format!("lwm0m{seed}"), "lwm0", false, Some("gt"), (0, 0), seed, 0.8, None);
+        set_steps(p, 20);
+    }
+    let inputs = find_eval_files(&[e]).unwrap().iter().map(|f| EvalInput::read(f).unwrap()).collect();
+    let res = Results::new(input::merge_shards(inputs).unwrap(), (5, 2));
+    let checks = headroom::lwm0_check(&res);
+    let got: Vec<(u64, u64, bool)> = checks.iter().map(|c| (c.seed, c.steps, c.met)).collect();
+    assert_eq!(got, [(0, 10, false), (1, 10, false), (0, 20, true), (1, 20, true)]);
+    for c in &checks {
+        let want = if c.steps == 10 { 0.05 } else { 0.2 };
+        assert!((c.relative - want).abs() < 1e-9, "{c:?}");
+        assert!((c.diff.estimate + want).abs() < 1e-9, "{c:?}");
+    }
+}
