@@ -159,6 +159,15 @@ impl Planner<'_> {
         }
     }
 
+    /// `lcdrive <cmd>` with the seed's config arguments, reading the seed's benchmark at the
+    /// evaluation split (the start of every evaluation and closed-loop command).
+    fn on_eval_split(&self, cmd: &str, seed: u64, extra: &[String]) -> Vec<String> {
+        let mut c = vec![cmd.to_string()];
+        c.extend(self.cfg_args(Some(seed), extra));
+        c.extend(["--data".into(), s(&self.inputs.data), "--split".into(), self.eval_split().name().into()]);
+        c
+    }
+
     fn out(&self, rel: &str) -> PathBuf {
         self.a.out.join(rel)
     }
@@ -261,13 +270,8 @@ impl Planner<'_> {
     /// LWM source or latency to time).
     fn eval_privileged(&mut self, name: &str, run: &str, seed: u64) {
         let out = self.out(&format!("eval/{name}"));
-        let mut c = vec!["eval".into()];
-        c.extend(self.cfg_args(Some(seed), &[]));
+        let mut c = self.on_eval_split("eval", seed, &[]);
         c.extend([
-            "--data".into(),
-            s(&self.inputs.data),
-            "--split".into(),
-            self.eval_split().name().into(),
             "--planner".into(),
             PlannerKind::Model.name(),
             "--run".into(),
@@ -287,13 +291,8 @@ impl Planner<'_> {
         let mut files = Vec::new();
         for i in 0..n {
             let out = if n == 1 { dir.clone() } else { dir.join(format!("shard{i}")) };
-            let mut c = vec!["eval".into()];
-            c.extend(self.cfg_args(Some(seed), extra));
+            let mut c = self.on_eval_split("eval", seed, extra);
             c.extend([
-                "--data".into(),
-                s(&self.inputs.data),
-                "--split".into(),
-                self.eval_split().name().into(),
                 "--planner".into(),
                 PlannerKind::Model.name(),
                 "--run".into(),
@@ -325,18 +324,8 @@ impl Planner<'_> {
         extra: &[String],
     ) {
         let out = self.out(&format!("sim/{name}"));
-        let mut c = vec!["sim".into()];
-        c.extend(self.cfg_args(Some(seed), extra));
-        c.extend([
-            "--data".into(),
-            s(&self.inputs.data),
-            "--split".into(),
-            self.eval_split().name().into(),
-            "--planner".into(),
-            planner.name(),
-            "--out".into(),
-            s(&out),
-        ]);
+        let mut c = self.on_eval_split("sim", seed, extra);
+        c.extend(["--planner".into(), planner.name(), "--out".into(), s(&out)]);
         let needs = match run {
             Some((r, lwm)) => {
                 c.extend(["--run".into(), s(self.out(r)), "--lwm".into(), lwm.name()]);

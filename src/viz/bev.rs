@@ -93,19 +93,22 @@ pub(super) fn draw_box(c: &mut Canvas, f: &BevFrame, b: &OrientedBox, fill: [u8;
     c.polyline(&[centre, front], 1.0, INK);
 }
 
+/// The clip's drivable area (when it has a map).
+pub(super) fn draw_map(c: &mut Canvas, clip: &Clip, f: &BevFrame) {
+    for p in clip.map.iter().flat_map(|m| &m.polygons) {
+        let rings: Vec<Vec<(f64, f64)>> = std::iter::once(&p.exterior)
+            .chain(&p.holes)
+            .map(|r| r.iter().map(|&(x, y)| f.to_px(x, y)).collect())
+            .collect();
+        c.fill_polygon(&rings, ROAD, 1.0);
+    }
+}
+
 /// Draw the BEV of `clip` on a `w × h` canvas; returns the canvas and its metric frame.
 pub fn bev_plot(clip: &Clip, overlays: &[Trajectory], w: usize, h: usize) -> (Canvas, BevFrame) {
     let f = BevFrame::fit(clip, overlays, w, h);
     let mut c = Canvas::new(w, h, BACKGROUND);
-    if let Some(map) = &clip.map {
-        for p in &map.polygons {
-            let rings: Vec<Vec<(f64, f64)>> = std::iter::once(&p.exterior)
-                .chain(&p.holes)
-                .map(|r| r.iter().map(|&(x, y)| f.to_px(x, y)).collect())
-                .collect();
-            c.fill_polygon(&rings, ROAD, 1.0);
-        }
-    }
+    draw_map(&mut c, clip, &f);
     // Agents: faded past and future centre tracks and future boxes, then the t0 box on top.
     for a in &clip.agents {
         let col = class_color(a.class);

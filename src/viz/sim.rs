@@ -9,8 +9,8 @@ use std::path::Path;
 
 use anyhow::{bail, Context, Result};
 
-use super::bev::{box_px, class_color, draw_box, faded, legend_with, outline, BevFrame};
-use super::bev::{BACKGROUND, EGO, EGO_HISTORY, GT_FUTURE, INK, ROAD};
+use super::bev::{box_px, class_color, draw_box, draw_map, faded, legend_with, outline, BevFrame};
+use super::bev::{BACKGROUND, EGO, EGO_HISTORY, GT_FUTURE, INK};
 use super::canvas::Canvas;
 use super::run::{poses, slug};
 use crate::data::clip::{Clip, Scenario, DT};
@@ -98,15 +98,7 @@ fn panel(clip: &Clip, r: &Rollout, j: usize) -> Canvas {
     let (cx, cy) = now.to_world(AHEAD_M, 0.0);
     let f = &BevFrame { scale, ox: PANEL as f64 / 2.0 + cy * scale, oy: PANEL as f64 / 2.0 + cx * scale };
     let mut c = Canvas::new(PANEL, PANEL, BACKGROUND);
-    if let Some(map) = &clip.map {
-        for p in &map.polygons {
-            let rings: Vec<Vec<(f64, f64)>> = std::iter::once(&p.exterior)
-                .chain(&p.holes)
-                .map(|ring| ring.iter().map(|&(x, y)| f.to_px(x, y)).collect())
-                .collect();
-            c.fill_polygon(&rings, ROAD, 1.0);
-        }
-    }
+    draw_map(&mut c, clip, f);
     let px = |p: &Pose2| f.to_px(p.x, p.y);
     // The expert's logged future, thin, for reference.
     let logged: Vec<(f64, f64)> =
