@@ -484,6 +484,53 @@ fn timings_section(t: &Timings) -> String {
     s
 }
 
+/// Per Table-1 row: its optimiser steps and the wall time of the training runs along its chain
+/// (Stage 0 → 1 → 2, the runs' steps in `timings.json`, whose names are the run directories
+/// relative to it), mean and range over the seeds.
+fn budgets(res: &Results, t: &Timings, timings_dir: &Path) -> String {
+    let dir = timings_dir.canonicalize().unwrap_or_else(|_| timings_dir.to_path_buf());
+    let seconds = |run: &Path| -> Option<f64> {
+        let (mut total, mut cur) = (0.0, Some(run.to_path_buf()));
+        while let Some(r) = cur {
+            let r = r.canonicalize().unwrap_or(r);
+            let name = r.strip_prefix(&dir).ok()?.to_string_lossy().to_string();
+            total += t.steps.iter().find(|st| st.name == name)?.seconds;
+            cur = crate::run::RunInfo::read(&r).ok()?.init;
+        }
+        Some(total)
+    };
+    let mut s = String::from(
+        "| Row | training steps | training wall time (min, mean [min, max] over seeds) | seeds |\n|---|---|---|---|\n",
+    );
+    let mut any = false;
+    for r in Table1Row::ALL {
+        let Some(row) = res.table1(r) else { continue };
+        let secs: Option<Vec<f64>> =
+            row.members.iter().map(|m| m.model.as_ref().and_then(|x| seconds(&x.run))).collect();
+        let Some(secs) = secs.filter(|v| !v.is_empty()) else { continue };
+        any = true;
+        let mean = secs.iter().sum::<f64>() / secs.len() as f64 / 60.0;
+        let (lo, hi) = secs.iter().fold((f64::INFINITY, 0.0f64), |(a, b), &x| (a.min(x), b.max(x)));
+        let steps = match row.kind {
+            RowKind::Model { steps, .. } => steps.to_string(),
+            _ => "–".into(),
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {steps} | {mean:.1} [{:.1}, {:.1}] | {} |",
+            r.short(),
+            lo / 60.0,
+            hi / 60.0,
+            seeds(row)
+        );
+    }
+    if any {
+        s
+    } else {
+        String::new()
+    }
+}
+
 /// What the Text CoT row was taught that the latent rows are not given.
 const TEXT_COT_NOTE: &str = "What Text CoT is taught that no latent row is given: its training rationales are the \
     synthesiser's templates (`world::scenarios`), which name the scenario's coming event (a lead vehicle that will \
@@ -585,6 +632,16 @@ pub fn results_md(
     s.push_str(&table1(res));
     if res.table1(Table1Row::TextCot).is_some() {
         let _ = writeln!(s, "\n{TEXT_COT_NOTE}");
+    }
+    if let (Some(t), Some(path)) = (timings, a.timings) {
+        let b = budgets(res, t, path.parent().unwrap_or(Path::new(".")));
+        if !b.is_empty() {
+            let _ = write!(
+                s,
+                "\nTraining budgets: optimiser steps along each row's chain of runs and the wall time of those \
+                 runs (one process each, side by side with another; LWM pretraining, shared, not counted):\n\n{b}"
+            );
+        }
     }
     s.push_str(
         "\nReference planners (no model; the privileged ones see no camera but the ground truth), and \
