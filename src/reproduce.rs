@@ -472,6 +472,20 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         let text = [format!("text.tokenizer={}", s(&tok))];
         p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, &tok_step])?;
         p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
+        if cfg.reproduce.matched_baselines {
+            // Text CoT at the latent rows' Stage 0 + Stage 1 steps: the claims' text comparisons.
+            let extra: Vec<String> = text.iter().chain(&matched).cloned().collect();
+            p.train(
+                &r("s0-text-matched"),
+                0,
+                Variant::Text,
+                seed,
+                None,
+                &extra,
+                &[&codebook, &lwm, &tok_step],
+            )?;
+            p.eval_model(&r("text-matched"), &r("s0-text-matched"), LwmSource::Pred, seed, &extra);
+        }
         if !first {
             continue;
         }
@@ -897,6 +911,7 @@ mod tests {
                 "latent-gt",
                 "latent-rl-gt",
                 "text",
+                "text-matched",
                 "none-matched",
             ] {
                 assert!(find(&format!("eval/seed2/{row}")).is_some(), "{scope}: {row}");

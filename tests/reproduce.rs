@@ -100,6 +100,7 @@ fn main_job_runs_resumes_and_reports_every_row() {
         // The final rows are test-split numbers.
         "Split `test` of `data`:",
         "What Text CoT is taught that no latent row is given:",
+        "| Text CoT, matched steps |  |  |",
         // Every row's budget: steps along its chain (2 + 2 + 1 for LCDrive) and those runs' wall time.
         "Training budgets: optimiser steps along each row's chain",
         "\n| LCDrive | 5 | ",

@@ -500,7 +500,7 @@ pub fn check(res: &Results) -> Vec<Claim> {
         compare(
             res,
             Table1Row::LcDrive,
-            Table1Row::TextCot,
+            baseline(res, Table1Row::TextCotMatched, Table1Row::TextCot),
             Direction::Lower,
             &[ADE],
             "LCDrive beats Text CoT in ADE",
@@ -509,7 +509,7 @@ pub fn check(res: &Results) -> Vec<Claim> {
         compare(
             res,
             Table1Row::LcDrive,
-            Table1Row::TextCot,
+            baseline(res, Table1Row::TextCotMatched, Table1Row::TextCot),
             Direction::Lower,
             &[OFFROAD_2_5, COLL_5_0],
             "LCDrive has lower risk than Text CoT",
@@ -518,7 +518,7 @@ pub fn check(res: &Results) -> Vec<Claim> {
         compare(
             res,
             Table1Row::Latent,
-            Table1Row::TextCot,
+            baseline(res, Table1Row::TextCotMatched, Table1Row::TextCot),
             Direction::OnPar,
             &[ADE],
             "Latent CoT without RL is on par with Text CoT (latent vs text reasoning)",

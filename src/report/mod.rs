@@ -73,14 +73,15 @@ pub enum Table1Row {
     TextCot,
     Latent,
     LcDrive,
-    /// The non-reasoning baselines trained for as many steps as the reasoning rows (Stage 0 +
-    /// Stage 1): the rows the claims compare against. Not in the paper.
+    /// The baselines (None, LWM0-only*, Text CoT) trained for as many steps as the latent rows
+    /// (Stage 0 + Stage 1): the rows the claims compare against. Not in the paper.
     NoneMatched,
     Lwm0StarMatched,
+    TextCotMatched,
 }
 
 impl Table1Row {
-    pub const ALL: [Table1Row; 10] = [
+    pub const ALL: [Table1Row; 11] = [
         Table1Row::Lwm0Star,
         Table1Row::Lwm0StarMatched,
         Table1Row::Lwm0StarRl,
@@ -89,6 +90,7 @@ impl Table1Row {
         Table1Row::None,
         Table1Row::NoneMatched,
         Table1Row::TextCot,
+        Table1Row::TextCotMatched,
         Table1Row::Latent,
         Table1Row::LcDrive,
     ];
@@ -106,6 +108,7 @@ impl Table1Row {
             Table1Row::LcDrive => ("**Latent CoT (LCDrive)**", false, true),
             Table1Row::NoneMatched => ("∅ (None), matched steps", false, false),
             Table1Row::Lwm0StarMatched => ("LWM0-only*, matched steps", true, false),
+            Table1Row::TextCotMatched => ("Text CoT, matched steps", false, false),
         }
     }
 
@@ -122,6 +125,7 @@ impl Table1Row {
             Table1Row::LcDrive => "LCDrive",
             Table1Row::NoneMatched => "None (matched)",
             Table1Row::Lwm0StarMatched => "LWM0-only* (matched)",
+            Table1Row::TextCotMatched => "Text CoT (matched)",
         }
     }
 
@@ -138,6 +142,7 @@ impl Table1Row {
             Table1Row::LcDrive => 1.626,
             Table1Row::NoneMatched => 1.762,
             Table1Row::Lwm0StarMatched => 1.393,
+            Table1Row::TextCotMatched => 1.650,
         }
     }
 
@@ -150,14 +155,14 @@ impl Table1Row {
             Table1Row::LatentStar => (VariantKey::Latent, false, true, k, b),
             Table1Row::LatentStarRl => (VariantKey::Latent, true, true, k, b),
             Table1Row::None | Table1Row::NoneMatched => (VariantKey::None, false, false, 0, 0),
-            Table1Row::TextCot => (VariantKey::Text, false, false, 0, 0),
+            Table1Row::TextCot | Table1Row::TextCotMatched => (VariantKey::Text, false, false, 0, 0),
             Table1Row::Latent => (VariantKey::Latent, false, false, k, b),
             Table1Row::LcDrive => (VariantKey::Latent, true, false, k, b),
         }
     }
 
     fn matched(self) -> bool {
-        matches!(self, Table1Row::NoneMatched | Table1Row::Lwm0StarMatched)
+        matches!(self, Table1Row::NoneMatched | Table1Row::Lwm0StarMatched | Table1Row::TextCotMatched)
     }
 }
 
