@@ -1,15 +1,11 @@
 //! Differentiable building blocks of the LWM (no fused candle ops: those drop gradients).
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::nn::{self, Linear};
 
 /// Small-normal init for embeddings, queries and positional tables (candle's default is N(0, 1)).
 pub const EMB_INIT: Init = Init::Randn { mean: 0.0, stdev: 0.02 };
-
-/// Large negative additive bias for masked keys: exp underflows to exactly 0 next to any unmasked
-/// key, and stays finite (no NaN) when a row is fully masked.
-const MASKED: f64 = -1e9;
 
 /// LayerNorm with gain and bias (the fused `nn` op: candle's own fused one has no backward).
 #[derive(Debug, Clone)]
@@ -81,19 +77,17 @@ impl CrossAttention {
         })
     }
 
-    /// `query [B, Lq, d]` attends to `kv [B, Lk, d]`; `key_valid [B, Lk]` (1 keep, 0 mask).
+    /// `query [B, Lq, d]` attends to `kv [B, Lk, d]`; `key_valid [B, Lk]` (1 keep, 0 mask). One
+    /// fused node (`nn::attention_masked`): the heads-last layout needs no transposes.
     pub fn forward(&self, query: &Tensor, kv: &Tensor, key_valid: &Tensor) -> Result<Tensor> {
         let (b, lq, d) = query.dims3()?;
         let lk = kv.dim(1)?;
         let (h, dh) = (self.heads, d / self.heads);
-        let split = |x: Tensor, l: usize| x.reshape((b, l, h, dh))?.transpose(1, 2)?.contiguous();
-        let q = split(self.q.forward(query)?, lq)?;
-        let k = split(self.k.forward(kv)?, lk)?;
-        let v = split(self.v.forward(kv)?, lk)?;
-        let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())?;
-        let bias = key_valid.affine(-MASKED, MASKED)?.reshape((b, 1, 1, lk))?;
-        let attn = candle_nn::ops::softmax(&scores.broadcast_add(&bias)?, D::Minus1)?;
-        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, lq, d))?;
+        let q = self.q.forward(query)?.reshape((b, lq, h, dh))?;
+        let k = self.k.forward(kv)?.reshape((b, lk, h, dh))?;
+        let v = self.v.forward(kv)?.reshape((b, lk, h, dh))?;
+        let out =
+            nn::attention_masked(&q, &k, &v, key_valid, 1.0 / (dh as f64).sqrt())?.reshape((b, lq, d))?;
         self.o.forward(&out)
     }
 }

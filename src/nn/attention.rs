@@ -18,6 +18,8 @@ use super::simd::*;
 struct Attention {
     causal: bool,
     scale: f32,
+    /// `(B, Tk)` row-major, nonzero where a key may be attended to (a constant: no gradient).
+    key_valid: Option<Vec<f32>>,
 }
 
 /// Geometry of one attention call. Q: (B, Tq, Hq, D); K, V: (B, Tk, Hkv, D); each with an
@@ -94,17 +96,40 @@ thread_local! {
     static SCRATCH: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// Masked softmax of the rows of `s` (row stride `rs`), rows `i0..`, `nk` computed columns.
-fn softmax_rows(s: &mut [f32], rs: usize, i0: usize, rows: usize, nk: usize, g: &Geom) {
+/// Masked softmax of the rows of `s` (row stride `rs`), rows `i0..`, `nk` computed columns;
+/// `keys` is the batch row's key mask, if any.
+fn softmax_rows(s: &mut [f32], rs: usize, i0: usize, rows: usize, nk: usize, g: &Geom, keys: Option<&[f32]>) {
     for r in 0..rows {
         let valid = g.keys_for_row(i0 + r).min(nk);
         let row = &mut s[r * rs..r * rs + nk];
-        softmax_inplace(&mut row[..valid]);
+        match keys {
+            None => softmax_inplace(&mut row[..valid]),
+            Some(m) => key_masked_softmax(&mut row[..valid], &m[..valid]),
+        }
         row[valid..].fill(0.0);
     }
 }
 
-fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom) -> Vec<f32> {
+/// Softmax over the keys with a nonzero mask; masked keys get exactly 0. A row with no valid
+/// key is uniform over all of them, as an additive −1e9 mask gives in f32 (every score rounds to
+/// the same value), which is what [`attention_masked_reference`] computes.
+fn key_masked_softmax(row: &mut [f32], mask: &[f32]) {
+    let mx =
+        row.iter().zip(mask).filter(|(_, &m)| m != 0.0).map(|(&x, _)| x).fold(f32::NEG_INFINITY, f32::max);
+    if mx == f32::NEG_INFINITY {
+        row.fill(1.0 / row.len() as f32);
+        return;
+    }
+    let mut sum = 0.0;
+    for (x, &m) in row.iter_mut().zip(mask) {
+        *x = if m != 0.0 { exp_cephes(*x - mx) } else { 0.0 };
+        sum += *x;
+    }
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|x| *x *= inv);
+}
+
+fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>) -> Vec<f32> {
     let (d, hq, hkv) = (g.d, g.hq, g.hkv);
     let rep = hq / hkv;
     let mut out = alloc(g.b * g.tq * hq * d);
@@ -113,6 +138,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom) -> Vec<f32> {
     let task = |idx: usize| {
         let (out_p, qp, kp, vp) = (out_p, qp, kp, vp);
         let (bi, kh) = (idx / hkv, idx % hkv);
+        let keys = mask.map(|m| &m[bi * g.tk..(bi + 1) * g.tk]);
         SCRATCH.with(|sc| {
             let mut sc = sc.borrow_mut();
             let need = Q_BLOCK.min(g.tq) * g.tk;
@@ -141,7 +167,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom) -> Vec<f32> {
                             Src { ptr: kb, rs: 1, cs: hkv * d },
                             g.scale,
                         );
-                        softmax_rows(s, g.tk, i0, rows, nk, &g);
+                        softmax_rows(s, g.tk, i0, rows, nk, &g, keys);
                         mm(
                             rows,
                             d,
@@ -175,6 +201,7 @@ fn attention_bwd(
     o: &[f32],
     go: &[f32],
     g: Geom,
+    mask: Option<&[f32]>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let (d, hq, hkv) = (g.d, g.hq, g.hkv);
     let rep = hq / hkv;
@@ -188,6 +215,7 @@ fn attention_bwd(
     let task = |idx: usize| {
         let (dqp, dkp, dvp, qp, kp, vp, op, gop) = (dqp, dkp, dvp, qp, kp, vp, op, gop);
         let (bi, kh) = (idx / hkv, idx % hkv);
+        let keys = mask.map(|m| &m[bi * g.tk..(bi + 1) * g.tk]);
         SCRATCH.with(|sc| {
             let mut sc = sc.borrow_mut();
             let need = Q_BLOCK.min(g.tq) * g.tk;
@@ -226,7 +254,7 @@ fn attention_bwd(
                             Src { ptr: kb, rs: 1, cs: hkv * d },
                             g.scale,
                         );
-                        softmax_rows(p, g.tk, i0, rows, nk, &g);
+                        softmax_rows(p, g.tk, i0, rows, nk, &g, keys);
                         mm(
                             rows,
                             nk,
@@ -294,6 +322,17 @@ fn attention_bwd(
     (dq, dk, dv)
 }
 
+impl Attention {
+    fn check_mask(&self, g: &Geom) -> Result<()> {
+        match &self.key_valid {
+            Some(m) if m.len() != g.b * g.tk => {
+                bail!("attention: key mask of {} values for {} batch rows × {} keys", m.len(), g.b, g.tk)
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
 impl CustomOp3 for Attention {
     fn name(&self) -> &'static str {
         "lcdrive-attention"
@@ -309,11 +348,13 @@ impl CustomOp3 for Attention {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geom::new(l1, l2, l3, self.causal, self.scale)?;
+        self.check_mask(&g)?;
         let out = attention_fwd(
             f32_slice(s1, l1, "attention q")?,
             f32_slice(s2, l2, "attention k")?,
             f32_slice(s3, l3, "attention v")?,
             g,
+            self.key_valid.as_deref(),
         );
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -328,10 +369,11 @@ impl CustomOp3 for Attention {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
         let g = Geom::new(q.layout(), k.layout(), v.layout(), self.causal, self.scale)?;
+        let mask = self.key_valid.as_deref();
         let (dq, dk, dv) = with_data(&q, |qd| {
             with_data(&k, |kd| {
                 with_data(&v, |vd| {
-                    with_data(res, |od| with_data(grad, |gd| Ok(attention_bwd(qd, kd, vd, od, gd, g))))
+                    with_data(res, |od| with_data(grad, |gd| Ok(attention_bwd(qd, kd, vd, od, gd, g, mask))))
                 })
             })
         })?;
@@ -433,7 +475,7 @@ impl QkvAttention {
     fn attend(&self, x: &[f32], nw: &[f32], g: Geom) -> Result<AttnSaved> {
         with_data(&self.rope_cs, |tab| {
             let (q, k, v) = self.unpack(x, nw, tab, &g);
-            let a = attention_fwd(&q, &k, &v, g);
+            let a = attention_fwd(&q, &k, &v, g, None);
             Ok((q, k, v, a))
         })
     }
@@ -557,7 +599,7 @@ impl CustomOp3 for QkvAttention {
                                 Src { ptr: wod.as_ptr(), rs: od, cs: 1 },
                             );
                         }
-                        let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g);
+                        let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g, None);
                         drop(da);
                         let tab_t = self.rope_cs.clone();
                         let (dx, dnw) = with_data(&tab_t, |td| {
@@ -695,10 +737,51 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool, scale: f64) -
                 t.contiguous()
             }
         };
-        q.apply_op3(&prep(k)?, &prep(v)?, Attention { causal, scale: scale as f32 })
+        q.apply_op3(&prep(k)?, &prep(v)?, Attention { causal, scale: scale as f32, key_valid: None })
     } else {
         attention_reference(q, k, v, causal, scale)
     }
+}
+
+/// Non-causal attention with a key mask: `q: (B, Tq, H, D)`, `k, v: (B, Tk, H, D)`, `key_valid:
+/// (B, Tk)` (nonzero: may be attended to). Masked keys get weight 0; a row without a valid key
+/// attends uniformly to all (as an additive −1e9 mask does in f32). Returns `(B, Tq, H, D)`.
+pub fn attention_masked(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_valid: &Tensor,
+    scale: f64,
+) -> Result<Tensor> {
+    if fused(q) && fused(k) && fused(v) && key_valid.dtype() == DType::F32 {
+        let mask = key_valid.flatten_all()?.to_vec1::<f32>()?;
+        let op = Attention { causal: false, scale: scale as f32, key_valid: Some(mask) };
+        q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+    } else {
+        attention_masked_reference(q, k, v, key_valid, scale)
+    }
+}
+
+/// [`attention_masked`] as candle ops: an additive −1e9 on the masked keys' scores.
+pub fn attention_masked_reference(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_valid: &Tensor,
+    scale: f64,
+) -> Result<Tensor> {
+    const MASKED: f64 = -1e9;
+    let (b, _, _, _) = q.dims4()?;
+    let tk = k.dim(1)?;
+    let (qh, kh, vh) = (
+        q.transpose(1, 2)?.contiguous()?,
+        k.transpose(1, 2)?.contiguous()?,
+        v.transpose(1, 2)?.contiguous()?,
+    );
+    let s = (qh.matmul(&kh.t()?)? * scale)?;
+    let bias = key_valid.to_dtype(s.dtype())?.affine(-MASKED, MASKED)?.reshape((b, 1, 1, tk))?;
+    let p = candle_nn::ops::softmax(&s.broadcast_add(&bias)?, D::Minus1)?;
+    p.matmul(&vh)?.transpose(1, 2)?.contiguous()
 }
 
 pub fn attention_reference(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool, scale: f64) -> Result<Tensor> {

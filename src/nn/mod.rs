@@ -34,7 +34,10 @@ pub mod rope;
 #[cfg(test)]
 mod tests;
 
-pub use attention::{attention, attention_reference, qkv_attention, qkv_attention_reference};
+pub use attention::{
+    attention, attention_masked, attention_masked_reference, attention_reference, qkv_attention,
+    qkv_attention_reference,
+};
 pub use broadcast::{broadcast_add, broadcast_add_reference, broadcast_mul, broadcast_mul_reference};
 pub use kernel::{keep_freed_memory, set_composite_only};
 pub use linear::{linear, linear_bias, linear_bias_reference, linear_reference, Linear};

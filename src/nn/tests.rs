@@ -105,6 +105,38 @@ fn attention_matches_reference_causal_gqa_and_blocks() {
 }
 
 #[test]
+fn attention_masked_matches_reference() {
+    // Batch row 0 keeps keys 0, 2, 3; row 1 keeps none (uniform over all, as the −1e9 bias
+    // gives); row 2 keeps all. One query (the LWM's pooling) and several (the compressor).
+    let mask = Tensor::from_vec(
+        vec![1f32, 0., 1., 1., 0., 0., 0., 0., 0., 0., 1., 1., 1., 1., 1.],
+        (3, 5),
+        &Device::Cpu,
+    )
+    .unwrap();
+    for tq in [1usize, 3] {
+        let q = randn(&[3, tq, 4, 8], 40 + tq as u64);
+        let k = randn(&[3, 5, 4, 8], 41);
+        let v = randn(&[3, 5, 4, 8], 42);
+        let (m1, m2) = (mask.clone(), mask.clone());
+        check(
+            &[q, k, v],
+            move |t| attention_masked(&t[0], &t[1], &t[2], &m1, 0.35).unwrap(),
+            move |t| attention_masked_reference(&t[0], &t[1], &t[2], &m2, 0.35).unwrap(),
+        );
+    }
+    // A masked key's value has no effect and receives no gradient.
+    let q = randn(&[3, 1, 4, 8], 43);
+    let k = randn(&[3, 5, 4, 8], 44);
+    let v = Var::from_tensor(&randn(&[3, 5, 4, 8], 45)).unwrap();
+    let y = attention_masked(&q, &k, v.as_tensor(), &mask, 0.35).unwrap();
+    let g = y.sum_all().unwrap().backward().unwrap();
+    let dv = g.get(v.as_tensor()).unwrap().reshape((3, 5, 32)).unwrap().to_vec3::<f32>().unwrap();
+    assert!(dv[0][1].iter().all(|&x| x == 0.0), "masked key 1 of row 0 got a gradient");
+    assert!(dv[0][0].iter().any(|&x| x != 0.0));
+}
+
+#[test]
 fn fast_exp_and_softmax_match_std() {
     let xs: Vec<f32> = (0..20001).map(|i| -86.0 + i as f32 * (174.0 / 20000.0)).collect();
     for &x in &xs {
