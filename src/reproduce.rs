@@ -463,15 +463,24 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         p.eval_model(&r("latent-rl-gt"), &r("s2-latent-gt"), LwmSource::Gt, seed, &[]);
         // Text CoT: a BPE on the seed's train rationales, Stage 0 on text + actions (same backbone).
         let dir = p.inputs.synth.strip_suffix("synth").unwrap_or_default().to_string();
-        let (tok_step, tok) = (format!("{dir}text-tokenizer"), p.out(&format!("{dir}text-tokenizer.json")));
-        let mut c = vec!["text-tokenizer".into(), "fit".into()];
-        c.extend(p.cfg_args(if dir.is_empty() { None } else { Some(seed) }, &[]));
-        c.extend(["--data".into(), s(&p.inputs.data), "--out".into(), s(&tok)]);
         let synth = p.inputs.synth.clone();
-        p.push(&tok_step, "text", vec![c], Done::Files(vec![tok.clone()]), &[&synth]);
-        let text = [format!("text.tokenizer={}", s(&tok))];
-        p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, &tok_step])?;
-        p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
+        let tok_seed = if dir.is_empty() { None } else { Some(seed) };
+        let text_tokenizer = |p: &mut Planner, name: &str, extra: &[String]| -> (String, String) {
+            let (step, tok) = (format!("{dir}{name}"), p.out(&format!("{dir}{name}.json")));
+            let mut c = vec!["text-tokenizer".into(), "fit".into()];
+            c.extend(p.cfg_args(tok_seed, extra));
+            c.extend(["--data".into(), s(&p.inputs.data), "--out".into(), s(&tok)]);
+            p.push(&step, "text", vec![c], Done::Files(vec![tok.clone()]), &[&synth]);
+            (step, s(&tok))
+        };
+        let (tok_step, tok) = text_tokenizer(&mut p, "text-tokenizer", &[]);
+        let text = [format!("text.tokenizer={tok}")];
+        // At Stage 0's steps on the first seed only when the matched row is trained: the claims
+        // read the matched one, and this one is Table 1's unmatched reference.
+        if first || !cfg.reproduce.matched_baselines {
+            p.train(&r("s0-text"), 0, Variant::Text, seed, None, &text, &[&codebook, &lwm, &tok_step])?;
+            p.eval_model(&r("text"), &r("s0-text"), LwmSource::Pred, seed, &text);
+        }
         if cfg.reproduce.matched_baselines {
             // Text CoT at the latent rows' Stage 0 + Stage 1 steps: the claims' text comparisons.
             let extra: Vec<String> = text.iter().chain(&matched).cloned().collect();
@@ -485,6 +494,23 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
                 &[&codebook, &lwm, &tok_step],
             )?;
             p.eval_model(&r("text-matched"), &r("s0-text-matched"), LwmSource::Pred, seed, &extra);
+        }
+        if cfg.reproduce.observable_text {
+            // The same at the matched budget, taught only what each clip shows at t0.
+            let obs = vec!["text.rationale=observable".to_string()];
+            let (otok_step, otok) = text_tokenizer(&mut p, "text-tokenizer-observable", &obs);
+            let extra: Vec<String> =
+                [format!("text.tokenizer={otok}")].iter().chain(&obs).chain(&matched).cloned().collect();
+            p.train(
+                &r("s0-text-observable"),
+                0,
+                Variant::Text,
+                seed,
+                None,
+                &extra,
+                &[&codebook, &lwm, &otok_step],
+            )?;
+            p.eval_model(&r("text-observable"), &r("s0-text-observable"), LwmSource::Pred, seed, &extra);
         }
         if !first {
             continue;
@@ -903,20 +929,25 @@ mod tests {
             assert!(args(eval1).contains("--split test"), "{}", args(eval1));
             assert!(find("sim/seed0/lcdrive-pred").is_some() && find("sim/seed1/none").is_none());
             assert!(find("eval/seed1/lwm0-gt").is_some());
-            // Every Table-1 row in every seed (the demo has three); the App.-C sweep on the first.
+            // Every Table-1 row in every seed (the demo has three) but the unmatched Text CoT,
+            // which the claims do not read; the App.-C sweep on the first.
             for row in [
                 "lwm0-gt",
                 "lwm0-rl-gt",
                 "lwm0-matched-gt",
                 "latent-gt",
                 "latent-rl-gt",
-                "text",
                 "text-matched",
+                "text-observable",
                 "none-matched",
             ] {
                 assert!(find(&format!("eval/seed2/{row}")).is_some(), "{scope}: {row}");
             }
+            assert!(find("eval/seed0/text").is_some() && find("eval/seed2/text").is_none(), "{scope}");
             assert_eq!(find("seed2/text-tokenizer").is_some(), own, "{scope}");
+            assert_eq!(find("seed2/text-tokenizer-observable").is_some(), own, "{scope}");
+            let obs = find("seed2/s0-text-observable").unwrap();
+            assert!(args(obs).contains("--set text.rationale=observable"), "{}", args(obs));
             assert!(find("seed0/s1-latent-k1b2").is_some() && find("seed1/s1-latent-k1b2").is_none());
         }
     }

@@ -659,12 +659,34 @@ pub struct TextConfig {
     pub max_len: usize,
     /// w in the Stage-0 text loss CE(final) + w·CE(text).
     pub loss_weight: f64,
+    /// What a text run is taught to write: the dataset's rationales, or a description of what
+    /// each clip shows at t0 (`text::observable`).
+    pub rationale: RationaleSource,
 }
 
 impl Default for TextConfig {
     fn default() -> Self {
-        Self { tokenizer: None, vocab_size: 512, min_frequency: 2, max_len: 128, loss_weight: 1.0 }
+        Self {
+            tokenizer: None,
+            vocab_size: 512,
+            min_frequency: 2,
+            max_len: 128,
+            loss_weight: 1.0,
+            rationale: RationaleSource::Scripted,
+        }
     }
+}
+
+/// The rationales of the Text-CoT baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RationaleSource {
+    /// The clip's own `rationale` (the synthesiser's scenario templates: they name the coming
+    /// event, the expert's manoeuvre and the driver's desired speed).
+    Scripted,
+    /// Only what is observable at t0: the ego's motion, the road users seen at t0, and a
+    /// decision derived from those by fixed rules.
+    Observable,
 }
 
 /// Closed-loop evaluation in the synthetic world (`lcdrive sim`).
@@ -716,6 +738,9 @@ pub struct ReproduceConfig {
     /// training and evaluation sampling) or `training` (the master seed's benchmark, codebook
     /// and LWM encoder are shared; only training and sampling change).
     pub seed_scope: SeedScope,
+    /// Also train Text CoT at the matched budget on rationales of only what each clip shows at
+    /// t0 (`text.rationale = "observable"`), every seed.
+    pub observable_text: bool,
 }
 
 /// What a seed of `lcdrive reproduce` replicates.
@@ -738,6 +763,7 @@ impl Default for ReproduceConfig {
             matched_baselines: true,
             closed_loop: true,
             seed_scope: SeedScope::All,
+            observable_text: true,
         }
     }
 }

@@ -56,6 +56,9 @@ pub struct ModelRow {
     /// Optimiser steps of the run and the runs it was initialised from (its training budget).
     #[serde(default)]
     pub train_steps: Option<u64>,
+    /// Text rows: what the run was taught to write (`text.rationale`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rationale: Option<crate::config::RationaleSource>,
 }
 
 impl ModelRow {
@@ -112,6 +115,7 @@ impl ModelPlanner {
             Variant::Text => Some(crate::eval::text::TextPlanning {
                 tok: crate::text::tokenizer::load_run_tokenizer(run)?,
                 max_len: run_cfg.text.max_len,
+                rationale: run_cfg.text.rationale,
             }),
             _ => None,
         };
@@ -129,6 +133,7 @@ impl ModelPlanner {
             temperature: sampling.temperature,
             top_p: sampling.top_p,
             train_steps: crate::run::training_steps(run),
+            rationale: (info.variant == Variant::Text).then_some(run_cfg.text.rationale),
         };
         Ok(ModelPlanner { model, info, codebook, layout, source, sampling: sampling.clone(), row, text })
     }
@@ -477,6 +482,7 @@ mod tests {
             temperature: 0.6,
             top_p: 0.98,
             train_steps: Some(1),
+            rationale: None,
         };
         assert_eq!(r.label(), "latent (pred LWM)");
         r.lwm = Some(LwmSource::Gt);

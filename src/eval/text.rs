@@ -28,6 +28,8 @@ pub struct TextPlanning {
     pub tok: TextTokenizer,
     /// [/TXT] is forced after this many tokens (the run's `text.max_len`).
     pub max_len: usize,
+    /// The rationales the run was taught (the reference the clip's own rationale is read from).
+    pub rationale: crate::config::RationaleSource,
 }
 
 /// Plans for `clips`, `samples` completions each, completion `r` sampling from `streams[r]`.
@@ -72,9 +74,9 @@ pub fn plan_batch(
         e.insert("text_tokens".into(), json!(rs.iter().map(|r| r.text.len()).collect::<Vec<_>>()));
         e.insert("text_ended".into(), json!(rs.iter().map(|r| r.ended).collect::<Vec<_>>()));
         e.insert("consistency".into(), json!(verdicts));
-        if let Some(gt) = clip.rationale.as_deref().filter(|t| !t.trim().is_empty()) {
-            e.insert("gt_consistency".into(), json!(check(gt, &clip.future_poses(), v0)));
-            e.insert("gt_text_tokens".into(), json!(text.tok.encode(gt)?.len()));
+        if let Some(gt) = crate::text::rationale(clip, text.rationale) {
+            e.insert("gt_consistency".into(), json!(check(&gt, &clip.future_poses(), v0)));
+            e.insert("gt_text_tokens".into(), json!(text.tok.encode(&gt)?.len()));
         }
         plans.push(plan);
     }

@@ -67,7 +67,14 @@ fn chain(run: &Path) -> Vec<PathBuf> {
 /// The SFT rows' curves (first seed of each; rows whose runs are gone or logged no `val_ade`
 /// are left out).
 pub fn curves(res: &Results) -> Vec<Curve> {
-    let rows = [Table1Row::None, Table1Row::Lwm0Star, Table1Row::TextCot, Table1Row::Latent];
+    let rows = [
+        Table1Row::None,
+        Table1Row::NoneMatched,
+        Table1Row::Lwm0Star,
+        Table1Row::Lwm0StarMatched,
+        Table1Row::TextCot,
+        Table1Row::Latent,
+    ];
     let mut out = Vec::new();
     for r in rows {
         let Some(run) = res.table1(r).and_then(|row| row.members.first()).and_then(|m| m.model.as_ref())

@@ -35,6 +35,9 @@ pub struct ModelInfo {
     /// Optimiser steps along the run's chain (Stage 0 + 1 + 2 as it applies).
     #[serde(default)]
     pub train_steps: Option<u64>,
+    /// Text rows: the rationales the run was taught.
+    #[serde(default)]
+    pub rationale: Option<crate::config::RationaleSource>,
 }
 
 /// The `privileged` block of a privileged reference planner's eval.json.

@@ -45,6 +45,11 @@ fn interactive(m: &Member) -> Option<&Summary> {
 }
 
 /// The interactive clip count of a row (per benchmark when its seeds have their own).
+/// The paper's Table-1 ADE of a row, `–` for rows the paper does not have.
+fn paper(r: Table1Row) -> String {
+    r.paper_ade().map_or("–".into(), |a| format!("{a:.3}"))
+}
+
 fn interactive_clips(r: &Row) -> String {
     interactive_counts(&r.members)
 }
@@ -108,16 +113,16 @@ pub fn table1(res: &Results) -> String {
                 };
                 let _ = writeln!(
                     s,
-                    " {} | {} | {} | {steps} | {:.3} |",
+                    " {} | {} | {} | {steps} | {} |",
                     ci.unwrap_or_default(),
                     interactive_clips(row),
                     seeds(row),
-                    r.paper_ade()
+                    paper(r)
                 );
             }
             None => {
                 s.push_str(&" – |".repeat(columns.len() + 2));
-                let _ = writeln!(s, " not run | | {:.3} |", r.paper_ade());
+                let _ = writeln!(s, " not run | | {} |", paper(r));
             }
         }
     }
@@ -290,11 +295,14 @@ pub fn cost(res: &Results) -> String {
             lat(|l| l.p90_s).map(|x| x.fmt(4)).unwrap_or_else(|| "n/a".into()),
         );
     }
-    if let Some(t) = res.table1(Table1Row::TextCot).and_then(|row| row.members[0].text.as_ref()) {
+    for (r, name) in
+        [(Table1Row::TextCot, "Text CoT"), (Table1Row::TextCotObservable, "Text CoT (observable)")]
+    {
+        let Some(t) = res.table1(r).and_then(|row| row.members[0].text.as_ref()) else { continue };
         let k = &t.tokens;
         let _ = writeln!(
             s,
-            "\nText CoT generated text tokens per completion: mean {:.1}, 75th percentile {:.1}, max {} over \
+            "\n{name} generated text tokens per completion: mean {:.1}, 75th percentile {:.1}, max {} over \
              {} completions ({:.0} % ended with [/TXT]); the paper's AR1 text CoT: 71.8 / 80 / 252.",
             k.mean,
             k.p75,
@@ -305,7 +313,7 @@ pub fn cost(res: &Results) -> String {
         if let Some(g) = &t.gt_tokens {
             let _ = writeln!(
                 s,
-                "The dataset's rationales: mean {:.1}, p75 {:.1}, max {} tokens.",
+                "The rationales it was taught: mean {:.1}, p75 {:.1}, max {} tokens.",
                 g.mean, g.p75, g.max
             );
         }
@@ -313,8 +321,8 @@ pub fn cost(res: &Results) -> String {
         let c = &t.consistency;
         let _ = writeln!(
             s,
-            "Text–trajectory consistency (rule-based, `text::consistency`): {} of the {} samples that make \
-             a claim (speed {}, lateral {}); the same rules on the dataset's rationales vs the expert: {}.",
+            "{name} text–trajectory consistency (rule-based, `text::consistency`): {} of the {} samples that \
+             make a claim (speed {}, lateral {}); the same rules on the rationales it was taught vs the expert: {}.",
             pct(c.consistency),
             c.with_claims,
             pct(c.speed_consistency),
@@ -499,10 +507,27 @@ fn budgets(res: &Results, t: &Timings, timings_dir: &Path) -> String {
         }
         Some(total)
     };
+    // Training tokens: each run's last logged `tokens` (decoder positions × sequences seen).
+    let tokens = |run: &Path| -> Option<f64> {
+        let (mut total, mut cur) = (0.0, Some(run.to_path_buf()));
+        while let Some(r) = cur {
+            let text = std::fs::read_to_string(r.join("metrics.jsonl")).ok()?;
+            let last = text
+                .lines()
+                .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+                .filter_map(|v| v.get("tokens").and_then(|t| t.as_f64()))
+                .last()?;
+            total += last;
+            cur = crate::run::RunInfo::read(&r).ok()?.init;
+        }
+        Some(total)
+    };
     let mut s = String::from(
-        "| Row | training steps | training wall time (min, mean [min, max] over seeds) | seeds |\n|---|---|---|---|\n",
+        "| Row | training steps | training tokens (M, mean over seeds) | training wall time (min, mean [min, max] over \
+         seeds) | seeds |\n|---|---|---|---|---|\n",
     );
     let mut any = false;
+    let mut mean_tokens = std::collections::BTreeMap::new();
     for r in Table1Row::ALL {
         let Some(row) = res.table1(r) else { continue };
         let secs: Option<Vec<f64>> =
@@ -515,20 +540,44 @@ fn budgets(res: &Results, t: &Timings, timings_dir: &Path) -> String {
             RowKind::Model { steps, .. } => steps.to_string(),
             _ => "–".into(),
         };
+        let toks: Option<Vec<f64>> =
+            row.members.iter().map(|m| m.model.as_ref().and_then(|x| tokens(&x.run))).collect();
+        let toks = toks.filter(|v| !v.is_empty()).map(|v| v.iter().sum::<f64>() / v.len() as f64);
+        if let Some(t) = toks {
+            mean_tokens.insert(r, t);
+        }
+        let toks = toks.map_or("–".into(), |t| format!("{:.2}", t / 1e6));
         let _ = writeln!(
             s,
-            "| {} | {steps} | {mean:.1} [{:.1}, {:.1}] | {} |",
+            "| {} | {steps} | {toks} | {mean:.1} [{:.1}, {:.1}] | {} |",
             r.short(),
             lo / 60.0,
             hi / 60.0,
             seeds(row)
         );
     }
-    if any {
-        s
-    } else {
-        String::new()
+    if !any {
+        return String::new();
     }
+    // Matched steps are not matched tokens: a latent sequence is longer than a baseline's.
+    for base in [Table1Row::NoneMatched, Table1Row::Lwm0StarMatched, Table1Row::TextCotMatched] {
+        if let (Some(l), Some(b)) = (mean_tokens.get(&Table1Row::Latent), mean_tokens.get(&base)) {
+            let _ = write!(
+                s,
+                "{}At equal steps Latent CoT sees {:.2}× the training tokens of {}",
+                if base == Table1Row::NoneMatched { "\n" } else { "; " },
+                l / b,
+                base.short()
+            );
+        }
+    }
+    if mean_tokens.contains_key(&Table1Row::Latent) {
+        s.push_str(
+            " (its sequences carry the proposal and LWM tokens). The claims compare at matched steps; a \
+             baseline at matched tokens would train that many times longer.\n",
+        );
+    }
+    s
 }
 
 /// What the Text CoT row was taught that the latent rows are not given.
@@ -540,6 +589,14 @@ const TEXT_COT_NOTE: &str = "What Text CoT is taught that no latent row is given
     about 15 m/s\"). At test time it \
     writes its own rationale from the inputs, but it was trained to predict these: read its row as a model \
     supervised on the expert's intent.";
+
+/// What the observable-rationale Text CoT row was taught instead.
+const TEXT_OBSERVABLE_NOTE: &str = "Text CoT, observable rationales: the same recipe at the matched budget, its \
+    rationales written from what each clip shows at t0 (`text::observable`: the ego's speed, the road users in view \
+    with their gap, side and closing speed, and a decision derived from those by fixed rules — e.g. \"ego at 12 m/s, \
+    vehicle 20 m ahead in our lane, closing at 7 m/s: slow down\"). Nothing from the future, the route or the \
+    driver's hidden speed: its distance to the scripted Text CoT is what the privileged content of those rationales \
+    is worth here.";
 
 /// The whole RESULTS.md.
 pub fn results_md(
@@ -633,13 +690,37 @@ pub fn results_md(
     if res.table1(Table1Row::TextCot).is_some() {
         let _ = writeln!(s, "\n{TEXT_COT_NOTE}");
     }
+    if let Some(obs) = res.table1(Table1Row::TextCotObservable) {
+        let _ = write!(s, "\n{TEXT_OBSERVABLE_NOTE}");
+        for (r, what) in [
+            (Table1Row::TextCotMatched, "the scripted rationales at the same steps"),
+            (Table1Row::NoneMatched, "no reasoning at the same steps"),
+        ] {
+            let (Some(other), Some(d)) =
+                (res.table1(r), res.table1(r).and_then(|o| super::bootstrap::ade_difference(obs, o)))
+            else {
+                continue;
+            };
+            let _ = write!(
+                s,
+                " Against {what} ({}): ADE {} vs {}, difference {} m (paired bootstrap over seeds and clips).",
+                r.short(),
+                super::bootstrap::ade(obs).map_or("–".into(), |i| i.fmt(3)),
+                super::bootstrap::ade(other).map_or("–".into(), |i| i.fmt(3)),
+                d.fmt_signed(3)
+            );
+        }
+        s.push('\n');
+    }
     if let (Some(t), Some(path)) = (timings, a.timings) {
         let b = budgets(res, t, path.parent().unwrap_or(Path::new(".")));
         if !b.is_empty() {
             let _ = write!(
                 s,
-                "\nTraining budgets: optimiser steps along each row's chain of runs and the wall time of those \
-                 runs (one process each, side by side with another; LWM pretraining, shared, not counted):\n\n{b}"
+                "\nTraining budgets: optimiser steps along each row's chain of runs, the decoder tokens they \
+                 trained on (sequence positions × sequences; Stage 2: each clip's G completions) and the wall time \
+                 of those runs (one process each, side by side with another; LWM pretraining, shared, not \
+                 counted):\n\n{b}"
             );
         }
     }

@@ -49,6 +49,8 @@ pub enum VariantKey {
     Latent,
     None,
     Text,
+    /// Text CoT taught rationales of only what is observable at t0 (`text.rationale`).
+    TextObservable,
 }
 
 impl From<Variant> for VariantKey {
@@ -63,7 +65,7 @@ impl From<Variant> for VariantKey {
 }
 
 /// The rows of the paper's Table 1, in its order.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Table1Row {
     Lwm0Star,
     Lwm0StarRl,
@@ -78,10 +80,13 @@ pub enum Table1Row {
     NoneMatched,
     Lwm0StarMatched,
     TextCotMatched,
+    /// Text CoT at the matched budget, its rationales only what each clip shows at t0. Not in
+    /// the paper.
+    TextCotObservable,
 }
 
 impl Table1Row {
-    pub const ALL: [Table1Row; 11] = [
+    pub const ALL: [Table1Row; 12] = [
         Table1Row::Lwm0Star,
         Table1Row::Lwm0StarMatched,
         Table1Row::Lwm0StarRl,
@@ -91,6 +96,7 @@ impl Table1Row {
         Table1Row::NoneMatched,
         Table1Row::TextCot,
         Table1Row::TextCotMatched,
+        Table1Row::TextCotObservable,
         Table1Row::Latent,
         Table1Row::LcDrive,
     ];
@@ -109,6 +115,7 @@ impl Table1Row {
             Table1Row::NoneMatched => ("∅ (None), matched steps", false, false),
             Table1Row::Lwm0StarMatched => ("LWM0-only*, matched steps", true, false),
             Table1Row::TextCotMatched => ("Text CoT, matched steps", false, false),
+            Table1Row::TextCotObservable => ("Text CoT, observable rationales, matched steps", false, false),
         }
     }
 
@@ -126,12 +133,13 @@ impl Table1Row {
             Table1Row::NoneMatched => "None (matched)",
             Table1Row::Lwm0StarMatched => "LWM0-only* (matched)",
             Table1Row::TextCotMatched => "Text CoT (matched)",
+            Table1Row::TextCotObservable => "Text CoT (observable)",
         }
     }
 
     /// The paper's Table 1 ADE (PhysicalAI-AV), for side-by-side reading only.
-    pub fn paper_ade(self) -> f64 {
-        match self {
+    pub fn paper_ade(self) -> Option<f64> {
+        Some(match self {
             Table1Row::Lwm0Star => 1.393,
             Table1Row::Lwm0StarRl => 1.397,
             Table1Row::LatentStar => 1.268,
@@ -143,7 +151,8 @@ impl Table1Row {
             Table1Row::NoneMatched => 1.762,
             Table1Row::Lwm0StarMatched => 1.393,
             Table1Row::TextCotMatched => 1.650,
-        }
+            Table1Row::TextCotObservable => return None,
+        })
     }
 
     /// (variant, RL, GT LWM, K, B) of this row's evaluations, given the main (K, B).
@@ -156,6 +165,7 @@ impl Table1Row {
             Table1Row::LatentStarRl => (VariantKey::Latent, true, true, k, b),
             Table1Row::None | Table1Row::NoneMatched => (VariantKey::None, false, false, 0, 0),
             Table1Row::TextCot | Table1Row::TextCotMatched => (VariantKey::Text, false, false, 0, 0),
+            Table1Row::TextCotObservable => (VariantKey::TextObservable, false, false, 0, 0),
             Table1Row::Latent => (VariantKey::Latent, false, false, k, b),
             Table1Row::LcDrive => (VariantKey::Latent, true, false, k, b),
         }
@@ -175,8 +185,9 @@ impl RowKind {
             None => RowKind::Reference(m.planner.clone()),
             Some(mi) => {
                 let latent = mi.variant == Variant::Latent;
+                let observable = mi.rationale == Some(crate::config::RationaleSource::Observable);
                 RowKind::Model {
-                    variant: mi.variant.into(),
+                    variant: if observable { VariantKey::TextObservable } else { mi.variant.into() },
                     rl: mi.rl,
                     gt_lwm: mi.lwm == Some(LwmSource::Gt),
                     k: if latent { mi.k } else { 0 },
@@ -201,6 +212,7 @@ impl RowKind {
                     VariantKey::Latent => "latent",
                     VariantKey::None => "none",
                     VariantKey::Text => "text",
+                    VariantKey::TextObservable => "text (observable)",
                 };
                 let star = if *gt_lwm { "*" } else { "" };
                 let kb = if *k > 0 { format!(" K={k} B={b}") } else { String::new() };

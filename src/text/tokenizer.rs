@@ -14,6 +14,7 @@ use tokenizers::pre_tokenizers::byte_level::ByteLevel;
 use tokenizers::{DecoderWrapper, NormalizerWrapper, PostProcessorWrapper, PreTokenizerWrapper};
 use tokenizers::{Tokenizer, TokenizerImpl};
 
+use crate::config::RationaleSource;
 use crate::data::Clip;
 
 /// File name of the tokenizer inside a text run directory (runs are self-contained).
@@ -159,14 +160,15 @@ pub fn text_rows(
     tok: &TextTokenizer,
     clips: &[Clip],
     max_len: usize,
+    src: RationaleSource,
 ) -> Result<(Vec<TextRow>, usize, usize)> {
     let (mut empty, mut cut) = (0, 0);
     let rows = clips
         .iter()
         .map(|c| {
-            let text = c.rationale.as_deref().unwrap_or("");
+            let text = super::rationale(c, src).unwrap_or_default();
             empty += text.trim().is_empty() as usize;
-            let mut ids = tok.encode(text).with_context(|| format!("clip {}: field rationale", c.id))?;
+            let mut ids = tok.encode(&text).with_context(|| format!("clip {}: field rationale", c.id))?;
             let ended = ids.len() <= max_len;
             if !ended {
                 ids.truncate(max_len);
@@ -183,8 +185,9 @@ pub fn text_rows(
 pub fn run_fit(cfg: &crate::config::Config, data: &Path, out: &Path) -> Result<String> {
     let ds = crate::data::Dataset::open_with(data, &cfg.data.limits)?;
     let train = ds.load_split("train")?;
-    let texts: Vec<&str> =
-        train.iter().filter_map(|c| c.rationale.as_deref()).filter(|t| !t.trim().is_empty()).collect();
+    let src = cfg.text.rationale;
+    let owned: Vec<_> = train.iter().filter_map(|c| super::rationale(c, src)).collect();
+    let texts: Vec<&str> = owned.iter().map(|t| t.as_ref()).collect();
     if texts.is_empty() {
         bail!("{}: no clip of the train split has a rationale to fit a tokenizer on", data.display());
     }
@@ -200,7 +203,7 @@ pub fn run_fit(cfg: &crate::config::Config, data: &Path, out: &Path) -> Result<S
     );
     for (split, clips) in [("train", Some(train)), ("val", ds.load_split("val").ok())] {
         let Some(clips) = clips else { continue };
-        let (rows, empty, cut) = text_rows(&tok, &clips, usize::MAX)?;
+        let (rows, empty, cut) = text_rows(&tok, &clips, usize::MAX, src)?;
         let lens: Vec<usize> = rows.iter().map(|r| r.ids.len()).collect();
         s.push_str(&format!(
             "  {split}: {}; {empty} clips without rationale; {} longer than text.max_len = {}\n",
@@ -213,8 +216,8 @@ pub fn run_fit(cfg: &crate::config::Config, data: &Path, out: &Path) -> Result<S
         let verdicts: Vec<super::consistency::Verdict> = clips
             .iter()
             .filter_map(|c| {
-                let t = c.rationale.as_deref().filter(|t| !t.trim().is_empty())?;
-                Some(super::consistency::check(t, &c.future_poses(), super::consistency::t0_speed(c)))
+                let t = super::rationale(c, src)?;
+                Some(super::consistency::check(&t, &c.future_poses(), super::consistency::t0_speed(c)))
             })
             .collect();
         s.push_str(&format!(
@@ -283,11 +286,11 @@ mod tests {
         let mut b = a.clone();
         b.rationale = None;
         let n = tok.encode(TEXTS[0]).unwrap().len();
-        let (rows, empty, cut) = text_rows(&tok, &[a.clone(), b], n).unwrap();
+        let (rows, empty, cut) = text_rows(&tok, &[a.clone(), b], n, RationaleSource::Scripted).unwrap();
         assert_eq!((empty, cut), (1, 0));
         assert!(rows[0].ended && rows[0].ids.len() == n);
         assert!(rows[1].ended && rows[1].ids.is_empty());
-        let (rows, _, cut) = text_rows(&tok, &[a], n - 1).unwrap();
+        let (rows, _, cut) = text_rows(&tok, &[a], n - 1, RationaleSource::Scripted).unwrap();
         assert_eq!(cut, 1);
         assert!(!rows[0].ended && rows[0].ids.len() == n - 1);
     }

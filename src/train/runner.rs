@@ -268,6 +268,9 @@ impl Runner {
                 rec.insert("lr".into(), lr);
                 rec.insert("grad_norm".into(), norm);
                 rec.insert("tokens_per_s".into(), (clips_since * obj.tokens_per_clip()) as f64 / secs);
+                // Training tokens through this step (every step sees `batch × accum` clips).
+                let clips = self.step as usize * self.cfg.batch * self.cfg.accum;
+                rec.insert("tokens".into(), (clips * obj.tokens_per_clip()) as f64);
                 pb.set_message(format!("loss {:.4} {:.0} tok/s", rec["loss"], rec["tokens_per_s"]));
                 self.log(&rec)?;
                 acc.clear();

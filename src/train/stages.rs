@@ -154,7 +154,8 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let mut obj: Box<dyn super::runner::Objective + '_> = match &text_tok {
         Some((_, tok)) => {
             let rows = |clips: &[Clip], what: &str| -> Result<Vec<crate::text::TextRow>> {
-                let (rows, empty, cut) = crate::text::tokenizer::text_rows(tok, clips, cfg.text.max_len)?;
+                let (rows, empty, cut) =
+                    crate::text::tokenizer::text_rows(tok, clips, cfg.text.max_len, cfg.text.rationale)?;
                 if empty + cut > 0 {
                     eprintln!(
                         "{what}: {empty} clips without rationale, {cut} cut at text.max_len = {}",
