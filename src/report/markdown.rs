@@ -387,13 +387,27 @@ fn row_config(m: &Member) -> serde_json::Value {
     from_run.and_then(|c| serde_json::to_value(c).ok()).unwrap_or_else(|| m.config.clone())
 }
 
-fn config_diff(base: &BTreeMap<String, String>, v: &serde_json::Value) -> String {
+/// The keys whose values differ from `base`; path-valued keys (`text.tokenizer`, `*_dir`) are
+/// shown through `rel` (relative to the report), whatever directory the run was started from.
+fn config_diff(
+    base: &BTreeMap<String, String>,
+    v: &serde_json::Value,
+    rel: &dyn Fn(&Path) -> String,
+) -> String {
     let mut cur = BTreeMap::new();
     flatten(v, "", &mut cur);
+    let is_path = |k: &str| {
+        let last = k.rsplit('.').next().unwrap_or(k);
+        last == "tokenizer" || last.ends_with("_dir")
+    };
     let d: Vec<String> = cur
         .iter()
         .filter(|(k, x)| base.get(*k) != Some(*x))
-        .map(|(k, x)| format!("`{k}={}`", x.trim_matches('"')))
+        .map(|(k, x)| {
+            let x = x.trim_matches('"');
+            let x = if is_path(k) && x != "null" { rel(Path::new(x)) } else { x.to_string() };
+            format!("`{k}={x}`")
+        })
         .collect();
     if d.is_empty() {
         "—".into()
@@ -461,7 +475,7 @@ pub fn provenance(res: &Results, base_cfg: &crate::config::Config, root: &Path) 
                 m.eval.seed,
                 m.eval.overall.clips,
                 m.eval.samples,
-                config_diff(&base, &row_config(m)),
+                config_diff(&base, &row_config(m), &rel),
             );
         }
     }
@@ -813,6 +827,23 @@ mod relative_tests {
         assert_eq!(relative_to(&here, std::path::Path::new(".")), "Cargo.toml");
         // Outside the root: as given.
         assert_eq!(relative_to(&run, &cwd), run.display().to_string());
+    }
+
+    /// A path-valued config key differing from the report's config is shown relative to the
+    /// report too; other keys as they are.
+    #[test]
+    fn config_differences_show_paths_relative() {
+        let d = tempfile::tempdir().unwrap();
+        let tok = d.path().join("seed1/text-tokenizer.json");
+        std::fs::create_dir_all(tok.parent().unwrap()).unwrap();
+        std::fs::write(&tok, "{}").unwrap();
+        let base = std::collections::BTreeMap::new();
+        let v = serde_json::json!({"text": {"tokenizer": tok.display().to_string(), "max_len": 64}});
+        let rel = |p: &std::path::Path| relative_to(p, d.path());
+        assert_eq!(
+            super::config_diff(&base, &v, &rel),
+            "`text.max_len=64` `text.tokenizer=seed1/text-tokenizer.json`"
+        );
     }
 }
 
