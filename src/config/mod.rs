@@ -728,7 +728,7 @@ pub struct ReproduceConfig {
     /// the threads; 0: one per core. The demo's small models are bound by per-op overhead, so
     /// one thread per process and several processes use a multi-core CPU best.
     pub jobs: usize,
-    /// Also train None (every seed) and LWM0-only* (first seed) for as many Stage-0 steps as the
+    /// Also train None, LWM0-only* and Text CoT (every seed) for as many Stage-0 steps as the
     /// reasoning rows' Stage 0 + Stage 1: the matched-budget rows the claims compare against.
     pub matched_baselines: bool,
     /// Also drive the reference drivers and the headline rows closed loop (`lcdrive sim`, first

@@ -99,7 +99,9 @@ pub fn figure(curves: &[Curve]) -> Option<Canvas> {
     if curves.is_empty() {
         return None;
     }
-    let colors = [[90, 90, 90], [40, 110, 200], [40, 150, 70], [200, 60, 40]];
+    // One colour per row (the rows are at most six). Latent CoT's chain starts with LWM0-only*'s
+    // Stage-0 run, so the two curves coincide up to its last step.
+    let colors = [[90, 90, 90], [40, 110, 200], [40, 150, 70], [200, 60, 40], [150, 80, 180], [220, 140, 20]];
     let series: Vec<Series> = curves
         .iter()
         .enumerate()
@@ -110,14 +112,8 @@ pub fn figure(curves: &[Curve]) -> Option<Canvas> {
             line: true,
         })
         .collect();
-    let (canvas, _) = xy_plot(
-        "Learning curves (greedy val ADE, Stage 0 then Stage 1)",
-        "optimiser steps",
-        "val ADE (m)",
-        &series,
-        720,
-        480,
-    );
+    let (canvas, _) =
+        xy_plot("Learning curves: greedy val ADE", "optimiser steps", "val ADE (m)", &series, 720, 480);
     Some(canvas)
 }
 
