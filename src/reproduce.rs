@@ -377,6 +377,19 @@ impl Planner<'_> {
 }
 
 /// The whole plan, in execution order.
+/// Stage-0 steps after which None has trained on as many decoder tokens as Latent CoT over its
+/// Stage 0 (LWM0-only*) and Stage 1: a latent sequence also carries the proposal and LWM
+/// tokens, so matched steps are not matched tokens.
+pub fn tokens_matched_steps(cfg: &Config) -> usize {
+    let images = crate::world::synth::CAMERAS * cfg.camera.frames;
+    let spec = crate::run::spec(cfg, cfg.codebook.k, images, (cfg.camera.height, cfg.camera.width));
+    let len = |v: Variant| spec.layout_spec(v, 0).build(&spec.vocab()).len() as f64;
+    let clips = |st: &crate::config::RunConfig| (st.steps * st.batch * st.accum) as f64;
+    let (s0, s1) = (&cfg.train.stage0, &cfg.train.stage1);
+    let latent = clips(s0) * len(Variant::Lwm0) + clips(s1) * len(Variant::Latent);
+    (latent / ((s0.batch * s0.accum) as f64 * len(Variant::None))).ceil() as usize
+}
+
 pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
     let mut p = Planner { a, cfg, steps: Vec::new(), inputs: SeedInputs::default() };
     let base = cfg.seed;
@@ -431,6 +444,11 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
         if cfg.reproduce.matched_baselines {
             p.train(&r("s0-none-matched"), 0, Variant::None, seed, None, &matched, pre)?;
             p.eval_model(&r("none-matched"), &r("s0-none-matched"), LwmSource::Pred, seed, &matched);
+        }
+        if first && cfg.reproduce.tokens_matched_baseline {
+            let tokens = [format!("train.stage0.steps={}", tokens_matched_steps(cfg))];
+            p.train(&r("s0-none-tokens"), 0, Variant::None, seed, None, &tokens, pre)?;
+            p.eval_model(&r("none-tokens"), &r("s0-none-tokens"), LwmSource::Pred, seed, &tokens);
         }
         // What knowing the world is worth: the privileged reference planners at None's budget.
         for inputs in [PrivilegedInputs::Ego, PrivilegedInputs::EgoAgents] {
@@ -950,5 +968,30 @@ mod tests {
             assert!(args(obs).contains("--set text.rationale=observable"), "{}", args(obs));
             assert!(find("seed0/s1-latent-k1b2").is_some() && find("seed1/s1-latent-k1b2").is_none());
         }
+    }
+
+    /// `tokens_matched_baseline`: None trains once more on the first seed, for as many steps as
+    /// give it Latent CoT's decoder tokens. The demo's runs logged 1.69× None's tokens for Latent
+    /// CoT at equal steps (its Stage-0 part LWM0-only*'s shorter sequences).
+    #[test]
+    fn the_tokens_matched_baseline_trains_none_longer_on_the_first_seed() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("configs/demo.toml");
+        let out = Path::new("/nonexistent/demo");
+        let sets = ["reproduce.tokens_matched_baseline=true".to_string()];
+        let cfg = Config::load(Some(&path), &sets).unwrap();
+        let n = tokens_matched_steps(&cfg);
+        let matched = cfg.train.stage0.steps + cfg.train.stage1.steps;
+        let ratio = n as f64 / matched as f64;
+        assert!((1.6..1.8).contains(&ratio), "{n} steps, {ratio}× the matched {matched}");
+        let steps = plan(&cfg, &JobArgs { config_path: &path, sets: &sets, out }).unwrap();
+        let find = |n: &str| steps.iter().find(|s| s.name == n);
+        let run = find("seed0/s0-none-tokens").unwrap();
+        let args = run.commands.iter().flatten().cloned().collect::<Vec<String>>().join(" ");
+        assert!(args.contains(&format!("--set train.stage0.steps={n}")), "{args}");
+        assert!(find("eval/seed0/none-tokens").is_some() && find("seed1/s0-none-tokens").is_none());
+        let cfg = Config::load(Some(&path), &[]).unwrap();
+        let steps = plan(&cfg, &JobArgs { config_path: &path, sets: &[], out }).unwrap();
+        assert!(steps.iter().all(|s| !s.name.contains("none-tokens")));
     }
 }

@@ -741,6 +741,10 @@ pub struct ReproduceConfig {
     /// Also train Text CoT at the matched budget on rationales of only what each clip shows at
     /// t0 (`text.rationale = "observable"`), every seed.
     pub observable_text: bool,
+    /// Also train None (first seed) for as many Stage-0 steps as give it the decoder tokens of
+    /// Latent CoT's Stage 0 + Stage 1 (a latent sequence is longer than None's): the second view
+    /// of a matched budget. Off in the demo, whose 45 minutes do not hold it.
+    pub tokens_matched_baseline: bool,
 }
 
 /// What a seed of `lcdrive reproduce` replicates.
@@ -764,6 +768,7 @@ impl Default for ReproduceConfig {
             closed_loop: true,
             seed_scope: SeedScope::All,
             observable_text: true,
+            tokens_matched_baseline: false,
         }
     }
 }

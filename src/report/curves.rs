@@ -70,6 +70,7 @@ pub fn curves(res: &Results) -> Vec<Curve> {
     let rows = [
         Table1Row::None,
         Table1Row::NoneMatched,
+        Table1Row::NoneTokensMatched,
         Table1Row::Lwm0Star,
         Table1Row::Lwm0StarMatched,
         Table1Row::TextCot,
@@ -99,9 +100,17 @@ pub fn figure(curves: &[Curve]) -> Option<Canvas> {
     if curves.is_empty() {
         return None;
     }
-    // One colour per row (the rows are at most six). Latent CoT's chain starts with LWM0-only*'s
+    // One colour per row (the rows are at most seven). Latent CoT's chain starts with LWM0-only*'s
     // Stage-0 run, so the two curves coincide up to its last step.
-    let colors = [[90, 90, 90], [40, 110, 200], [40, 150, 70], [200, 60, 40], [150, 80, 180], [220, 140, 20]];
+    let colors = [
+        [90, 90, 90],
+        [40, 110, 200],
+        [20, 180, 190],
+        [40, 150, 70],
+        [200, 60, 40],
+        [150, 80, 180],
+        [220, 140, 20],
+    ];
     let series: Vec<Series> = curves
         .iter()
         .enumerate()

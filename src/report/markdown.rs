@@ -588,9 +588,52 @@ fn budgets(res: &Results, t: &Timings, timings_dir: &Path) -> String {
     if mean_tokens.contains_key(&Table1Row::Latent) {
         s.push_str(
             " (its sequences carry the proposal and LWM tokens). The claims compare at matched steps; a \
-             baseline at matched tokens would train that many times longer.\n",
+             baseline at matched tokens trains that many times longer (`reproduce.tokens_matched_baseline`).\n",
         );
     }
+    s
+}
+
+/// Latent CoT against None trained on as many decoder tokens, on the seeds that row has (the
+/// first only in `reproduce`), with None at matched steps on the same seeds beside it.
+fn tokens_matched(res: &Results) -> String {
+    let (Some(tok), Some(latent)) = (res.table1(Table1Row::NoneTokensMatched), res.table1(Table1Row::Latent))
+    else {
+        return String::new();
+    };
+    let seeds: Vec<u64> = tok.members.iter().map(|m| m.run_seed()).collect();
+    let on_seeds = |row: &Row| Row {
+        kind: row.kind.clone(),
+        members: row.members.iter().filter(|m| seeds.contains(&m.run_seed())).cloned().collect(),
+    };
+    let latent = on_seeds(latent);
+    let Some(d) = super::bootstrap::ade_difference(&latent, tok) else { return String::new() };
+    let steps = match tok.kind {
+        RowKind::Model { steps, .. } => steps,
+        _ => 0,
+    };
+    let fmt = |r: &Row| super::bootstrap::ade(r).map_or("–".into(), |i| i.fmt(3));
+    let mut s = format!(
+        "\nMatched tokens: None trained for {steps} steps has seen as many decoder tokens as Latent CoT over its \
+         Stage 0 and Stage 1. On seed{} {}: None (matched tokens) {} m, Latent CoT {} m, difference (Latent CoT − None) {} m \
+         (paired bootstrap over clips)",
+        if seeds.len() == 1 { "" } else { "s" },
+        seeds.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "),
+        fmt(tok),
+        fmt(&latent),
+        d.fmt_signed(3)
+    );
+    if let Some(m) = res.table1(Table1Row::NoneMatched).map(on_seeds) {
+        if let Some(dm) = super::bootstrap::ade_difference(&m, tok) {
+            let _ = write!(
+                s,
+                "; None at matched steps {} m, {} m against the longer run",
+                fmt(&m),
+                dm.fmt_signed(3)
+            );
+        }
+    }
+    s.push_str(".\n");
     s
 }
 
@@ -726,6 +769,7 @@ pub fn results_md(
         }
         s.push('\n');
     }
+    s.push_str(&tokens_matched(res));
     if let (Some(t), Some(path)) = (timings, a.timings) {
         let b = budgets(res, t, path.parent().unwrap_or(Path::new(".")));
         if !b.is_empty() {

@@ -80,13 +80,16 @@ pub enum Table1Row {
     NoneMatched,
     Lwm0StarMatched,
     TextCotMatched,
+    /// None trained on as many decoder tokens as Latent CoT (first seed): the second view of a
+    /// matched budget. Not in the paper.
+    NoneTokensMatched,
     /// Text CoT at the matched budget, its rationales only what each clip shows at t0. Not in
     /// the paper.
     TextCotObservable,
 }
 
 impl Table1Row {
-    pub const ALL: [Table1Row; 12] = [
+    pub const ALL: [Table1Row; 13] = [
         Table1Row::Lwm0Star,
         Table1Row::Lwm0StarMatched,
         Table1Row::Lwm0StarRl,
@@ -94,6 +97,7 @@ impl Table1Row {
         Table1Row::LatentStarRl,
         Table1Row::None,
         Table1Row::NoneMatched,
+        Table1Row::NoneTokensMatched,
         Table1Row::TextCot,
         Table1Row::TextCotMatched,
         Table1Row::TextCotObservable,
@@ -113,6 +117,7 @@ impl Table1Row {
             Table1Row::Latent => ("Latent CoT", false, false),
             Table1Row::LcDrive => ("**Latent CoT (LCDrive)**", false, true),
             Table1Row::NoneMatched => ("∅ (None), matched steps", false, false),
+            Table1Row::NoneTokensMatched => ("∅ (None), matched tokens", false, false),
             Table1Row::Lwm0StarMatched => ("LWM0-only*, matched steps", true, false),
             Table1Row::TextCotMatched => ("Text CoT, matched steps", false, false),
             Table1Row::TextCotObservable => ("Text CoT, observable rationales, matched steps", false, false),
@@ -131,6 +136,7 @@ impl Table1Row {
             Table1Row::Latent => "Latent CoT",
             Table1Row::LcDrive => "LCDrive",
             Table1Row::NoneMatched => "None (matched)",
+            Table1Row::NoneTokensMatched => "None (matched tokens)",
             Table1Row::Lwm0StarMatched => "LWM0-only* (matched)",
             Table1Row::TextCotMatched => "Text CoT (matched)",
             Table1Row::TextCotObservable => "Text CoT (observable)",
@@ -148,7 +154,7 @@ impl Table1Row {
             Table1Row::TextCot => 1.650,
             Table1Row::Latent => 1.668,
             Table1Row::LcDrive => 1.626,
-            Table1Row::NoneMatched => 1.762,
+            Table1Row::NoneMatched | Table1Row::NoneTokensMatched => 1.762,
             Table1Row::Lwm0StarMatched => 1.393,
             Table1Row::TextCotMatched => 1.650,
             Table1Row::TextCotObservable => return None,
@@ -163,7 +169,9 @@ impl Table1Row {
             Table1Row::Lwm0StarRl => (VariantKey::Lwm0, true, true, 0, 0),
             Table1Row::LatentStar => (VariantKey::Latent, false, true, k, b),
             Table1Row::LatentStarRl => (VariantKey::Latent, true, true, k, b),
-            Table1Row::None | Table1Row::NoneMatched => (VariantKey::None, false, false, 0, 0),
+            Table1Row::None | Table1Row::NoneMatched | Table1Row::NoneTokensMatched => {
+                (VariantKey::None, false, false, 0, 0)
+            }
             Table1Row::TextCot | Table1Row::TextCotMatched => (VariantKey::Text, false, false, 0, 0),
             Table1Row::TextCotObservable => (VariantKey::TextObservable, false, false, 0, 0),
             Table1Row::Latent => (VariantKey::Latent, false, false, k, b),
@@ -278,6 +286,9 @@ pub struct Results {
     pub rows: Vec<Row>,
     /// The main (K, B): Table 1's latent rows; other latent (K, B) are sweep points.
     pub main_kb: (usize, usize),
+    /// Optimiser steps of the matched-budget rows (Stage 0 + Stage 1); a baseline row trained
+    /// longer is the tokens-matched one. `None`: the longest run of a kind is the matched row.
+    pub matched_steps: Option<u64>,
 }
 
 impl Results {
@@ -294,7 +305,7 @@ impl Results {
                 Row { kind, members }
             })
             .collect();
-        Results { rows, main_kb }
+        Results { rows, main_kb, matched_steps: None }
     }
 
     pub fn row(&self, kind: &RowKind) -> Option<&Row> {
@@ -317,11 +328,22 @@ impl Results {
             })
             .collect();
         rows.sort_by_key(|x| x.1);
-        match (r.matched(), rows.len()) {
-            (_, 0) | (true, 1) => None,
-            (false, _) => Some(rows[0].0),
-            (true, n) => Some(rows[n - 1].0),
+        if rows.is_empty() {
+            return None;
         }
+        // The matched row trained Stage 0 + Stage 1's steps; a longer one beside it is the
+        // tokens-matched row. Without a row at those steps the longest is the matched one.
+        let at_matched = self.matched_steps.and_then(|m| rows.iter().position(|x| x.1 == m));
+        let i = match r {
+            Table1Row::NoneTokensMatched => {
+                at_matched.filter(|&i| i + 1 < rows.len()).map(|_| rows.len() - 1)?
+            }
+            _ if r.matched() => at_matched.unwrap_or(rows.len() - 1),
+            _ => 0,
+        };
+        // Every row but the unmatched one is a second, longer run of its kind.
+        let longer = r.matched() || r == Table1Row::NoneTokensMatched;
+        (!longer || i > 0).then(|| rows[i].0)
     }
 
     /// The App.-C sweep: latent rows with GT LWM and no RL, by reasoning tokens.
@@ -411,7 +433,8 @@ pub fn run(a: &ReportArgs) -> Result<String> {
     let inputs = files.iter().map(|f| EvalInput::read(f)).collect::<Result<Vec<_>>>()?;
     let members = input::merge_shards(inputs)?;
     let n_members = members.len();
-    let res = Results::new(members, (a.config.vla.k, a.config.vla.b));
+    let mut res = Results::new(members, (a.config.vla.k, a.config.vla.b));
+    res.matched_steps = Some((a.config.train.stage0.steps + a.config.train.stage1.steps) as u64);
     std::fs::create_dir_all(a.figures).with_context(|| format!("creating {}", a.figures.display()))?;
     let mut figures = Vec::new();
     let mut figures_written: Vec<PathBuf> = Vec::new();

@@ -366,3 +366,61 @@ fn gt_lwm0_check_per_seed_and_budget() {
         assert!((c.diff.estimate + want).abs() < 1e-9, "{c:?}");
     }
 }
+
+/// With Stage 0 + Stage 1 = 20 steps a None run at 20 steps is the matched row and a longer one
+/// beside it (30 steps, first seed only) the tokens-matched row, which Latent CoT meets on that
+/// seed; without a run at 20 steps the longest is the matched row and there is no tokens row.
+#[test]
+fn a_longer_baseline_is_the_tokens_matched_row() {
+    let d = tempfile::tempdir().unwrap();
+    let e = d.path().join("eval");
+    let set_steps = |p: &Path, n: u64| {
+        let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
+        v["model"]["train_steps"] = json!(n);
+        std::fs::write(p, serde_json::to_string(&v).unwrap()).unwrap();
+    };
+    for seed in [0u64, 1] {
+        write_row(&e, &format!("none{seed}"), "none", false, None, (0, 0), seed, 1.0, None);
+        set_steps(&write_row(&e, &format!("nonem{seed}"), "none", false, None, (0, 0), seed, 0.9, None), 20);
+        write_row(
+            &e,
+            &format!("lat{seed}"),
+            "latent",
+            false,
+            Some("pred"),
+            (5, 2),
+            seed,
+            0.8 + 0.1 * seed as f64,
+            None,
+        );
+    }
+    set_steps(&write_row(&e, "nonet0", "none", false, None, (0, 0), 0, 0.7, None), 30);
+    let mut cfg = Config::default();
+    (cfg.train.stage0.steps, cfg.train.stage1.steps) = (10, 10);
+    let out = d.path().join("RESULTS.md");
+    let report = |cfg: &Config| {
+        run(&ReportArgs {
+            inputs: &[e.clone()],
+            out: &out,
+            figures: &d.path().join("results"),
+            config: cfg,
+            config_name: "test",
+            timings: None,
+        })
+        .unwrap();
+        std::fs::read_to_string(&out).unwrap()
+    };
+    let md = report(&cfg);
+    assert!(md.contains("| ∅ (None), matched steps |  |  | 0.900 ± 0.000 |"), "{md}");
+    assert!(md.contains("| ∅ (None), matched tokens |  |  | **0.700** |"), "{md}");
+    assert!(md.contains("Matched tokens: None trained for 30 steps"), "{md}");
+    // On seed 0 only: Latent CoT 0.8 against 0.7 (and the matched None's 0.9).
+    assert!(md.contains("On seed 0: None (matched tokens) 0.700"), "{md}");
+    assert!(md.contains("difference (Latent CoT − None) +0.100"), "{md}");
+    assert!(md.contains("None at matched steps 0.900"), "{md}");
+    cfg.train.stage1.steps = 11;
+    let md = report(&cfg);
+    assert!(!md.contains("Matched tokens:"), "{md}");
+    assert!(md.contains("| ∅ (None), matched tokens |  |  | – |"), "{md}");
+    assert!(md.contains("| ∅ (None), matched steps |  |  | **0.700** |"), "{md}");
+}

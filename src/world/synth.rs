@@ -111,6 +111,9 @@ pub fn agent_dependence(cfg: &Config, scenario: Scenario, index: u64) -> AgentDe
     dependence_of(cfg, &at_t0.expect("t0 is recorded"), &future_of(&frames), setup.key)
 }
 
+/// Cameras of every synthetic clip (wide and tele).
+pub const CAMERAS: usize = CameraKind::ALL.len();
+
 /// Camera frames `[camera, frame, H, W, 3]` (wide then tele, oldest frame first) of the scenes
 /// recorded at t0 − (frames − 1)·0.1 s … t0; `None` when cameras are disabled.
 pub fn render_cameras(cfg: &Config, scenes: &[(Scene, Pose2)]) -> Option<CameraFrames> {
@@ -118,13 +121,13 @@ pub fn render_cameras(cfg: &Config, scenes: &[(Scene, Pose2)]) -> Option<CameraF
         return None;
     }
     let c = &cfg.camera;
-    let mut pixels = Vec::with_capacity(2 * scenes.len() * c.width * c.height * 3);
+    let mut pixels = Vec::with_capacity(CAMERAS * scenes.len() * c.width * c.height * 3);
     for kind in CameraKind::ALL {
         for (scene, ego) in scenes {
             pixels.extend(render_camera(scene, &camera_for(kind, *ego, c)));
         }
     }
-    Some(CameraFrames { cameras: 2, frames: scenes.len(), height: c.height, width: c.width, pixels })
+    Some(CameraFrames { cameras: CAMERAS, frames: scenes.len(), height: c.height, width: c.width, pixels })
 }
 
 fn fill_rationale(
