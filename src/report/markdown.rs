@@ -574,21 +574,21 @@ fn budgets(res: &Results, t: &Timings, timings_dir: &Path) -> String {
         return String::new();
     }
     // Matched steps are not matched tokens: a latent sequence is longer than a baseline's.
-    for base in [Table1Row::NoneMatched, Table1Row::Lwm0StarMatched, Table1Row::TextCotMatched] {
-        if let (Some(l), Some(b)) = (mean_tokens.get(&Table1Row::Latent), mean_tokens.get(&base)) {
-            let _ = write!(
-                s,
-                "{}At equal steps Latent CoT sees {:.2}× the training tokens of {}",
-                if base == Table1Row::NoneMatched { "\n" } else { "; " },
-                l / b,
-                base.short()
-            );
-        }
-    }
-    if mean_tokens.contains_key(&Table1Row::Latent) {
-        s.push_str(
-            " (its sequences carry the proposal and LWM tokens). The claims compare at matched steps; a \
-             baseline at matched tokens trains that many times longer (`reproduce.tokens_matched_baseline`).\n",
+    let ratios: Vec<String> = [Table1Row::NoneMatched, Table1Row::Lwm0StarMatched, Table1Row::TextCotMatched]
+        .iter()
+        .filter_map(|base| {
+            let (l, b) = (mean_tokens.get(&Table1Row::Latent)?, mean_tokens.get(base)?);
+            Some(format!("{} {:.2}×", base.short(), l / b))
+        })
+        .collect();
+    if !ratios.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nAt equal steps Latent CoT trains on more tokens than each matched baseline: {} (its sequences carry \
+             the proposal and LWM tokens). The \
+             claims compare at matched steps; a baseline at matched tokens trains that many times longer \
+             (`reproduce.tokens_matched_baseline`).",
+            ratios.join(", ")
         );
     }
     s
