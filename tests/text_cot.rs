@@ -61,6 +61,9 @@ fn text_cot_fit_train_reload() {
     let l = losses(&out, "loss");
     assert!(l.last().unwrap() < l.first().unwrap(), "loss {l:?}");
     assert!(summary.contains("val ce_text"), "{summary}");
+    // Validation also decodes a greedy rationale and plan: the learning curve's ADE, in metres.
+    let ade = losses(&out, "val_ade");
+    assert!(!ade.is_empty() && ade.iter().all(|a| a.is_finite() && *a > 0.0), "val_ade {ade:?}");
     // The run keeps its tokenizer and reloads with the text vocabulary.
     assert!(out.join("tokenizer.json").is_file());
     let (m, info, _) = load_run(&out, &candle_core::Device::Cpu).unwrap();

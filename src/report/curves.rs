@@ -74,6 +74,8 @@ pub fn curves(res: &Results) -> Vec<Curve> {
         Table1Row::Lwm0Star,
         Table1Row::Lwm0StarMatched,
         Table1Row::TextCot,
+        Table1Row::TextCotMatched,
+        Table1Row::TextCotObservable,
         Table1Row::Latent,
     ];
     let mut out = Vec::new();
@@ -100,7 +102,7 @@ pub fn figure(curves: &[Curve]) -> Option<Canvas> {
     if curves.is_empty() {
         return None;
     }
-    // One colour per row (the rows are at most seven). Latent CoT's chain starts with LWM0-only*'s
+    // One colour per row (the rows are at most nine). Latent CoT's chain starts with LWM0-only*'s
     // Stage-0 run, so the two curves coincide up to its last step.
     let colors = [
         [90, 90, 90],
@@ -110,6 +112,8 @@ pub fn figure(curves: &[Curve]) -> Option<Canvas> {
         [200, 60, 40],
         [150, 80, 180],
         [220, 140, 20],
+        [120, 60, 20],
+        [230, 90, 160],
     ];
     let series: Vec<Series> = curves
         .iter()

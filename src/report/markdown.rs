@@ -820,8 +820,8 @@ pub fn results_md(
             s,
             "\n## Learning curves\n\nGreedy validation ADE on the first `train.val_ade_clips` val clips, every \
              `val_every` steps of Stage 0 and of the Stage-1 run that continues it (first seed of each row; \
-             Latent CoT's curve starts with LWM0-only*'s Stage-0 run, which it continues, and Text CoT logs \
-             none). A row has plateaued when the last {:.0} % of its steps improved this ADE by less than {:.0} %.\n\n{table}\n![learning curves]({})\n",
+             Latent CoT's curve starts with LWM0-only*'s Stage-0 run, which it continues; a Text CoT run writes \
+             its greedy rationale before the plan). A row has plateaued when the last {:.0} % of its steps improved this ADE by less than {:.0} %.\n\n{table}\n![learning curves]({})\n",
             100.0 * super::curves::PLATEAU_TAIL,
             100.0 * super::curves::PLATEAU_GAIN,
             rel(png)

@@ -322,6 +322,13 @@ pub struct TextSft<'a> {
     /// w (`text.loss_weight`).
     pub text_weight: f64,
     pub val_batch: usize,
+    /// Validation also writes a greedy rationale and plan for the first this many val clips and
+    /// logs the plan's ADE (the learning curve, as [`Sft`]'s); 0: off.
+    pub val_ade_clips: usize,
+    pub codebook: &'a Codebook,
+    pub tokenizer: &'a crate::text::tokenizer::TextTokenizer,
+    /// [/TXT] is forced after this many text tokens (`text.max_len`).
+    pub max_len: usize,
 }
 
 struct TextParts {
@@ -330,6 +337,33 @@ struct TextParts {
 }
 
 impl TextSft<'_> {
+    /// Mean ADE of the greedy completions (rationale, then plan) on the first `val_ade_clips`
+    /// val clips.
+    fn greedy_ade(&self) -> Result<f64> {
+        let clips: Vec<&Clip> = self.val.iter().take(self.val_ade_clips).collect();
+        anyhow::ensure!(!clips.is_empty(), "validation ADE: no validation clips");
+        let mut sampler = crate::model::sampling::Sampler::greedy();
+        let mut sum = 0.0;
+        for chunk in clips.chunks(self.val_batch.max(1)) {
+            let dev = self.vla.device();
+            let (images, ego) = (image_batch(chunk, dev)?, ego_batch(chunk, &self.vla.spec.vla, dev)?);
+            let inputs = crate::text::generate::TextGenInputs {
+                clips: chunk,
+                images: &images,
+                ego: &ego,
+                samples: 1,
+                max_len: self.max_len,
+            };
+            for r in crate::text::generate::generate_text(self.vla, &inputs, self.tokenizer, &mut sampler)? {
+                let clip = chunk[r.clip];
+                let plan = crate::codebook::decode_with(&self.codebook.deltas, &Pose2::IDENTITY, &r.codes)
+                    .with_context(|| format!("validation ADE, clip {}", clip.id))?;
+                sum += crate::geometry::ade(&plan, &clip.future_poses());
+            }
+        }
+        Ok(sum / clips.len() as f64)
+    }
+
     fn parts(
         &self,
         clips: &[&Clip],
@@ -392,7 +426,12 @@ impl Objective for TextSft<'_> {
             }
             batches += 1;
         }
-        Ok(sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect())
+        let mut m: BTreeMap<String, f64> =
+            sums.into_iter().map(|(k, v)| (k, v / batches.max(1) as f64)).collect();
+        if self.val_ade_clips > 0 {
+            m.insert("ade".into(), self.greedy_ade()?);
+        }
+        Ok(m)
     }
 
     fn tokens_per_clip(&self) -> usize {

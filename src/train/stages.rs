@@ -174,6 +174,10 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
                 val_text: rows(&val, "val split")?,
                 text_weight: cfg.text.loss_weight,
                 val_batch: cfg.train.val_batch,
+                val_ade_clips: cfg.train.val_ade_clips,
+                codebook: &cb,
+                tokenizer: tok,
+                max_len: cfg.text.max_len,
             })
         }
         None => {
