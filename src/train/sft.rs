@@ -234,35 +234,58 @@ impl<'a> Sft<'a> {
     }
 }
 
+/// Mean ADE over the first `n` val clips of the plans `decode` returns for each chunk of
+/// `batch` clips (`(row in the chunk, 64 codes)`, given the chunk's images and ego tokens).
+fn greedy_ade_of(
+    vla: &Vla,
+    val: &[Clip],
+    n: usize,
+    batch: usize,
+    codebook: &Codebook,
+    mut decode: impl FnMut(&[&Clip], &Tensor, &Tensor) -> Result<Vec<(usize, Vec<u32>)>>,
+) -> Result<f64> {
+    let clips: Vec<&Clip> = val.iter().take(n).collect();
+    anyhow::ensure!(!clips.is_empty(), "validation ADE: no validation clips");
+    let mut sum = 0.0;
+    for chunk in clips.chunks(batch.max(1)) {
+        let dev = vla.device();
+        let (images, ego) = (image_batch(chunk, dev)?, ego_batch(chunk, &vla.spec.vla, dev)?);
+        for (row, codes) in decode(chunk, &images, &ego)? {
+            let clip = chunk[row];
+            let plan = crate::codebook::decode_with(&codebook.deltas, &Pose2::IDENTITY, &codes)
+                .with_context(|| format!("validation ADE, clip {}", clip.id))?;
+            sum += crate::geometry::ade(&plan, &clip.future_poses());
+        }
+    }
+    Ok(sum / clips.len() as f64)
+}
+
 impl<'a> Sft<'a> {
     /// Mean ADE of the greedy plan (LWM from f_phi, as deployed) over the first
     /// `val_ade_clips` val clips: what the model would drive now, cheaply.
     fn greedy_ade(&self) -> Result<f64> {
-        let clips: Vec<&Clip> = self.val.iter().take(self.val_ade_clips).collect();
-        anyhow::ensure!(!clips.is_empty(), "validation ADE: no validation clips");
         let mut sampler = crate::model::sampling::Sampler::greedy();
-        let mut sum = 0.0;
-        for chunk in clips.chunks(self.val_batch.max(1)) {
-            let images = image_batch(chunk, self.device())?;
-            let ego = ego_batch(chunk, &self.vla.spec.vla, self.device())?;
-            let inputs = crate::model::generate::GenInputs {
-                layout: &self.layout,
-                clips: chunk,
-                images: &images,
-                ego: &ego,
-                samples: 1,
-                source: crate::config::LwmSource::Pred,
-                lwm: self.lwm,
-                code_deltas: &self.codebook.deltas,
-            };
-            for r in crate::model::generate::generate(self.vla, &inputs, &mut sampler)? {
-                let clip = chunk[r.clip];
-                let plan = crate::codebook::decode_with(&self.codebook.deltas, &Pose2::IDENTITY, &r.codes)
-                    .with_context(|| format!("validation ADE, clip {}", clip.id))?;
-                sum += crate::geometry::ade(&plan, &clip.future_poses());
-            }
-        }
-        Ok(sum / clips.len() as f64)
+        greedy_ade_of(
+            self.vla,
+            self.val,
+            self.val_ade_clips,
+            self.val_batch,
+            self.codebook,
+            |chunk, images, ego| {
+                let inputs = crate::model::generate::GenInputs {
+                    layout: &self.layout,
+                    clips: chunk,
+                    images,
+                    ego,
+                    samples: 1,
+                    source: crate::config::LwmSource::Pred,
+                    lwm: self.lwm,
+                    code_deltas: &self.codebook.deltas,
+                };
+                let rollouts = crate::model::generate::generate(self.vla, &inputs, &mut sampler)?;
+                Ok(rollouts.into_iter().map(|r| (r.clip, r.codes)).collect())
+            },
+        )
     }
 }
 
@@ -340,28 +363,26 @@ impl TextSft<'_> {
     /// Mean ADE of the greedy completions (rationale, then plan) on the first `val_ade_clips`
     /// val clips.
     fn greedy_ade(&self) -> Result<f64> {
-        let clips: Vec<&Clip> = self.val.iter().take(self.val_ade_clips).collect();
-        anyhow::ensure!(!clips.is_empty(), "validation ADE: no validation clips");
         let mut sampler = crate::model::sampling::Sampler::greedy();
-        let mut sum = 0.0;
-        for chunk in clips.chunks(self.val_batch.max(1)) {
-            let dev = self.vla.device();
-            let (images, ego) = (image_batch(chunk, dev)?, ego_batch(chunk, &self.vla.spec.vla, dev)?);
-            let inputs = crate::text::generate::TextGenInputs {
-                clips: chunk,
-                images: &images,
-                ego: &ego,
-                samples: 1,
-                max_len: self.max_len,
-            };
-            for r in crate::text::generate::generate_text(self.vla, &inputs, self.tokenizer, &mut sampler)? {
-                let clip = chunk[r.clip];
-                let plan = crate::codebook::decode_with(&self.codebook.deltas, &Pose2::IDENTITY, &r.codes)
-                    .with_context(|| format!("validation ADE, clip {}", clip.id))?;
-                sum += crate::geometry::ade(&plan, &clip.future_poses());
-            }
-        }
-        Ok(sum / clips.len() as f64)
+        greedy_ade_of(
+            self.vla,
+            self.val,
+            self.val_ade_clips,
+            self.val_batch,
+            self.codebook,
+            |clips, images, ego| {
+                let inputs = crate::text::generate::TextGenInputs {
+                    clips,
+                    images,
+                    ego,
+                    samples: 1,
+                    max_len: self.max_len,
+                };
+                let rollouts =
+                    crate::text::generate::generate_text(self.vla, &inputs, self.tokenizer, &mut sampler)?;
+                Ok(rollouts.into_iter().map(|r| (r.clip, r.codes)).collect())
+            },
+        )
     }
 
     fn parts(
