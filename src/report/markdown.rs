@@ -97,9 +97,15 @@ pub fn table1(res: &Results) -> String {
         })
         .collect();
     for r in Table1Row::ALL {
+        let found = res.table1(r);
+        // The tokens-matched control is opt-in (`reproduce.tokens_matched_baseline`): a run that
+        // did not ask for it has nothing to say about it.
+        if found.is_none() && r == Table1Row::NoneTokensMatched {
+            continue;
+        }
         let (label, gt, rl) = r.label();
         let _ = write!(s, "| {label} | {} | {} |", check(gt), check(rl));
-        match res.table1(r) {
+        match found {
             Some(row) => {
                 for (f, b) in columns.iter().zip(&best) {
                     let st = row.stat(f);

@@ -369,7 +369,7 @@ fn gt_lwm0_check_per_seed_and_budget() {
 
 /// With Stage 0 + Stage 1 = 20 steps a None run at 20 steps is the matched row and a longer one
 /// beside it (30 steps, first seed only) the tokens-matched row, which Latent CoT meets on that
-/// seed; without a run at 20 steps the longest is the matched row and there is no tokens row.
+/// seed; without a run at 20 steps the longest is the matched row and Table 1 has no tokens row.
 #[test]
 fn a_longer_baseline_is_the_tokens_matched_row() {
     let d = tempfile::tempdir().unwrap();
@@ -421,6 +421,6 @@ fn a_longer_baseline_is_the_tokens_matched_row() {
     cfg.train.stage1.steps = 11;
     let md = report(&cfg);
     assert!(!md.contains("Matched tokens:"), "{md}");
-    assert!(md.contains("| ∅ (None), matched tokens |  |  | – |"), "{md}");
+    assert!(!md.contains("matched tokens |"), "{md}");
     assert!(md.contains("| ∅ (None), matched steps |  |  | **0.700** |"), "{md}");
 }
