@@ -587,6 +587,16 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
     let tws = block_windows(&reqs, n)?;
     let trefs: Vec<&Window> = tws.iter().collect();
     let twb = WindowBatch::new(&trefs, dev)?;
+    // The encoder computes the present agents only: their share of the padded batch.
+    for (name, w) in [("LWM_0", &wb), ("targets", &twb)] {
+        println!(
+            "{name} windows: {} × {} slots, {} agents computed ({:.0} %)",
+            w.len(),
+            w.slots(),
+            w.present(),
+            100.0 * w.present() as f64 / (w.len() * w.slots()) as f64
+        );
+    }
     rows.insert("g. LWM encoder, action-conditioned targets", fb(&|| Ok(lwm.encode(&twb)?))?);
     let d = vla.d_model();
     let s = l1.lwm_heads.len();

@@ -43,17 +43,25 @@ impl AgentEncoder {
     }
 
     /// Agent tokens `[B, S, d]` (S = the batch's agent slots); padding agents come out exactly zero.
+    /// Only the present agents are computed (every op before the pooling is per agent and
+    /// timestep, the pooling per agent), then placed in their slots.
     pub fn forward(&self, w: &WindowBatch) -> Result<Tensor> {
-        let (b, n, t, _) = w.feats.dims4()?;
-        let d = self.d;
-        let typ = self.agent_type.forward(&w.class)?.unsqueeze(2)?;
+        let (b, s, d) = (w.len(), w.slots(), self.d);
+        let p = w.present();
+        if p == 0 {
+            return Tensor::zeros((b, s, d), self.time.dtype(), self.time.device());
+        }
+        let typ = self.agent_type.forward(&w.class)?.unsqueeze(1)?;
         let mut x = broadcast_add(&broadcast_add(&self.input.forward(&w.feats)?, &self.time)?, &typ)?;
         for blk in &self.blocks {
             x = (&x + blk.forward(&x)?)?;
         }
-        let kv = self.pool_norm.forward(&x)?.reshape((b * n, t, d))?;
-        let q = self.pool_query.broadcast_as((b * n, 1, d))?.contiguous()?;
-        let pooled = self.pool.forward(&q, &kv, &w.step_valid.reshape((b * n, t))?)?.reshape((b, n, d))?;
-        self.out_norm.forward(&pooled)?.broadcast_mul(&w.agent_valid.unsqueeze(2)?)
+        let kv = self.pool_norm.forward(&x)?;
+        let q = self.pool_query.broadcast_as((p, 1, d))?.contiguous()?;
+        let pooled = self.pool.forward(&q, &kv, &w.step_valid)?.reshape((p, d))?;
+        let zero = Tensor::zeros((1, d), pooled.dtype(), pooled.device())?;
+        Tensor::cat(&[&self.out_norm.forward(&pooled)?, &zero], 0)?
+            .index_select(&w.slot_rows, 0)?
+            .reshape((b, s, d))
     }
 }

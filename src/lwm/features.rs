@@ -143,14 +143,19 @@ pub fn history_window(clip: &Clip, n: usize) -> Window {
 }
 
 /// A batch of windows as tensors, padded only to the most agents any window of the batch has
-/// (at least 1), not to N: padding is masked and changes nothing, so it is not computed.
+/// (at least 1), not to N. The per-agent inputs hold the present agents alone: padding is masked
+/// and changes nothing, so it is not computed (synthetic windows fill about half their slots).
 pub struct WindowBatch {
-    /// `[B, S, WINDOW, FEATS]` with S = [`WindowBatch::slots`] ≤ N.
+    b: usize,
+    s: usize,
+    /// `[P, WINDOW, FEATS]`: the present agents of the batch, window by window, slot by slot.
     pub feats: Tensor,
-    /// `[B, S, WINDOW]` (f32 0/1).
+    /// `[P, WINDOW]` (f32 0/1).
     pub step_valid: Tensor,
-    /// `[B, S]` (u32).
+    /// `[P]` (u32).
     pub class: Tensor,
+    /// `[B·S]` (u32): each slot's row among the P computed agents, or P for a padding slot.
+    pub slot_rows: Tensor,
     /// `[B, S]` (f32 0/1).
     pub agent_valid: Tensor,
 }
@@ -164,18 +169,38 @@ impl WindowBatch {
             candle_core::bail!("WindowBatch: windows with different agent counts");
         }
         let s = Self::slots_for(windows);
-        let take = |f: fn(&Window) -> &[f32], per: usize| {
-            windows.iter().flat_map(|w| f(w)[..s * per].iter().copied()).collect::<Vec<_>>()
-        };
+        let (mut feats, mut step_valid, mut class) = (Vec::new(), Vec::new(), Vec::new());
+        let mut rows = Vec::with_capacity(b * s);
+        let mut padding = Vec::new();
+        for w in windows {
+            for a in 0..s {
+                if w.agent_valid[a] > 0.0 {
+                    rows.push(class.len() as u32);
+                    feats.extend_from_slice(&w.feats[a * WINDOW * FEATS..][..WINDOW * FEATS]);
+                    step_valid.extend_from_slice(&w.step_valid[a * WINDOW..][..WINDOW]);
+                    class.push(w.class[a]);
+                } else {
+                    padding.push(rows.len());
+                    rows.push(0);
+                }
+            }
+        }
+        let p = class.len();
+        for i in padding {
+            rows[i] = p as u32;
+        }
         Ok(Self {
-            feats: Tensor::from_vec(take(|w| &w.feats, WINDOW * FEATS), (b, s, WINDOW, FEATS), dev)?,
-            step_valid: Tensor::from_vec(take(|w| &w.step_valid, WINDOW), (b, s, WINDOW), dev)?,
-            class: Tensor::from_vec(
-                windows.iter().flat_map(|w| w.class[..s].iter().copied()).collect(),
+            b,
+            s,
+            feats: Tensor::from_vec(feats, (p, WINDOW, FEATS), dev)?,
+            step_valid: Tensor::from_vec(step_valid, (p, WINDOW), dev)?,
+            class: Tensor::from_vec(class, p, dev)?,
+            slot_rows: Tensor::from_vec(rows, b * s, dev)?,
+            agent_valid: Tensor::from_vec(
+                windows.iter().flat_map(|w| w.agent_valid[..s].iter().copied()).collect(),
                 (b, s),
                 dev,
             )?,
-            agent_valid: Tensor::from_vec(take(|w| &w.agent_valid, 1), (b, s), dev)?,
         })
     }
 
@@ -188,11 +213,16 @@ impl WindowBatch {
 
     /// Agent slots kept.
     pub fn slots(&self) -> usize {
-        self.feats.dims()[1]
+        self.s
+    }
+
+    /// Agents present in the batch: the rows the encoder computes.
+    pub fn present(&self) -> usize {
+        self.feats.dims()[0]
     }
 
     pub fn len(&self) -> usize {
-        self.feats.dims()[0]
+        self.b
     }
 
     pub fn is_empty(&self) -> bool {

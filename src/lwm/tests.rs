@@ -151,6 +151,12 @@ fn padding_agents_and_invalid_timesteps_are_masked() {
         (m.encode(&batch(&[&empty, &full])).unwrap(), m.encode(&batch(&[&empty_g, &full])).unwrap());
     assert_eq!(row(&e1, 0), row(&e2, 0));
     assert!(flat(&e1).iter().all(|v| v.is_finite()));
+    // Alone, the empty scene is a batch with no agent to compute: zero agent tokens, the same
+    // LWM tokens as beside a full window.
+    let (agents, lwm) = m.forward(&batch(&[&empty])).unwrap();
+    assert_eq!((agents.dim(0).unwrap(), agents.dim(2).unwrap()), (1, c.d_lwm));
+    assert!(flat(&agents).iter().all(|&v| v == 0.0));
+    assert!(max_diff(&row(&lwm, 0), &row(&e1, 0)) <= 1e-6);
 }
 
 #[test]
@@ -162,6 +168,40 @@ fn batch_rows_are_independent() {
     let ab = flat(&m.encode(&batch(&[&a, &b])).unwrap());
     let solo_b = flat(&m.encode(&batch(&[&b])).unwrap());
     assert!(max_diff(&ab[ab.len() / 2..], &solo_b) <= 1e-6);
+    // Bit for bit, whatever the neighbours: windows with 1 to N present agents, alone and in
+    // batches of different make-up (the encoder packs present agents, so each window's rows start
+    // at a different place in the batch).
+    let full = full_window(c.agents);
+    let mut ws: Vec<Window> = (1..=c.agents)
+        .map(|k| {
+            let mut w = full.clone();
+            for a in k..w.n {
+                w.agent_valid[a] = 0.0;
+                w.step_valid[a * WINDOW..(a + 1) * WINDOW].fill(0.0);
+            }
+            w.agent_ids.truncate(k);
+            w
+        })
+        .collect();
+    ws.push(a.clone());
+    ws.push(b.clone());
+    let solo: Vec<(Vec<f32>, Vec<f32>)> = ws
+        .iter()
+        .map(|w| {
+            let (agents, lwm) = m.forward(&batch(&[w])).unwrap();
+            (flat(&agents)[..w.present() * c.d_lwm].to_vec(), flat(&lwm))
+        })
+        .collect();
+    for order in [vec![0, 1, 2, 3], vec![3, 2, 1, 0], vec![1, 3, 0, 2, 1]] {
+        let order: Vec<usize> = order.into_iter().flat_map(|i| [i, ws.len() - 1 - i]).collect();
+        let refs: Vec<&Window> = order.iter().map(|&i| &ws[i]).collect();
+        let (agents, lwm) = m.forward(&batch(&refs)).unwrap();
+        for (j, &i) in order.iter().enumerate() {
+            let k = ws[i].present() * c.d_lwm;
+            assert_eq!(row(&agents, j)[..k], solo[i].0, "agent tokens of window {i} at {j} of {order:?}");
+            assert_eq!(row(&lwm, j), solo[i].1, "LWM tokens of window {i} at {j} of {order:?}");
+        }
+    }
 }
 
 #[test]

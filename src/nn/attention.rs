@@ -135,6 +135,10 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
     let mut out = alloc(g.b * g.tq * hq * d);
     let out_p = SyncPtr(out.as_mut_ptr());
     let (qp, kp, vp) = (SyncConstPtr(q.as_ptr()), SyncConstPtr(k.as_ptr()), SyncConstPtr(v.as_ptr()));
+    // A key mask pads the keys to the batch's longest row: its products must not depend on
+    // how many padded keys there are.
+    let prod: unsafe fn(usize, usize, usize, Dst, bool, Src, Src, f32) =
+        if mask.is_some() { mm_rows } else { mm };
     let task = |idx: usize| {
         let (out_p, qp, kp, vp) = (out_p, qp, kp, vp);
         let (bi, kh) = (idx / hkv, idx % hkv);
@@ -157,7 +161,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
                         let rows = Q_BLOCK.min(g.tq - i0);
                         let nk = g.keys_for_block(i0 + rows);
                         let sp = s.as_mut_ptr();
-                        mm(
+                        prod(
                             rows,
                             nk,
                             d,
@@ -168,7 +172,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
                             g.scale,
                         );
                         softmax_rows(s, g.tk, i0, rows, nk, &g, keys);
-                        mm(
+                        prod(
                             rows,
                             d,
                             nk,

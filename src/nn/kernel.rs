@@ -121,9 +121,76 @@ pub(crate) struct Src {
     pub(crate) cs: usize,
 }
 
-/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading.
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` with gemm's own threading, each row of `dst`
+/// independent of the others ([`gemm_rows`]).
 pub(crate) unsafe fn gemm_into(m: usize, n: usize, k: usize, dst: Dst, acc: bool, lhs: Src, rhs: Src) {
-    gemm_raw(m, n, k, dst, acc, lhs, rhs, 1.0, gemm_par(m, n, k))
+    gemm_rows(m, n, k, dst, acc, lhs, rhs, 1.0, gemm_par(m, n, k))
+}
+
+/// [`gemm_raw`] with a result row that depends only on its own lhs row, never on how many rows
+/// (or, for the zero-padded keys of a masked attention, columns) the product has — so a clip's
+/// outputs do not depend on the batch it is in. gemm leaves its blocked kernel for thin
+/// products, and those paths round differently: a dot-product kernel when the lhs rows and the
+/// rhs columns are both contiguous along k and m·n ≤ 256, gemv when m or n is 1, a two-term
+/// kernel when k ≤ 2; and for k > 512 it blocks k differently below 64 × 64. Such products go
+/// through the blocked kernel on padded row-major copies (at least 2 × 3 · 3 × 2, and 65 columns
+/// when k > 512); they are thin, so the copies cost about what the product does.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_rows(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: Dst,
+    acc: bool,
+    lhs: Src,
+    rhs: Src,
+    beta: f32,
+    par: Parallelism,
+) {
+    let dot_kernel = lhs.cs == 1 && rhs.rs == 1 && m * n <= 256;
+    // Below 64 × 64 gemm cuts k into blocks of 512, above it into equal blocks ≤ 512.
+    let small_blocks = |m: usize, n: usize| k > 512 && m <= 64 && n <= 64;
+    if m == 0 || n == 0 || k == 0 || (m >= 2 && n >= 2 && k >= 3 && !dot_kernel && !small_blocks(m, n)) {
+        return gemm_raw(m, n, k, dst, acc, lhs, rhs, beta, par);
+    }
+    let (mp, kp) = (m.max(2), k.max(3));
+    let np = if small_blocks(mp, n) { 65 } else { n.max(2) };
+    let mut a = vec![0f32; mp * kp];
+    for i in 0..m {
+        for j in 0..k {
+            a[i * kp + j] = *lhs.ptr.add(i * lhs.rs + j * lhs.cs);
+        }
+    }
+    let mut b = vec![0f32; kp * np];
+    for i in 0..k {
+        for j in 0..n {
+            b[i * np + j] = *rhs.ptr.add(i * rhs.rs + j * rhs.cs);
+        }
+    }
+    let mut d = vec![0f32; mp * np];
+    if acc {
+        for i in 0..m {
+            std::slice::from_raw_parts(dst.ptr.add(i * dst.rs), n)
+                .iter()
+                .enumerate()
+                .for_each(|(j, &v)| d[i * np + j] = v);
+        }
+    }
+    let row_major = |p: *const f32, rs: usize| Src { ptr: p, rs, cs: 1 };
+    gemm_raw(
+        mp,
+        np,
+        kp,
+        Dst { ptr: d.as_mut_ptr(), rs: np },
+        acc,
+        row_major(a.as_ptr(), kp),
+        row_major(b.as_ptr(), np),
+        beta,
+        Parallelism::None,
+    );
+    for i in 0..m {
+        std::slice::from_raw_parts_mut(dst.ptr.add(i * dst.rs), n).copy_from_slice(&d[i * np..i * np + n]);
+    }
 }
 
 /// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` through gemm.
@@ -178,4 +245,19 @@ pub(crate) unsafe fn gemm_raw(
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn mm(m: usize, n: usize, k: usize, dst: Dst, acc: bool, lhs: Src, rhs: Src, beta: f32) {
     gemm_raw(m, n, k, dst, acc, lhs, rhs, beta, Parallelism::None)
+}
+
+/// [`mm`] through [`gemm_rows`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn mm_rows(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: Dst,
+    acc: bool,
+    lhs: Src,
+    rhs: Src,
+    beta: f32,
+) {
+    gemm_rows(m, n, k, dst, acc, lhs, rhs, beta, Parallelism::None)
 }

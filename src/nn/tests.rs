@@ -278,3 +278,64 @@ fn broadcast_forward_is_candles_op() {
     assert_eq!(broadcast_add(&z, &w).unwrap().dims(), &[5, 8]);
     assert!(broadcast_add(&z, &randn(&[3], 94)).is_err());
 }
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+}
+
+/// A row's output is the same, bit for bit, whatever else is in the batch: gemm's thin-product
+/// paths (m·n ≤ 256 with k-contiguous operands, m or n = 1, k ≤ 2) round differently from its
+/// blocked kernel, so without care a clip's result would move with the batch's size.
+#[test]
+fn product_rows_do_not_depend_on_the_batch() {
+    let shapes = [(16, 32), (32, 32), (32, 64), (64, 32), (2, 32), (8, 1), (96, 288), (288, 96), (600, 40)];
+    for (i, &(n_in, n_out)) in shapes.iter().enumerate() {
+        let x = randn(&[300, n_in], 300 + i as u64);
+        let w = randn(&[n_out, n_in], 400 + i as u64);
+        let b = randn(&[n_out], 500 + i as u64);
+        let all = (bits(&linear(&x, &w).unwrap()), bits(&linear_bias(&x, &w, &b).unwrap()));
+        for m in [1usize, 2, 3, 5, 8, 9, 17, 64, 200] {
+            for off in [0usize, 7] {
+                let xs = x.narrow(0, off, m).unwrap();
+                let at = off * n_out..(off + m) * n_out;
+                assert_eq!(
+                    bits(&linear(&xs, &w).unwrap()),
+                    all.0[at.clone()],
+                    "linear {n_in}→{n_out}, {m} rows at {off}"
+                );
+                assert_eq!(
+                    bits(&linear_bias(&xs, &w, &b).unwrap()),
+                    all.1[at],
+                    "linear_bias {n_in}→{n_out}, {m} rows"
+                );
+            }
+        }
+    }
+    // The decoder's MLP, one row (a batch-1 decoding step) against many.
+    let x = randn(&[40, 96], 600);
+    let (wgu, wd) = ((randn(&[384, 96], 601) * 0.1).unwrap(), (randn(&[96, 192], 602) * 0.1).unwrap());
+    let all = bits(&swiglu_mlp(&x, &wgu, &wd).unwrap());
+    for m in [1usize, 2, 3, 16] {
+        assert_eq!(
+            bits(&swiglu_mlp(&x.narrow(0, 0, m).unwrap(), &wgu, &wd).unwrap()),
+            all[..m * 96],
+            "mlp, {m} rows"
+        );
+    }
+    // Masked attention: padded keys (the batch's other rows have more) change nothing.
+    for (valid, tq) in [(1usize, 2usize), (2, 2), (3, 1), (5, 4)] {
+        let q = randn(&[1, tq, 4, 8], 610);
+        let k = randn(&[1, 12, 4, 8], 611);
+        let v = randn(&[1, 12, 4, 8], 612);
+        let run = |keys: usize| {
+            let m: Vec<f32> = (0..keys).map(|j| if j < valid { 1.0 } else { 0.0 }).collect();
+            let mask = Tensor::from_vec(m, (1, keys), &Device::Cpu).unwrap();
+            let (k, v) = (k.narrow(1, 0, keys).unwrap(), v.narrow(1, 0, keys).unwrap());
+            bits(&attention_masked(&q, &k, &v, &mask, 0.35).unwrap())
+        };
+        let alone = run(valid);
+        for keys in valid + 1..=12 {
+            assert_eq!(run(keys), alone, "{valid} valid keys of {keys}, {tq} queries");
+        }
+    }
+}
