@@ -584,7 +584,7 @@ impl CustomOp3 for QkvAttention {
                         let mut dwo = alloc(dm * od);
                         let mut da = alloc(rows * od);
                         unsafe {
-                            gemm_into(
+                            gemm_sum_into(
                                 dm,
                                 od,
                                 rows,

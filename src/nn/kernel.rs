@@ -127,6 +127,12 @@ pub(crate) unsafe fn gemm_into(m: usize, n: usize, k: usize, dst: Dst, acc: bool
     gemm_rows(m, n, k, dst, acc, lhs, rhs, 1.0, gemm_par(m, n, k))
 }
 
+/// `dst (m×n) = [dst +] lhs (m×k) · rhs (k×n)` as gemm computes it, with its own threading: for
+/// weight gradients, which sum over the batch's rows (k) and so depend on the batch anyway.
+pub(crate) unsafe fn gemm_sum_into(m: usize, n: usize, k: usize, dst: Dst, acc: bool, lhs: Src, rhs: Src) {
+    gemm_raw(m, n, k, dst, acc, lhs, rhs, 1.0, gemm_par(m, n, k))
+}
+
 /// [`gemm_raw`] with a result row that depends only on its own lhs row, never on how many rows
 /// (or, for the zero-padded keys of a masked attention, columns) the product has — so a clip's
 /// outputs do not depend on the batch it is in. gemm leaves its blocked kernel for thin

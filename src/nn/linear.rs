@@ -59,7 +59,7 @@ fn backward(x: &Tensor, w: &Tensor, g: &Tensor, bias: bool) -> Result<(Tensor, T
                         Src { ptr: g.as_ptr(), rs: n_out, cs: 1 },
                         Src { ptr: w.as_ptr(), rs: n_in, cs: 1 },
                     );
-                    gemm_into(
+                    gemm_sum_into(
                         n_out,
                         n_in,
                         rows,

@@ -181,7 +181,7 @@ impl CustomOp3 for SwiGluMlp {
                         let mut dx = alloc(rows * d);
                         unsafe {
                             // dWd = gᵀ h, dh = g Wd
-                            gemm_into(
+                            gemm_sum_into(
                                 d,
                                 i,
                                 rows,
@@ -208,7 +208,7 @@ impl CustomOp3 for SwiGluMlp {
                         drop(dh);
                         unsafe {
                             // d[Wg | Wu] = dguᵀ x, dx = dgu [Wg | Wu]
-                            gemm_into(
+                            gemm_sum_into(
                                 2 * i,
                                 d,
                                 rows,
@@ -258,31 +258,55 @@ pub fn swiglu_mlp_reference(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Resu
 }
 
 // ---------------------------------------------------------------------------------------------
-// Cross-entropy as one node (candle's log_softmax + gather + mean is ~8 nodes over the logits)
-
-// ---------------------------------------------------------------------------------------------
 // GELU (exact, erf form — HF "gelu")
 
 struct Gelu;
 
-/// erf with |error| < 1.2e-7 (Numerical Recipes' erfc Chebyshev fit); candle's CPU erf is
-/// several times slower per element.
+/// erf with |error| < 1.2e-7 in exact arithmetic (Numerical Recipes' erfc Chebyshev fit), in
+/// f32 with the vectorised exp so that LLVM vectorises the loops over it (in f64 with the scalar
+/// exp it was a fifth of the ViT's step; f32 rounding adds a few 1e-8).
+#[inline(always)]
 fn erf(x: f32) -> f32 {
-    let z = (x as f64).abs();
+    let z = x.abs();
     let t = 1.0 / (1.0 + 0.5 * z);
-    let r = t
-        * (-z * z - 1.26551223
-            + t * (1.00002368
-                + t * (0.37409196
-                    + t * (0.09678418
-                        + t * (-0.18628806
-                            + t * (0.27886807
-                                + t * (-1.13520398
-                                    + t * (1.48851587 + t * (-0.82215223 + t * 0.17087277)))))))))
-            .exp();
-    let v = 1.0 - r;
-    (if x >= 0.0 { v } else { -v }) as f32
+    let p = -1.265_512_2
+        + t * (1.000_023_7
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98
+                                + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let v = 1.0 - t * exp_cephes(p - z * z);
+    if x >= 0.0 {
+        v
+    } else {
+        -v
+    }
 }
+
+simd_fn! {
+    /// `o = gelu(x)`, exact (erf) form.
+    fn gelu_row(x: &[f32], o: &mut [f32]) {
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        }
+    }
+}
+
+simd_fn! {
+    /// Backward of [`gelu_row`] for the output gradient `g`.
+    fn gelu_bwd_row(x: &[f32], g: &[f32], dx: &mut [f32]) {
+        let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+        for ((d, &v), &g) in dx.iter_mut().zip(x).zip(g) {
+            let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+            *d = g * (cdf + v * inv_sqrt_2pi * exp_cephes(-0.5 * v * v));
+        }
+    }
+}
+
+/// Elementwise work in chunks: in parallel when large, the same values either way.
+const ELEM_CHUNK: usize = 4096;
 
 impl candle_core::CustomOp1 for Gelu {
     fn name(&self) -> &'static str {
@@ -292,11 +316,10 @@ impl candle_core::CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "gelu x")?;
         let mut out = alloc(x.len());
-        let f = |(o, &v): (&mut f32, &f32)| *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
         if x.len() >= PAR_MIN {
-            out.par_iter_mut().zip(x.par_iter()).for_each(f);
+            out.par_chunks_mut(ELEM_CHUNK).zip(x.par_chunks(ELEM_CHUNK)).for_each(|(o, x)| gelu_row(x, o));
         } else {
-            out.iter_mut().zip(x.iter()).for_each(f);
+            gelu_row(x, &mut out);
         }
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -305,16 +328,12 @@ impl candle_core::CustomOp1 for Gelu {
         let dx = with_data(x, |x| {
             with_data(g, |g| {
                 let mut dx = alloc(x.len());
-                let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-                let f = |(i, d): (usize, &mut f32)| {
-                    let v = x[i];
-                    let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
-                    *d = g[i] * (cdf + v * inv_sqrt_2pi * (-0.5 * v * v).exp());
-                };
                 if x.len() >= PAR_MIN {
-                    dx.par_iter_mut().enumerate().for_each(f);
+                    dx.par_chunks_mut(ELEM_CHUNK)
+                        .zip(x.par_chunks(ELEM_CHUNK).zip(g.par_chunks(ELEM_CHUNK)))
+                        .for_each(|(d, (x, g))| gelu_bwd_row(x, g, d));
                 } else {
-                    dx.iter_mut().enumerate().for_each(f);
+                    gelu_bwd_row(x, g, &mut dx);
                 }
                 Ok(dx)
             })

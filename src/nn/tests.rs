@@ -72,6 +72,13 @@ fn rope_matches_reference() {
 fn gelu_matches_candle_erf_gelu() {
     let x = (randn(&[6, 50], 12) * 4.0).unwrap();
     check(&[x], |t| gelu(&t[0]).unwrap(), |t| t[0].gelu_erf().unwrap());
+    // Pointwise over [−10, 10], and the tails: the f32 erf stays within a few ulps of candle's.
+    let x = Tensor::arange(-100_000i64, 100_001, &Device::Cpu).unwrap().to_dtype(DType::F32).unwrap();
+    let x = (x * 1e-4).unwrap();
+    let (ours, theirs) = (gelu(&x).unwrap(), x.gelu_erf().unwrap());
+    let err = ((&ours - &theirs).unwrap().abs().unwrap() / (x.abs().unwrap() + 1.0).unwrap()).unwrap();
+    let worst = err.max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(worst < 1e-6, "gelu differs from candle's erf gelu by {worst} (relative to 1 + |x|)");
 }
 
 #[test]
