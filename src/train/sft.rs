@@ -22,6 +22,7 @@ use crate::lwm::LatentWorldModel;
 use crate::model::inputs::{ego_batch, image_batch};
 use crate::model::sequence::{Layout, LwmRef, TokenRef, Variant, BLOCK};
 use crate::model::vla::{TeacherInputs, Vla};
+use crate::nn::cross_entropy;
 use crate::rng::Rng;
 
 /// GT trajectory tokens of every clip (closed-loop encoding from the t0 pose).
@@ -139,9 +140,8 @@ impl<'a> Sft<'a> {
             lwm: lwm_in.as_ref(),
         })?;
         // Token CE, split into proposal and final positions.
-        let logits = self.vla.action_logits(&out.hidden)?; // (Bc, P, codes)
+        let logits = self.vla.action_logits(&out.hidden)?.contiguous()?; // (Bc, P, codes)
         let (bc, p, k) = logits.dims3()?;
-        let lsm = candle_nn::ops::log_softmax(&logits.reshape((bc * p, k))?, D::Minus1)?;
         let mut targets = Vec::with_capacity(bc * p);
         for (ci, code) in codes.iter().enumerate() {
             for (_, r) in &layout.predictions {
@@ -152,28 +152,30 @@ impl<'a> Sft<'a> {
                 });
             }
         }
-        let tgt = Tensor::new(targets.clone(), dev)?;
-        let nll = lsm.gather(&tgt.unsqueeze(1)?, 1)?.squeeze(1)?.neg()?.reshape((bc, p))?;
         let is_final: Vec<bool> =
             layout.predictions.iter().map(|(_, r)| matches!(r, TokenRef::Final { .. })).collect();
-        let mask = |want: bool| -> Result<Option<Tensor>> {
-            let idx: Vec<u32> = (0..p).filter(|&i| is_final[i] == want).map(|i| i as u32).collect();
-            if idx.is_empty() {
+        let targets = &targets;
+        let is_final = &is_final;
+        // The mean CE over the final or the proposal positions (one fused node each), and the
+        // final positions' logits.
+        let group = |want: bool| -> Result<Option<(Tensor, Tensor)>> {
+            let pos: Vec<usize> = (0..p).filter(|&i| is_final[i] == want).collect();
+            if pos.is_empty() {
                 return Ok(None);
             }
-            Ok(Some(nll.index_select(&Tensor::new(idx, dev)?, 1)?.mean_all()?))
+            let idx = Tensor::new(pos.iter().map(|&i| i as u32).collect::<Vec<_>>(), dev)?;
+            let rows = logits.index_select(&idx, 1)?.reshape(((), k))?;
+            let tgt: Vec<u32> =
+                (0..bc).flat_map(|ci| pos.iter().map(move |&i| targets[ci * p + i])).collect();
+            let ce = cross_entropy(&rows, &Tensor::new(tgt, dev)?)?;
+            Ok(Some((ce, rows)))
         };
-        let ce_final = mask(true)?.expect("every layout ends with 64 final tokens");
-        let ce_prop = mask(false)?;
+        let (ce_final, final_logits) = group(true)?.expect("every layout ends with 64 final tokens");
+        let ce_prop = group(false)?.map(|(ce, _)| ce);
         // Accuracy of the final tokens (argmax), for the log.
-        let pred: Vec<u32> = lsm.argmax(D::Minus1)?.to_vec1()?;
-        let (mut hit, mut tot) = (0usize, 0usize);
-        for (i, (&pv, &tv)) in pred.iter().zip(&targets).enumerate() {
-            if is_final[i % p] {
-                hit += (pv == tv) as usize;
-                tot += 1;
-            }
-        }
+        let pred: Vec<u32> = final_logits.argmax(D::Minus1)?.to_vec1()?;
+        let want = (0..bc).flat_map(|ci| (0..p).filter(|&i| is_final[i]).map(move |i| targets[ci * p + i]));
+        let (hit, tot) = (pred.iter().zip(want).filter(|(a, b)| **a == *b).count(), pred.len());
         let mut loss = ce_final.clone();
         if let Some(cp) = &ce_prop {
             loss = (loss + cp)?;
