@@ -175,14 +175,35 @@ impl<'a> DecoderOnly<'a> {
     }
 }
 
-/// Median of `reps` timed runs after one warm-up.
-fn timed(reps: usize, mut f: impl FnMut() -> Result<StepTimes>) -> Result<StepTimes> {
+/// A stage's step and its decoder-only step, alternating one by one after one warm-up each, so
+/// both see the same machine (a shared VM's speed drifts by tens of percent within a minute):
+/// the medians of each, and the medians of the per-pair ratios (wall, process CPU).
+struct Paired {
+    step: StepTimes,
+    decoder: StepTimes,
+    ratio: f64,
+    ratio_cpu: f64,
+}
+
+fn timed_pair(
+    reps: usize,
+    mut f: impl FnMut() -> Result<StepTimes>,
+    mut g: impl FnMut() -> Result<StepTimes>,
+) -> Result<Paired> {
     f()?;
-    let mut ts = Vec::with_capacity(reps);
+    g()?;
+    let (mut fs, mut gs) = (Vec::with_capacity(reps), Vec::with_capacity(reps));
     for _ in 0..reps {
-        ts.push(f()?);
+        fs.push(f()?);
+        gs.push(g()?);
     }
-    Ok(median_times(&ts))
+    let ratio = |m: fn(&StepTimes) -> f64| median(fs.iter().zip(&gs).map(|(a, b)| m(a) / m(b)).collect());
+    Ok(Paired {
+        ratio: ratio(StepTimes::total),
+        ratio_cpu: ratio(|t| t.cpu),
+        step: median_times(&fs),
+        decoder: median_times(&gs),
+    })
 }
 
 /// Median process CPU seconds of `reps` runs of `f` after one warm-up (CPU time, not wall: on a
@@ -333,7 +354,7 @@ fn line(name: &str, rows: usize, tokens: usize, t: &StepTimes) {
 
 fn main() -> Result<()> {
     lcdrive::nn::keep_freed_memory();
-    let reps: usize = arg("--reps").unwrap_or(5);
+    let reps: usize = arg("--reps").unwrap_or(9);
     let bench = Bench::new()?;
     let cfg = &bench.cfg;
     let b01 = cfg.train.stage0.batch;
@@ -414,53 +435,45 @@ fn main() -> Result<()> {
         return Ok(());
     }
 
-    let s0 = {
+    let p0 = {
         let (mut obj, mut opt, mut bs, mut rng) = bench.sft_stepper(Variant::Lwm0);
-        timed(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng))?
-    };
-    let d0 = {
         let mut d = DecoderOnly::new(&bench.model, b01, &l0, &bench.dev)?;
-        timed(reps, || d.step())?
+        timed_pair(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng), || d.step())?
     };
-    let s1 = {
+    let p1 = {
         let (mut obj, mut opt, mut bs, mut rng) = bench.sft_stepper(Variant::Latent);
-        timed(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng))?
-    };
-    let d1 = {
         let mut d = DecoderOnly::new(&bench.model, b01, &l1, &bench.dev)?;
-        timed(reps, || d.step())?
+        timed_pair(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng), || d.step())?
     };
-    let s2 = {
+    let p2 = {
         let mut obj = bench.grpo()?;
         let mut opt = AdamW::new(bench.grpo_params(), AdamWConfig::default())?;
         let mut bs = BatchSampler::new(CLIPS, b2, 0);
         let mut rng = lcdrive::rng::rng_for(0, "bench", 2);
-        timed(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng))?
-    };
-    let d2 = {
         let mut d = DecoderOnly::new(&bench.model, b2 * g, &l1, &bench.dev)?;
-        timed(reps, || d.step())?
+        timed_pair(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng), || d.step())?
     };
+    let (s0, s1, s2) = (p0.step, p1.step, p2.step);
     line("stage 0 lwm0", b01, l0.len(), &s0);
-    line("decoder-only (stage 0)", b01, l0.len(), &d0);
+    line("decoder-only (stage 0)", b01, l0.len(), &p0.decoder);
     line("stage 1 latent", b01, l1.len(), &s1);
-    line("decoder-only (stage 1)", b01, l1.len(), &d1);
+    line("decoder-only (stage 1)", b01, l1.len(), &p1.decoder);
     line("stage 2 latent (GRPO)", b2 * g, l1.len(), &s2);
-    line("decoder-only (stage 2)", b2 * g, l1.len(), &d2);
+    line("decoder-only (stage 2)", b2 * g, l1.len(), &p2.decoder);
     let learner = StepTimes { loss: s2.loss - s2.rollout, ..s2 };
-    println!("ratios, step / decoder-only step (wall; issue 21 targets: stage 0 ≤ 1.3, stage 1 ≤ 1.5):");
     println!(
-        "  stage 0 lwm0 {:.2}×   stage 1 latent {:.2}×   stage 2 {:.2}× (learner only, without the rollout: {:.2}×)",
-        s0.total() / d0.total(),
-        s1.total() / d1.total(),
-        s2.total() / d2.total(),
-        learner.total() / d2.total()
+        "ratios, step / decoder-only step, median over {reps} alternating pairs (wall; issue 21 targets: stage 0 ≤ 1.3, stage 1 ≤ 1.5):"
+    );
+    println!(
+        "  stage 0 lwm0 {:.2}×   stage 1 latent {:.2}×   stage 2 {:.2}× (learner only, without the rollout, of the medians: {:.2}×)",
+        p0.ratio,
+        p1.ratio,
+        p2.ratio,
+        learner.total() / p2.decoder.total()
     );
     println!(
         "  same on process CPU time: stage 0 {:.2}×   stage 1 {:.2}×   stage 2 {:.2}×",
-        s0.cpu / d0.cpu,
-        s1.cpu / d1.cpu,
-        s2.cpu / d2.cpu
+        p0.ratio_cpu, p1.ratio_cpu, p2.ratio_cpu
     );
     println!(
         "  wall / CPU: stage 0 {:.2}, stage 1 {:.2}, stage 2 {:.2} (above 1 with one thread: the step waited for a core)",
