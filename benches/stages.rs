@@ -622,7 +622,8 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
         let emb = Tensor::randn(0f32, 0.02, (b, l.len(), d), dev)?;
         rows.insert(name, fb(&|| Ok(vla.decoder.forward_embeds(&emb, 0, None)?))?);
     }
-    // Head + CE as Sft computes it (log_softmax + gather + per-kind means) vs the fused CE.
+    // Head + CE through log_softmax + gather + per-kind means (how Sft computed it before it used
+    // two fused CE nodes) vs one fused CE.
     let p = l1.predictions.len();
     let hp = Var::from_tensor(&Tensor::randn(0f32, 1.0, (b, p, d), dev)?)?;
     let codes = vla.spec.codes;
@@ -644,8 +645,8 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
     let ce = |f: &dyn Fn() -> Result<Tensor>| -> Result<(f64, f64)> {
         Ok((secs(reps, || Ok(f().map(|_| ())?))?, secs(reps, || Ok(f()?.backward().map(|_| ())?))?))
     };
-    rows.insert("l. lm head + CE as Sft computes it (latent)", ce(&sft_ce)?);
-    rows.insert("m. lm head + fused CE (latent)", ce(&fused_ce)?);
+    rows.insert("l. lm head + log_softmax + gather + per-kind means", ce(&sft_ce)?);
+    rows.insert("m. lm head + one fused CE over all positions (latent)", ce(&fused_ce)?);
     // What a bias's gradient costs: candle's backward of a broadcast over the target windows'
     // agent-frame rows (R × d_lwm) sums over the leading dims on its strided path.
     let r = twb.len() * n * lcdrive::lwm::features::WINDOW;
