@@ -138,9 +138,12 @@ pub(crate) unsafe fn gemm_sum_into(m: usize, n: usize, k: usize, dst: Dst, acc: 
 /// outputs do not depend on the batch it is in. gemm leaves its blocked kernel for thin
 /// products, and those paths round differently: a dot-product kernel when the lhs rows and the
 /// rhs columns are both contiguous along k and m·n ≤ 256, gemv when m or n is 1, a two-term
-/// kernel when k ≤ 2; and for k > 512 it blocks k differently below 64 × 64. Such products go
-/// through the blocked kernel on padded row-major copies (at least 2 × 3 · 3 × 2, and 65 columns
-/// when k > 512); they are thin, so the copies cost about what the product does.
+/// kernel when k ≤ 2; and for k > 512 it blocks k differently below 64 × 64. A single row with
+/// k ≤ 512 (a batch-1 decoding step) gets the blocked kernel's arithmetic from [`row_fma`];
+/// other thin products run the blocked kernel on a copy of the lhs with column stride 2 and at
+/// least 2 rows (it is small), and, only where k ≤ 2 or n ≤ 1 or the k blocking would differ, on
+/// a zero-padded copy of the rhs (which gemm then packs: a single row with k > 512 costs several
+/// times gemv).
 #[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn gemm_rows(
     m: usize,
@@ -159,44 +162,107 @@ pub(crate) unsafe fn gemm_rows(
     if m == 0 || n == 0 || k == 0 || (m >= 2 && n >= 2 && k >= 3 && !dot_kernel && !small_blocks(m, n)) {
         return gemm_raw(m, n, k, dst, acc, lhs, rhs, beta, par);
     }
+    if m == 1 && n >= 2 && (3..=512).contains(&k) && !acc {
+        // A batch-1 decoding step: the blocked kernel's arithmetic without its packing.
+        return row_fma(
+            k,
+            n,
+            SyncConstPtr(lhs.ptr),
+            lhs.cs,
+            SyncConstPtr(rhs.ptr),
+            rhs.rs,
+            rhs.cs,
+            beta,
+            SyncPtr(dst.ptr),
+        );
+    }
     let (mp, kp) = (m.max(2), k.max(3));
     let np = if small_blocks(mp, n) { 65 } else { n.max(2) };
-    let mut a = vec![0f32; mp * kp];
+    let mut a = vec![0f32; mp * 2 * kp];
     for i in 0..m {
         for j in 0..k {
-            a[i * kp + j] = *lhs.ptr.add(i * lhs.rs + j * lhs.cs);
+            a[i * 2 * kp + 2 * j] = *lhs.ptr.add(i * lhs.rs + j * lhs.cs);
         }
     }
-    let mut b = vec![0f32; kp * np];
-    for i in 0..k {
-        for j in 0..n {
-            b[i * np + j] = *rhs.ptr.add(i * rhs.rs + j * rhs.cs);
-        }
+    let lhs = Src { ptr: a.as_ptr(), rs: 2 * kp, cs: 2 };
+    let b;
+    let rhs = if (kp, np) == (k, n) {
+        rhs
+    } else {
+        b = padded(rhs, k, n, kp, np);
+        Src { ptr: b.as_ptr(), rs: np, cs: 1 }
+    };
+    if (mp, np) == (m, n) {
+        return gemm_raw(m, n, kp, dst, acc, lhs, rhs, beta, Parallelism::None);
     }
-    let mut d = vec![0f32; mp * np];
-    if acc {
-        for i in 0..m {
-            std::slice::from_raw_parts(dst.ptr.add(i * dst.rs), n)
-                .iter()
-                .enumerate()
-                .for_each(|(j, &v)| d[i * np + j] = v);
-        }
-    }
-    let row_major = |p: *const f32, rs: usize| Src { ptr: p, rs, cs: 1 };
-    gemm_raw(
-        mp,
-        np,
-        kp,
-        Dst { ptr: d.as_mut_ptr(), rs: np },
-        acc,
-        row_major(a.as_ptr(), kp),
-        row_major(b.as_ptr(), np),
-        beta,
-        Parallelism::None,
-    );
+    let out = Src { ptr: dst.ptr, rs: dst.rs, cs: 1 };
+    let mut d = if acc { padded(out, m, n, mp, np) } else { vec![0f32; mp * np] };
+    gemm_raw(mp, np, kp, Dst { ptr: d.as_mut_ptr(), rs: np }, acc, lhs, rhs, beta, Parallelism::None);
     for i in 0..m {
         std::slice::from_raw_parts_mut(dst.ptr.add(i * dst.rs), n).copy_from_slice(&d[i * np..i * np + n]);
     }
+}
+
+simd_fn! {
+    /// `out (1×n) = beta · x (1×k) · rhs (k×n)` as gemm's blocked kernel computes each output for
+    /// k ≤ 512 (one block): a fused multiply-add chain over k in order, from zero, then scaled.
+    /// gemm's own single-row path (gemv) sums in another order.
+    #[allow(clippy::too_many_arguments)]
+    fn row_fma(k: usize, n: usize, x: SyncConstPtr, xcs: usize, b: SyncConstPtr, brs: usize, bcs: usize, beta: f32, out: SyncPtr) {
+        let (x, b, out) = (x.0, b.0, out.0);
+        // SAFETY: the caller's strides address x (k), rhs (k × n) and out (n) inside their buffers.
+        unsafe {
+            if bcs == 1 {
+                let mut acc = vec![0f32; n];
+                for kk in 0..k {
+                    let xv = *x.add(kk * xcs);
+                    let row = std::slice::from_raw_parts(b.add(kk * brs), n);
+                    for (a, &w) in acc.iter_mut().zip(row) {
+                        *a = xv.mul_add(w, *a);
+                    }
+                }
+                for (j, a) in acc.iter().enumerate() {
+                    *out.add(j) = beta * a;
+                }
+            } else {
+                // 16 outputs at a time: 16 independent chains in registers, each reading its column.
+                const L: usize = 16;
+                let mut j = 0;
+                while j + L <= n {
+                    let mut acc = [0f32; L];
+                    let cols: [*const f32; L] = std::array::from_fn(|l| b.add((j + l) * bcs));
+                    for kk in 0..k {
+                        let xv = *x.add(kk * xcs);
+                        for l in 0..L {
+                            acc[l] = xv.mul_add(*cols[l].add(kk * brs), acc[l]);
+                        }
+                    }
+                    for (l, a) in acc.iter().enumerate() {
+                        *out.add(j + l) = beta * a;
+                    }
+                    j += L;
+                }
+                for jj in j..n {
+                    let mut acc = 0f32;
+                    for kk in 0..k {
+                        acc = (*x.add(kk * xcs)).mul_add(*b.add(kk * brs + jj * bcs), acc);
+                    }
+                    *out.add(jj) = beta * acc;
+                }
+            }
+        }
+    }
+}
+
+/// `src`'s `rows × cols` as a zero-padded row-major `prows × pcols` matrix.
+unsafe fn padded(src: Src, rows: usize, cols: usize, prows: usize, pcols: usize) -> Vec<f32> {
+    let mut out = vec![0f32; prows * pcols];
+    for i in 0..rows {
+        for j in 0..cols {
+            out[i * pcols + j] = *src.ptr.add(i * src.rs + j * src.cs);
+        }
+    }
+    out
 }
 
 /// `dst (m×n) = [dst +] beta · lhs (m×k) · rhs (k×n)` through gemm.
