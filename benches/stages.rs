@@ -354,6 +354,10 @@ fn line(name: &str, rows: usize, tokens: usize, t: &StepTimes) {
 
 fn main() -> Result<()> {
     lcdrive::nn::keep_freed_memory();
+    lcdrive::nn::on_pool(bench_main)
+}
+
+fn bench_main() -> Result<()> {
     let reps: usize = arg("--reps").unwrap_or(9);
     let bench = Bench::new()?;
     let cfg = &bench.cfg;

@@ -4,7 +4,7 @@ use clap::Parser;
 fn main() {
     lcdrive::nn::keep_freed_memory();
     let cli = lcdrive::cli::Cli::parse();
-    if let Err(e) = lcdrive::cli::run(cli) {
+    if let Err(e) = lcdrive::nn::on_pool(|| lcdrive::cli::run(cli)) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }

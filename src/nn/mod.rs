@@ -39,7 +39,7 @@ pub use attention::{
     qkv_attention_reference,
 };
 pub use broadcast::{broadcast_add, broadcast_add_reference, broadcast_mul, broadcast_mul_reference};
-pub use kernel::{keep_freed_memory, set_composite_only};
+pub use kernel::{keep_freed_memory, on_pool, set_composite_only};
 pub use linear::{linear, linear_bias, linear_bias_reference, linear_reference, Linear};
 pub use loss::{cross_entropy, cross_entropy_reference};
 pub use mlp::{gelu, relu, silu_mul, silu_mul_reference, swiglu_mlp, swiglu_mlp_reference};
