@@ -74,9 +74,20 @@ simd_fn! {
             }
         }
         let mut sum = acc.iter().sum::<f32>();
-        for v in chunks.into_remainder() {
-            *v = exp_cephes(*v - mx);
-            sum += *v;
+        let rem = chunks.into_remainder();
+        if !rem.is_empty() {
+            // The tail's exps as one padded chunk (vectorised; each value as computed alone), then
+            // summed in order as before. Short rows (attention over 41 image tokens) spent half
+            // their time here.
+            let mut t = [mx; L];
+            t[..rem.len()].copy_from_slice(rem);
+            for v in t.iter_mut() {
+                *v = exp_cephes(*v - mx);
+            }
+            for (v, &e) in rem.iter_mut().zip(&t) {
+                *v = e;
+                sum += e;
+            }
         }
         let inv = 1.0 / sum;
         for v in row.iter_mut() {
