@@ -260,7 +260,12 @@ pub fn swiglu_mlp_reference(x: &Tensor, gate_up: &Tensor, down: &Tensor) -> Resu
 // ---------------------------------------------------------------------------------------------
 // GELU (exact, erf form — HF "gelu")
 
-struct Gelu;
+/// Keeps `1 + erf(x/√2)` from its forward for the backward, which then needs only the density's
+/// exp: the erf was two thirds of the backward's arithmetic.
+#[derive(Default)]
+struct Gelu {
+    one_plus_erf: std::sync::Mutex<Vec<f32>>,
+}
 
 /// erf with |error| < 1.2e-7 in exact arithmetic (Numerical Recipes' erfc Chebyshev fit), in
 /// f32 with the vectorised exp so that LLVM vectorises the loops over it (in f64 with the scalar
@@ -286,20 +291,21 @@ fn erf(x: f32) -> f32 {
 }
 
 simd_fn! {
-    /// `o = gelu(x)`, exact (erf) form.
-    fn gelu_row(x: &[f32], o: &mut [f32]) {
-        for (o, &v) in o.iter_mut().zip(x) {
-            *o = 0.5 * v * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+    /// `o = gelu(x)`, exact (erf) form; `e = 1 + erf(x/√2)`.
+    fn gelu_row(x: &[f32], o: &mut [f32], e: &mut [f32]) {
+        for ((o, e), &v) in o.iter_mut().zip(e.iter_mut()).zip(x) {
+            *e = 1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2);
+            *o = 0.5 * v * *e;
         }
     }
 }
 
 simd_fn! {
-    /// Backward of [`gelu_row`] for the output gradient `g`.
-    fn gelu_bwd_row(x: &[f32], g: &[f32], dx: &mut [f32]) {
+    /// Backward of [`gelu_row`] for the output gradient `g`, from its `e`.
+    fn gelu_bwd_row(x: &[f32], e: &[f32], g: &[f32], dx: &mut [f32]) {
         let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-        for ((d, &v), &g) in dx.iter_mut().zip(x).zip(g) {
-            let cdf = 0.5 * (1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2));
+        for (((d, &v), &e), &g) in dx.iter_mut().zip(x).zip(e).zip(g) {
+            let cdf = 0.5 * e;
             *d = g * (cdf + v * inv_sqrt_2pi * exp_cephes(-0.5 * v * v));
         }
     }
@@ -316,24 +322,37 @@ impl candle_core::CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "gelu x")?;
         let mut out = alloc(x.len());
+        let mut e = alloc(x.len());
         if x.len() >= PAR_MIN {
-            out.par_chunks_mut(ELEM_CHUNK).zip(x.par_chunks(ELEM_CHUNK)).for_each(|(o, x)| gelu_row(x, o));
+            out.par_chunks_mut(ELEM_CHUNK)
+                .zip(e.par_chunks_mut(ELEM_CHUNK))
+                .zip(x.par_chunks(ELEM_CHUNK))
+                .for_each(|((o, e), x)| gelu_row(x, o, e));
         } else {
-            gelu_row(x, &mut out);
+            gelu_row(x, &mut out, &mut e);
         }
+        *self.one_plus_erf.lock().expect("gelu: poisoned") = e;
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let e = self.one_plus_erf.lock().expect("gelu: poisoned");
         let dx = with_data(x, |x| {
             with_data(g, |g| {
+                if e.len() != x.len() {
+                    bail!("gelu backward: {} saved values for {} inputs", e.len(), x.len());
+                }
                 let mut dx = alloc(x.len());
                 if x.len() >= PAR_MIN {
                     dx.par_chunks_mut(ELEM_CHUNK)
-                        .zip(x.par_chunks(ELEM_CHUNK).zip(g.par_chunks(ELEM_CHUNK)))
-                        .for_each(|(d, (x, g))| gelu_bwd_row(x, g, d));
+                        .zip(
+                            x.par_chunks(ELEM_CHUNK)
+                                .zip(e.par_chunks(ELEM_CHUNK))
+                                .zip(g.par_chunks(ELEM_CHUNK)),
+                        )
+                        .for_each(|(d, ((x, e), g))| gelu_bwd_row(x, e, g, d));
                 } else {
-                    gelu_bwd_row(x, g, &mut dx);
+                    gelu_bwd_row(x, &e, g, &mut dx);
                 }
                 Ok(dx)
             })
@@ -345,7 +364,7 @@ impl candle_core::CustomOp1 for Gelu {
 /// Exact (erf) GELU, as HF's `"gelu"`.
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     if fused(x) {
-        x.contiguous()?.apply_op1(Gelu)
+        x.contiguous()?.apply_op1(Gelu::default())
     } else {
         x.gelu_erf()
     }
