@@ -119,15 +119,53 @@ struct LayerNorm {
     saved: std::sync::Mutex<Option<Vec<(f32, f32)>>>,
 }
 
-fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
+pub(super) fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
     let d = xr.len() as f32;
     let mean = xr.iter().sum::<f32>() / d;
     let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
     (mean, 1.0 / (var + eps).sqrt())
 }
 
+/// [`ln_stats`] of `R` rows at once: each row's sums stay serial and in order (the same values),
+/// but `R` independent chains keep the adder busy — one row's serial sum waits on each add's
+/// latency, which made LayerNorm's forward a sixth of the ViT's.
+fn ln_stats_rows<const R: usize>(x: &[f32], d: usize, eps: f32, out: &mut [(f32, f32)]) {
+    // `Sum for f32` folds from −0.0.
+    let mut s = [-0.0f32; R];
+    for j in 0..d {
+        for r in 0..R {
+            s[r] += x[r * d + j];
+        }
+    }
+    let mean: [f32; R] = std::array::from_fn(|r| s[r] / d as f32);
+    let mut v = [-0.0f32; R];
+    for j in 0..d {
+        for r in 0..R {
+            let t = x[r * d + j] - mean[r];
+            v[r] += t * t;
+        }
+    }
+    for r in 0..R {
+        out[r] = (mean[r], 1.0 / (v[r] / d as f32 + eps).sqrt());
+    }
+}
+
+/// Every row's (mean, 1/σ) into `out`, as [`ln_stats`] gives them.
+pub(super) fn ln_stats_into(x: &[f32], d: usize, eps: f32, out: &mut [(f32, f32)]) {
+    const R: usize = 8;
+    let full = out.len() / R * R;
+    for (xb, ob) in x[..full * d].chunks_exact(R * d).zip(out[..full].chunks_exact_mut(R)) {
+        ln_stats_rows::<R>(xb, d, eps, ob);
+    }
+    for (xr, o) in x[full * d..].chunks_exact(d).zip(&mut out[full..]) {
+        *o = ln_stats(xr, eps);
+    }
+}
+
 fn ln_all_stats(x: &[f32], d: usize, eps: f32) -> Vec<(f32, f32)> {
-    x.chunks(d).map(|xr| ln_stats(xr, eps)).collect()
+    let mut stats = vec![(0f32, 0f32); x.len() / d.max(1)];
+    ln_stats_into(x, d, eps, &mut stats);
+    stats
 }
 
 simd_fn! {
@@ -184,21 +222,27 @@ impl CustomOp3 for LayerNorm {
         let d = w.len();
         let mut out = alloc(x.len());
         let mut stats = vec![(0f32, 0f32); x.len() / d.max(1)];
-        let row = |i: usize, o: &mut [f32], st: &mut (f32, f32)| {
-            let xr = &x[i * d..(i + 1) * d];
-            let (mean, r) = ln_stats(xr, self.eps);
-            for j in 0..d {
-                o[j] = (xr[j] - mean) * r * w[j] + b[j];
+        // Blocks of rows: the statistics of a block, then its outputs.
+        const BLOCK: usize = 64;
+        let block = |i0: usize, o: &mut [f32], st: &mut [(f32, f32)]| {
+            let xb = &x[i0 * d..i0 * d + o.len()];
+            ln_stats_into(xb, d, self.eps, st);
+            for ((xr, o), &(mean, r)) in xb.chunks_exact(d).zip(o.chunks_exact_mut(d)).zip(st.iter()) {
+                for j in 0..d {
+                    o[j] = (xr[j] - mean) * r * w[j] + b[j];
+                }
             }
-            *st = (mean, r);
         };
-        if out.len() >= PAR_MIN {
-            out.par_chunks_mut(d)
-                .zip(stats.par_iter_mut())
+        if d > 0 && out.len() >= PAR_MIN {
+            out.par_chunks_mut(BLOCK * d)
+                .zip(stats.par_chunks_mut(BLOCK))
                 .enumerate()
-                .for_each(|(i, (o, st))| row(i, o, st));
-        } else {
-            out.chunks_mut(d).zip(stats.iter_mut()).enumerate().for_each(|(i, (o, st))| row(i, o, st));
+                .for_each(|(c, (o, st))| block(c * BLOCK, o, st));
+        } else if d > 0 {
+            out.chunks_mut(BLOCK * d)
+                .zip(stats.chunks_mut(BLOCK))
+                .enumerate()
+                .for_each(|(c, (o, st))| block(c * BLOCK, o, st));
         }
         *self.saved.lock().expect("layer_norm state") = Some(stats);
         Ok((CpuStorage::F32(out), l1.shape().clone()))
