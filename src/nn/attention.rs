@@ -20,6 +20,14 @@ struct Attention {
     scale: f32,
     /// `(B, Tk)` row-major, nonzero where a key may be attended to (a constant: no gradient).
     key_valid: Option<Vec<f32>>,
+    /// The forward's probabilities, for the backward ([`kept_p`]).
+    kept: std::sync::Mutex<Option<Vec<f32>>>,
+}
+
+impl Attention {
+    fn new(causal: bool, scale: f64, key_valid: Option<Vec<f32>>) -> Self {
+        Self { causal, scale: scale as f32, key_valid, kept: Default::default() }
+    }
 }
 
 /// Geometry of one attention call. Q: (B, Tq, Hq, D); K, V: (B, Tk, Hkv, D); each with an
@@ -129,10 +137,36 @@ fn key_masked_softmax(row: &mut [f32], mask: &[f32]) {
     row.iter_mut().for_each(|x| *x *= inv);
 }
 
-fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>) -> Vec<f32> {
+/// Attention probabilities kept from the forward for the backward (which otherwise recomputes
+/// them: a product and a softmax per block) when they take at most this many values.
+const KEEP_P_MAX: usize = 1 << 23;
+
+/// The probabilities of every (batch row, query head) as `(B, Hq, Tq, Tk)`, when [`KEEP_P_MAX`]
+/// allows; a causal block's columns past its last visible key stay unwritten (never read).
+fn kept_p(g: &Geom) -> Option<Vec<f32>> {
+    let n = g.b * g.hq * g.tq * g.tk;
+    (n <= KEEP_P_MAX).then(|| alloc(n))
+}
+
+/// Offset of query row `i` of head `h` of batch row `bi` in [`kept_p`]'s buffer.
+fn p_offset(g: &Geom, bi: usize, h: usize, i: usize) -> usize {
+    ((bi * g.hq + h) * g.tq + i) * g.tk
+}
+
+fn attention_fwd(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    g: Geom,
+    mask: Option<&[f32]>,
+) -> (Vec<f32>, Option<Vec<f32>>) {
     let (d, hq, hkv) = (g.d, g.hq, g.hkv);
     let rep = hq / hkv;
     let mut out = alloc(g.b * g.tq * hq * d);
+    // With a key mask the backward recomputes the probabilities with the plain product (the
+    // forward's is batch-invariant): keeping them would change its last bits.
+    let mut kept = if mask.is_none() { kept_p(&g) } else { None };
+    let kept_ptr = kept.as_mut().map(|p| SyncPtr(p.as_mut_ptr()));
     let out_p = SyncPtr(out.as_mut_ptr());
     let (qp, kp, vp) = (SyncConstPtr(q.as_ptr()), SyncConstPtr(k.as_ptr()), SyncConstPtr(v.as_ptr()));
     // A key mask pads the keys to the batch's longest row: its products must not depend on
@@ -140,7 +174,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
     let prod: unsafe fn(usize, usize, usize, Dst, bool, Src, Src, f32) =
         if mask.is_some() { mm_rows } else { mm };
     let task = |idx: usize| {
-        let (out_p, qp, kp, vp) = (out_p, qp, kp, vp);
+        let (out_p, qp, kp, vp, kept_ptr) = (out_p, qp, kp, vp, kept_ptr);
         let (bi, kh) = (idx / hkv, idx % hkv);
         let keys = mask.map(|m| &m[bi * g.tk..(bi + 1) * g.tk]);
         SCRATCH.with(|sc| {
@@ -149,7 +183,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
             if sc.0.len() < need {
                 sc.0.resize(need, 0.0);
             }
-            let s = &mut sc.0;
+            let scratch = &mut sc.0;
             for h in kh * rep..(kh + 1) * rep {
                 unsafe {
                     let qb = qp.0.add(bi * g.q_bs + h * d);
@@ -160,7 +194,11 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
                     while i0 < g.tq {
                         let rows = Q_BLOCK.min(g.tq - i0);
                         let nk = g.keys_for_block(i0 + rows);
-                        let sp = s.as_mut_ptr();
+                        // The block's scores and probabilities: in the kept buffer, else scratch.
+                        let sp = match kept_ptr {
+                            Some(p) => p.0.add(p_offset(&g, bi, h, i0)),
+                            None => scratch.as_mut_ptr(),
+                        };
                         prod(
                             rows,
                             nk,
@@ -171,6 +209,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
                             Src { ptr: kb, rs: 1, cs: hkv * d },
                             g.scale,
                         );
+                        let s = std::slice::from_raw_parts_mut(sp, (rows - 1) * g.tk + nk);
                         softmax_rows(s, g.tk, i0, rows, nk, &g, keys);
                         prod(
                             rows,
@@ -178,7 +217,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
                             nk,
                             Dst { ptr: ob.add(i0 * hq * d), rs: hq * d },
                             false,
-                            Src { ptr: s.as_ptr(), rs: g.tk, cs: 1 },
+                            Src { ptr: sp, rs: g.tk, cs: 1 },
                             Src { ptr: vb, rs: hkv * d, cs: 1 },
                             1.0,
                         );
@@ -194,7 +233,7 @@ fn attention_fwd(q: &[f32], k: &[f32], v: &[f32], g: Geom, mask: Option<&[f32]>)
     } else {
         (0..g.b * hkv).for_each(task);
     }
-    out
+    (out, kept)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -206,7 +245,9 @@ fn attention_bwd(
     go: &[f32],
     g: Geom,
     mask: Option<&[f32]>,
+    kept: Option<&[f32]>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let kept = kept.filter(|p| p.len() == g.b * g.hq * g.tq * g.tk).map(|p| SyncConstPtr(p.as_ptr()));
     let (d, hq, hkv) = (g.d, g.hq, g.hkv);
     let rep = hq / hkv;
     let mut dq = alloc(g.b * g.tq * hq * d);
@@ -217,7 +258,7 @@ fn attention_bwd(
     let (qp, kp, vp) = (SyncConstPtr(q.as_ptr()), SyncConstPtr(k.as_ptr()), SyncConstPtr(v.as_ptr()));
     let (op, gop) = (SyncConstPtr(o.as_ptr()), SyncConstPtr(go.as_ptr()));
     let task = |idx: usize| {
-        let (dqp, dkp, dvp, qp, kp, vp, op, gop) = (dqp, dkp, dvp, qp, kp, vp, op, gop);
+        let (dqp, dkp, dvp, qp, kp, vp, op, gop, kept) = (dqp, dkp, dvp, qp, kp, vp, op, gop, kept);
         let (bi, kh) = (idx / hkv, idx % hkv);
         let keys = mask.map(|m| &m[bi * g.tk..(bi + 1) * g.tk]);
         SCRATCH.with(|sc| {
@@ -248,17 +289,24 @@ fn attention_bwd(
                         let nk = g.keys_for_block(i0 + rows);
                         let qi = qb.add(i0 * hq * d);
                         let goi = gob.add(i0 * hq * d);
-                        mm(
-                            rows,
-                            nk,
-                            d,
-                            Dst { ptr: p.as_mut_ptr(), rs: g.tk },
-                            false,
-                            Src { ptr: qi, rs: hq * d, cs: 1 },
-                            Src { ptr: kb, rs: 1, cs: hkv * d },
-                            g.scale,
-                        );
-                        softmax_rows(p, g.tk, i0, rows, nk, &g, keys);
+                        // The probabilities as the forward kept them, else recomputed as it did.
+                        let pp: *const f32 = match kept {
+                            Some(kp0) => kp0.0.add(p_offset(&g, bi, h, i0)),
+                            None => {
+                                mm(
+                                    rows,
+                                    nk,
+                                    d,
+                                    Dst { ptr: p.as_mut_ptr(), rs: g.tk },
+                                    false,
+                                    Src { ptr: qi, rs: hq * d, cs: 1 },
+                                    Src { ptr: kb, rs: 1, cs: hkv * d },
+                                    g.scale,
+                                );
+                                softmax_rows(p, g.tk, i0, rows, nk, &g, keys);
+                                p.as_ptr()
+                            }
+                        };
                         mm(
                             rows,
                             nk,
@@ -275,7 +323,7 @@ fn attention_bwd(
                             di[r] = orow.iter().zip(grow).map(|(a, b)| a * b).sum();
                         }
                         for r in 0..rows {
-                            let pr = &p[r * g.tk..r * g.tk + nk];
+                            let pr = std::slice::from_raw_parts(pp.add(r * g.tk), nk);
                             let dr = &mut dp[r * g.tk..r * g.tk + nk];
                             for (x, &pv) in dr.iter_mut().zip(pr) {
                                 *x = pv * (*x - di[r]) * g.scale;
@@ -308,7 +356,7 @@ fn attention_bwd(
                             rows,
                             Dst { ptr: dvb, rs: hkv * d },
                             true,
-                            Src { ptr: p.as_ptr(), rs: 1, cs: g.tk },
+                            Src { ptr: pp, rs: 1, cs: g.tk },
                             Src { ptr: goi, rs: hq * d, cs: 1 },
                             1.0,
                         );
@@ -353,13 +401,14 @@ impl CustomOp3 for Attention {
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geom::new(l1, l2, l3, self.causal, self.scale)?;
         self.check_mask(&g)?;
-        let out = attention_fwd(
+        let (out, kept) = attention_fwd(
             f32_slice(s1, l1, "attention q")?,
             f32_slice(s2, l2, "attention k")?,
             f32_slice(s3, l3, "attention v")?,
             g,
             self.key_valid.as_deref(),
         );
+        *self.kept.lock().expect("attention state") = kept;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -374,10 +423,13 @@ impl CustomOp3 for Attention {
         let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
         let g = Geom::new(q.layout(), k.layout(), v.layout(), self.causal, self.scale)?;
         let mask = self.key_valid.as_deref();
+        let kept = self.kept.lock().expect("attention state");
         let (dq, dk, dv) = with_data(&q, |qd| {
             with_data(&k, |kd| {
                 with_data(&v, |vd| {
-                    with_data(res, |od| with_data(grad, |gd| Ok(attention_bwd(qd, kd, vd, od, gd, g, mask))))
+                    with_data(res, |od| {
+                        with_data(grad, |gd| Ok(attention_bwd(qd, kd, vd, od, gd, g, mask, kept.as_deref())))
+                    })
                 })
             })
         })?;
@@ -395,8 +447,8 @@ impl CustomOp3 for Attention {
 // the attention output stay inside the op for backward (no graph tensors, hence no gradient
 // buffers, for them).
 
-/// q, k, v (heads-last) and the attention output of a forward pass.
-type AttnSaved = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>);
+/// q, k, v (heads-last), the attention output and (when kept) probabilities of a forward pass.
+type AttnSaved = (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>, Option<Vec<f32>>);
 
 struct QkvAttention {
     hq: usize,
@@ -479,8 +531,8 @@ impl QkvAttention {
     fn attend(&self, x: &[f32], nw: &[f32], g: Geom) -> Result<AttnSaved> {
         with_data(&self.rope_cs, |tab| {
             let (q, k, v) = self.unpack(x, nw, tab, &g);
-            let a = attention_fwd(&q, &k, &v, g, None);
-            Ok((q, k, v, a))
+            let (a, p) = attention_fwd(&q, &k, &v, g, None);
+            Ok((q, k, v, a, p))
         })
     }
 }
@@ -579,7 +631,7 @@ impl CustomOp3 for QkvAttention {
                         if saved.is_none() {
                             *saved = Some(self.attend(xd, nwd, g)?);
                         }
-                        let (q, k, v, a) = saved.as_ref().expect("set above");
+                        let (q, k, v, a, p) = saved.as_ref().expect("set above");
                         // dWo = gᵀ a, da = g Wo
                         let mut dwo = alloc(dm * od);
                         let mut da = alloc(rows * od);
@@ -603,7 +655,7 @@ impl CustomOp3 for QkvAttention {
                                 Src { ptr: wod.as_ptr(), rs: od, cs: 1 },
                             );
                         }
-                        let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g, None);
+                        let (dq, dk, dv) = attention_bwd(q, k, v, a, &da, g, None, p.as_deref());
                         drop(da);
                         let tab_t = self.rope_cs.clone();
                         let (dx, dnw) = with_data(&tab_t, |td| {
@@ -741,7 +793,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, causal: bool, scale: f64) -
                 t.contiguous()
             }
         };
-        q.apply_op3(&prep(k)?, &prep(v)?, Attention { causal, scale: scale as f32, key_valid: None })
+        q.apply_op3(&prep(k)?, &prep(v)?, Attention::new(causal, scale, None))
     } else {
         attention_reference(q, k, v, causal, scale)
     }
@@ -759,7 +811,7 @@ pub fn attention_masked(
 ) -> Result<Tensor> {
     if fused(q) && fused(k) && fused(v) && key_valid.dtype() == DType::F32 {
         let mask = key_valid.flatten_all()?.to_vec1::<f32>()?;
-        let op = Attention { causal: false, scale: scale as f32, key_valid: Some(mask) };
+        let op = Attention::new(false, scale, Some(mask));
         q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
     } else {
         attention_masked_reference(q, k, v, key_valid, scale)
