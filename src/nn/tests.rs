@@ -60,6 +60,21 @@ fn layer_norm_matches_reference() {
 }
 
 #[test]
+fn layer_norm_statistics_in_row_blocks_are_the_serial_ones() {
+    // 8-row interleaved chains against one row at a time, bit for bit: 29 rows (a partial block),
+    // one of them all −0.0 (the sums fold from −0.0).
+    let d = 24;
+    let mut x: Vec<f32> = randn(&[29, d], 8).flatten_all().unwrap().to_vec1().unwrap();
+    x[5 * d..6 * d].fill(-0.0);
+    let mut blocked = vec![(0f32, 0f32); 29];
+    super::norm::ln_stats_into(&x, d, 1e-6, &mut blocked);
+    for (i, (xr, &(m, r))) in x.chunks(d).zip(&blocked).enumerate() {
+        let (m0, r0) = super::norm::ln_stats(xr, 1e-6);
+        assert_eq!((m.to_bits(), r.to_bits()), (m0.to_bits(), r0.to_bits()), "row {i}");
+    }
+}
+
+#[test]
 fn rope_matches_reference() {
     let x = randn(&[2, 6, 3, 8], 6);
     let ang = randn(&[6, 4], 7);
@@ -161,6 +176,28 @@ fn fast_exp_and_softmax_match_std() {
         for (a, b) in row.iter().zip(&want) {
             assert!((a - b).abs() < 1e-6, "softmax over {n}: {a} vs {b}");
         }
+    }
+    // Bit for bit the one-value-at-a-time formulation: 16 lanes of partial sums, then the tail in
+    // order (the vectorised tail must not move a trained model's last bits).
+    for n in [1usize, 9, 16, 25, 41, 47, 64] {
+        let row: Vec<f32> = (0..n).map(|i| (((i * 53) % 29) as f32 - 14.0) * 0.37).collect();
+        let mx = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let full = n / 16 * 16;
+        let mut e: Vec<f32> = row.iter().map(|&v| exp_cephes(v - mx)).collect();
+        let mut lanes = [0f32; 16];
+        for (i, &v) in e[..full].iter().enumerate() {
+            lanes[i % 16] += v;
+        }
+        let mut sum = lanes.iter().sum::<f32>();
+        for &v in &e[full..] {
+            sum += v;
+        }
+        let inv = 1.0 / sum;
+        e.iter_mut().for_each(|v| *v *= inv);
+        let mut got = row.clone();
+        softmax_inplace(&mut got);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&e), "softmax over {n}");
     }
 }
 
