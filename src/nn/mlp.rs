@@ -271,7 +271,7 @@ struct Gelu {
 /// f32 with the vectorised exp so that LLVM vectorises the loops over it (in f64 with the scalar
 /// exp it was a fifth of the ViT's step; f32 rounding adds a few 1e-8).
 #[inline(always)]
-fn erf(x: f32) -> f32 {
+pub(super) fn erf(x: f32) -> f32 {
     let z = x.abs();
     let t = 1.0 / (1.0 + 0.5 * z);
     let p = -1.265_512_2
@@ -290,10 +290,65 @@ fn erf(x: f32) -> f32 {
     }
 }
 
+/// [`erf`] of `L` values, step by step over the lanes (see [`exp_cephes_lanes`]): the same values.
+#[inline(always)]
+fn erf_lanes<const L: usize>(x: &[f32; L]) -> [f32; L] {
+    const C: [f32; 9] = [
+        -0.822_152_23,
+        1.488_515_87,
+        -1.135_203_98,
+        0.278_868_07,
+        -0.186_288_06,
+        0.096_784_18,
+        0.374_091_96,
+        1.000_023_7,
+        -1.265_512_2,
+    ];
+    let mut z = [0f32; L];
+    let mut t = [0f32; L];
+    for l in 0..L {
+        z[l] = x[l].abs();
+        t[l] = 1.0 / (1.0 + 0.5 * z[l]);
+    }
+    let mut p = [0.170_872_77f32; L];
+    for c in C {
+        for l in 0..L {
+            p[l] = c + t[l] * p[l];
+        }
+    }
+    for l in 0..L {
+        p[l] -= z[l] * z[l];
+    }
+    let ex = exp_cephes_lanes(&p);
+    let mut out = [0f32; L];
+    for l in 0..L {
+        let v = 1.0 - t[l] * ex[l];
+        out[l] = if x[l] >= 0.0 { v } else { -v };
+    }
+    out
+}
+
+/// Lanes per step of the GELU loops: four AVX2 vectors (two AVX-512).
+const GELU_LANES: usize = 32;
+
 simd_fn! {
     /// `o = gelu(x)`, exact (erf) form; `e = 1 + erf(x/√2)`.
     fn gelu_row(x: &[f32], o: &mut [f32], e: &mut [f32]) {
-        for ((o, e), &v) in o.iter_mut().zip(e.iter_mut()).zip(x) {
+        const L: usize = GELU_LANES;
+        let full = x.len().min(o.len()).min(e.len()) / L * L;
+        for c in (0..full).step_by(L) {
+            let xs: &[f32; L] = x[c..c + L].try_into().expect("L values");
+            let mut u = [0f32; L];
+            for l in 0..L {
+                u[l] = xs[l] * std::f32::consts::FRAC_1_SQRT_2;
+            }
+            let er = erf_lanes(&u);
+            for l in 0..L {
+                e[c + l] = 1.0 + er[l];
+                o[c + l] = 0.5 * xs[l] * e[c + l];
+            }
+        }
+        for ((o, e), &v) in o[full..].iter_mut().zip(e[full..].iter_mut()).zip(&x[full..]) {
             *e = 1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2);
             *o = 0.5 * v * *e;
         }
@@ -303,8 +358,21 @@ simd_fn! {
 simd_fn! {
     /// Backward of [`gelu_row`] for the output gradient `g`, from its `e`.
     fn gelu_bwd_row(x: &[f32], e: &[f32], g: &[f32], dx: &mut [f32]) {
+        const L: usize = GELU_LANES;
         let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
-        for (((d, &v), &e), &g) in dx.iter_mut().zip(x).zip(e).zip(g) {
+        let full = x.len().min(e.len()).min(g.len()).min(dx.len()) / L * L;
+        for c in (0..full).step_by(L) {
+            let mut w = [0f32; L];
+            for l in 0..L {
+                w[l] = -0.5 * x[c + l] * x[c + l];
+            }
+            let ex = exp_cephes_lanes(&w);
+            for l in 0..L {
+                let cdf = 0.5 * e[c + l];
+                dx[c + l] = g[c + l] * (cdf + x[c + l] * inv_sqrt_2pi * ex[l]);
+            }
+        }
+        for (((d, &v), &e), &g) in dx[full..].iter_mut().zip(&x[full..]).zip(&e[full..]).zip(&g[full..]) {
             let cdf = 0.5 * e;
             *d = g * (cdf + v * inv_sqrt_2pi * exp_cephes(-0.5 * v * v));
         }

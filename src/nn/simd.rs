@@ -21,6 +21,40 @@ pub(crate) fn exp_cephes(x: f32) -> f32 {
     y * f32::from_bits((e as u32) << 23)
 }
 
+/// [`exp_cephes`] of `L` values, each step over all lanes before the next: the same values, but
+/// `L / 8` independent vectors per step where a loop of single calls leaves one long dependency
+/// chain per vector for the out-of-order window to overlap.
+#[inline(always)]
+pub(crate) fn exp_cephes_lanes<const L: usize>(x: &[f32; L]) -> [f32; L] {
+    let mut x = *x;
+    let mut fx = [0f32; L];
+    for l in 0..L {
+        x[l] = x[l].clamp(-87.0, 88.0);
+        fx[l] = (x[l] * std::f32::consts::LOG2_E + 0.5).floor();
+    }
+    for l in 0..L {
+        x[l] = x[l] - fx[l] * 0.693_359_4 + fx[l] * 2.121_944_4e-4;
+    }
+    let mut y = [0f32; L];
+    for l in 0..L {
+        y[l] = 1.987_569_1e-4 * x[l] + 1.398_199_9e-3;
+    }
+    for c in [8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1] {
+        for l in 0..L {
+            y[l] = y[l] * x[l] + c;
+        }
+    }
+    let mut out = [0f32; L];
+    for l in 0..L {
+        let z = x[l] * x[l];
+        let v = y[l] * z + x[l] + 1.0;
+        // SAFETY: as in `exp_cephes`.
+        let e: i32 = unsafe { (fx[l] + 127.0).to_int_unchecked() };
+        out[l] = v * f32::from_bits((e as u32) << 23);
+    }
+    out
+}
+
 #[inline(always)]
 pub(crate) fn sigmoid_fast(x: f32) -> f32 {
     1.0 / (1.0 + exp_cephes(-x))

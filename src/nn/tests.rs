@@ -75,6 +75,29 @@ fn layer_norm_statistics_in_row_blocks_are_the_serial_ones() {
 }
 
 #[test]
+fn gelu_lanes_are_the_one_value_formulation() {
+    // 32-lane steps against one value at a time, bit for bit, over [−12, 12] and a ragged tail.
+    use super::mlp::{erf, gelu_bwd_row, gelu_row};
+    let x: Vec<f32> = (0..1000).map(|i| -12.0 + i as f32 * 0.024 + 1e-4 * (i % 7) as f32).collect();
+    let g: Vec<f32> = (0..1000).map(|i| ((i * 31) % 17) as f32 * 0.1 - 0.8).collect();
+    let (mut o, mut e, mut dx) = (vec![0f32; 1000], vec![0f32; 1000], vec![0f32; 1000]);
+    gelu_row(&x, &mut o, &mut e);
+    gelu_bwd_row(&x, &e, &g, &mut dx);
+    let c = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
+    for i in 0..x.len() {
+        let v = x[i];
+        let e0 = 1.0 + erf(v * std::f32::consts::FRAC_1_SQRT_2);
+        let o0 = 0.5 * v * e0;
+        let d0 = g[i] * (0.5 * e0 + v * c * exp_cephes(-0.5 * v * v));
+        assert_eq!(
+            (o[i].to_bits(), e[i].to_bits(), dx[i].to_bits()),
+            (o0.to_bits(), e0.to_bits(), d0.to_bits()),
+            "x = {v}"
+        );
+    }
+}
+
+#[test]
 fn rope_matches_reference() {
     let x = randn(&[2, 6, 3, 8], 6);
     let ang = randn(&[6, 4], 7);
