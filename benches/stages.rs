@@ -14,7 +14,7 @@
 //! cargo bench --bench stages [-- --reps N] [--breakdown] [--only stage0|stage1|stage2|decoder|vit|targets --steps N]
 //!
 //! `--breakdown` also times each component in isolation at Stage 0/1's shapes (forward and
-//! forward + backward, process CPU time) and what one bias gradient costs; `--only` loops one
+//! forward + backward, process CPU time); `--only` loops one
 //! stage's step, or one component's forward + backward (`vit`, `targets`), for `perf record`
 //! (`scripts/perf_stages.py` buckets the samples). BENCHMARKS.md "Training-pipeline profile".
 use std::collections::BTreeMap;
@@ -651,20 +651,6 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
     };
     rows.insert("l. lm head + log_softmax + gather + per-kind means", ce(&sft_ce)?);
     rows.insert("m. lm head + one fused CE over all positions (latent)", ce(&fused_ce)?);
-    // What a bias's gradient costs: candle's backward of a broadcast over the target windows'
-    // agent-frame rows (R × d_lwm) sums over the leading dims on its strided path.
-    let r = twb.len() * n * lcdrive::lwm::features::WINDOW;
-    let gr = Tensor::randn(0f32, 1.0, (r, lwm.cfg.d_lwm), dev)?;
-    let ones = Tensor::ones((1, r), candle_core::DType::F32, dev)?;
-    let t_sum = secs(reps, || Ok(gr.sum_keepdim(0).map(|_| ())?))?;
-    // The same gradient shaped (windows, agents, frames, d) as the encoder holds it: a bias's
-    // broadcast is summed over three leading dims (one divmod per dim and element).
-    let gr4 = gr.reshape((twb.len(), n, lcdrive::lwm::features::WINDOW, lwm.cfg.d_lwm))?;
-    let t_sum4 = secs(reps, || Ok(gr4.sum_keepdim(&[0usize, 1, 2][..]).map(|_| ())?))?;
-    let t_mm = secs(reps, || Ok(ones.matmul(&gr).map(|_| ())?))?;
-    rows.insert("n. one bias gradient, candle sum_keepdim(0) on (R, d)", (t_sum, t_sum));
-    rows.insert("o. same on (windows, agents, frames, d), dims 0-2", (t_sum4, t_sum4));
-    rows.insert("p. one bias gradient as ones(1, R)·G", (t_mm, t_mm));
 
     println!(
         "\ncomponents in isolation, Stage 0/1 shapes (batch {b}; {} target windows), median of {reps}:",
@@ -674,7 +660,6 @@ fn breakdown(bench: &Bench, reps: usize, s0: &StepTimes, s1: &StepTimes) -> Resu
     for (k, (f, fb)) in &rows {
         println!("{k:<52} {:>10.1} ms {:>10.1} ms", f * 1e3, fb * 1e3);
     }
-    println!("(n–p: a (R = {r}, {}) gradient, R = target windows × agents × frames)", lwm.cfg.d_lwm);
     println!(
         "full steps for reference (CPU): stage 0 {:.1} ms, stage 1 {:.1} ms",
         s0.cpu * 1e3,
