@@ -128,7 +128,7 @@ pub(super) fn ln_stats(xr: &[f32], eps: f32) -> (f32, f32) {
 
 /// [`ln_stats`] of `R` rows at once: each row's sums stay serial and in order (the same values),
 /// but `R` independent chains keep the adder busy — one row's serial sum waits on each add's
-/// latency, which made LayerNorm's forward a sixth of the ViT's.
+/// latency (LayerNorm's forward was 6 % of a ViT training step's samples).
 fn ln_stats_rows<const R: usize>(x: &[f32], d: usize, eps: f32, out: &mut [(f32, f32)]) {
     // `Sum for f32` folds from −0.0.
     let mut s = [-0.0f32; R];

@@ -111,8 +111,7 @@ simd_fn! {
         let rem = chunks.into_remainder();
         if !rem.is_empty() {
             // The tail's exps as one padded chunk (vectorised; each value as computed alone), then
-            // summed in order as before. Short rows (attention over 41 image tokens) spent half
-            // their time here.
+            // summed in order as before: a row of 41 image tokens had 9 scalar exps.
             let mut t = [mx; L];
             t[..rem.len()].copy_from_slice(rem);
             for v in t.iter_mut() {
