@@ -289,7 +289,8 @@ fn attention_bwd(
                         let nk = g.keys_for_block(i0 + rows);
                         let qi = qb.add(i0 * hq * d);
                         let goi = gob.add(i0 * hq * d);
-                        // The probabilities as the forward kept them, else recomputed as it did.
+                        // The probabilities as the forward kept them, else recomputed (with the
+                        // plain product: a masked forward used the batch-invariant one).
                         let pp: *const f32 = match kept {
                             Some(kp0) => kp0.0.add(p_offset(&g, bi, h, i0)),
                             None => {
