@@ -78,8 +78,9 @@ pub fn keep_freed_memory() {
 /// else one per core). A parallel loop entered from a pool worker runs on that worker and its
 /// pool; entered from the main thread, each one hands its work to the pool and sleeps until the
 /// pool wakes it — with one thread (the main job's processes) a round trip per call, which cost
-/// ≈ 25 % of a ViT forward. The values are the same either way. Call once around a command's
-/// work (the CLI and benches do).
+/// ≈ 25 % of a ViT forward on an otherwise idle VM (waking a sleeping vCPU; with both cores
+/// busy far less). The values are the same either way. Call once around a command's work (the
+/// CLI and benches do).
 pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     // The main thread's 8 MiB: candle's backward walks the graph recursively.
     match rayon::ThreadPoolBuilder::new().stack_size(8 << 20).build() {
