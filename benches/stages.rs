@@ -11,12 +11,14 @@
 //! (cost does not depend on the values). Weights do not matter either: every layout has a fixed
 //! token count.
 //!
-//! cargo bench --bench stages [-- --reps N] [--breakdown] [--only stage0|stage1|stage2|decoder|vit|targets --steps N]
+//! cargo bench --bench stages [-- --reps N] [--breakdown] [--busy] [--only stage0|stage1|stage2|decoder|vit|targets --steps N]
 //!
 //! `--breakdown` also times each component in isolation at Stage 0/1's shapes (forward and
 //! forward + backward, process CPU time); `--only` loops one
 //! stage's step, or one component's forward + backward (`vit`, `targets`), for `perf record`
 //! (`scripts/perf_stages.py` buckets the samples). BENCHMARKS.md "Training-pipeline profile".
+//! `--busy` keeps the other core busy while it measures, as the main job does (two training
+//! processes side by side): a child process loops Stage-0 steps until the bench ends.
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -357,8 +359,52 @@ fn main() -> Result<()> {
     lcdrive::nn::on_pool(bench_main)
 }
 
+/// A second process looping Stage-0 steps (this bench's `--only stage0`), killed when dropped.
+struct BusyCore(std::process::Child);
+
+impl BusyCore {
+    /// Start it and wait until its loop runs (its setup line is printed just before).
+    fn start() -> Result<Self> {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(std::env::current_exe()?)
+            .args(["--bench", "--only", "stage0", "--steps", "1000000000"])
+            .env("RAYON_NUM_THREADS", "1")
+            .stdout(std::process::Stdio::piped())
+            .spawn()?;
+        let out = child.stdout.take().expect("piped stdout");
+        let mut lines = std::io::BufReader::new(out).lines();
+        loop {
+            match lines.next() {
+                Some(l) => {
+                    if l?.starts_with("layouts:") {
+                        break;
+                    }
+                }
+                None => anyhow::bail!("--busy: the Stage-0 loop exited before it started"),
+            }
+        }
+        // Keep draining its stdout on a thread so the child never blocks on a full pipe.
+        std::thread::spawn(move || lines.for_each(drop));
+        Ok(Self(child))
+    }
+}
+
+impl Drop for BusyCore {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn bench_main() -> Result<()> {
     let reps: usize = arg("--reps").unwrap_or(9);
+    let _busy = if std::env::args().any(|a| a == "--busy") {
+        let b = BusyCore::start()?;
+        println!("--busy: a Stage-0 training loop runs in process {} beside this one", b.0.id());
+        Some(b)
+    } else {
+        None
+    };
     let bench = Bench::new()?;
     let cfg = &bench.cfg;
     let b01 = cfg.train.stage0.batch;
@@ -439,10 +485,31 @@ fn bench_main() -> Result<()> {
         return Ok(());
     }
 
-    let p0 = {
+    let breakdown_too = std::env::args().any(|a| a == "--breakdown");
+    let (p0, vit0) = {
         let (mut obj, mut opt, mut bs, mut rng) = bench.sft_stepper(Variant::Lwm0);
         let mut d = DecoderOnly::new(&bench.model, b01, &l0, &bench.dev)?;
-        timed_pair(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng), || d.step())?
+        let p0 = timed_pair(reps, || runner_step(&mut obj, &mut opt, &mut bs, &mut rng), || d.step())?;
+        // The ViT's forward + backward against the same decoder-only step, paired as well, so
+        // that what a frozen ViT run once per clip would leave of Stage 0 is measured at one
+        // moment (the shared VM drifts; a difference of medians from two minutes apart does not).
+        let vit0 = if breakdown_too {
+            let clips: Vec<&Clip> = bench.clips[..b01].iter().collect();
+            let images = image_batch(&clips, &bench.dev)?;
+            let vit_step = || -> Result<StepTimes> {
+                let (c0, t0) = (cpu_seconds(), Instant::now());
+                component_step(&|| Ok(bench.model.vla.embed_images(&images)?))?;
+                Ok(StepTimes {
+                    loss: t0.elapsed().as_secs_f64(),
+                    cpu: cpu_seconds() - c0,
+                    ..Default::default()
+                })
+            };
+            Some(timed_pair(reps, vit_step, || d.step())?)
+        } else {
+            None
+        };
+        (p0, vit0)
     };
     let p1 = {
         let (mut obj, mut opt, mut bs, mut rng) = bench.sft_stepper(Variant::Latent);
@@ -486,7 +553,16 @@ fn bench_main() -> Result<()> {
         s2.total() / s2.cpu
     );
 
-    if std::env::args().any(|a| a == "--breakdown") {
+    if let Some(v) = &vit0 {
+        // Not the recipe (the ViT trains from scratch in Stage 0); an upper bound on the saving,
+        // since the adapter, timed with the ViT here, would still run.
+        println!(
+            "  stage 0 less the ViT + adapter's fwd + bwd (paired: {:.2}× the decoder-only step), as if the ViT were frozen and run once per clip: {:.2}×",
+            v.ratio,
+            p0.ratio - v.ratio
+        );
+    }
+    if breakdown_too {
         breakdown(&bench, reps, &s0, &s1)?;
     }
     Ok(())
