@@ -555,7 +555,7 @@ fn bench_main() -> Result<()> {
 
     if let Some(v) = &vit0 {
         // Not the recipe (the ViT trains from scratch in Stage 0); an upper bound on the saving,
-        // since the adapter, timed with the ViT here, would still run.
+        // since the adapter and the random-weighted loss are timed with the ViT here.
         println!(
             "  stage 0 less the ViT + adapter's fwd + bwd (paired: {:.2}× the decoder-only step), as if the ViT were frozen and run once per clip: {:.2}×",
             v.ratio,
