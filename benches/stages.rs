@@ -389,6 +389,18 @@ impl BusyCore {
     }
 }
 
+impl BusyCore {
+    /// Fails if the loop ended before the measurements did: they were then not taken busy.
+    fn ensure_running(&mut self) -> Result<()> {
+        match self.0.try_wait()? {
+            None => Ok(()),
+            Some(st) => anyhow::bail!(
+                "--busy: the Stage-0 loop beside this one exited ({st}) during the measurements"
+            ),
+        }
+    }
+}
+
 impl Drop for BusyCore {
     fn drop(&mut self) {
         let _ = self.0.kill();
@@ -398,7 +410,7 @@ impl Drop for BusyCore {
 
 fn bench_main() -> Result<()> {
     let reps: usize = arg("--reps").unwrap_or(9);
-    let _busy = if std::env::args().any(|a| a == "--busy") {
+    let mut busy = if std::env::args().any(|a| a == "--busy") {
         let b = BusyCore::start()?;
         println!("--busy: a Stage-0 training loop runs in process {} beside this one", b.0.id());
         Some(b)
@@ -482,7 +494,7 @@ fn bench_main() -> Result<()> {
             o => anyhow::bail!("--only {o}: stage0 | stage1 | stage2 | decoder | vit | targets"),
         }
         println!("--only {only}: {steps} steps in {:.2} s", t.elapsed().as_secs_f64());
-        return Ok(());
+        return busy.as_mut().map_or(Ok(()), BusyCore::ensure_running);
     }
 
     let breakdown_too = std::env::args().any(|a| a == "--breakdown");
@@ -565,7 +577,7 @@ fn bench_main() -> Result<()> {
     if breakdown_too {
         breakdown(&bench, reps, &s0, &s1)?;
     }
-    Ok(())
+    busy.as_mut().map_or(Ok(()), BusyCore::ensure_running)
 }
 
 /// The Stage-1 action-conditioned target requests of the first `b` clips: one per (clip, branch
