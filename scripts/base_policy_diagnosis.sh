@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The README's "Base policy" diagnosis table: Stage 0 `none` and the privileged ego planner under
-# each change, training seeds 0 1 2 on one benchmark (seed 0's), every row evaluated on all 240 val
-# clips at the paper's protocol (T 0.6 / top-p 0.98, 6 samples) and greedily. Two processes side
-# by side, one thread each; ≈ 40 min on 2 cores (AVX-512). Results: OUT/results.tsv.
+# The "Base policy" diagnosis table (docs/base-policy.md): Stage 0 `none` and the privileged ego
+# planner under each change, training seeds 0 1 2 on one benchmark (seed 0's), every row evaluated
+# on all 240 val clips at the paper's protocol (T 0.6 / top-p 0.98, 6 samples) and greedily. Two
+# processes side by side, one thread each; ≈ 40 min on 2 cores (AVX-512). Results: OUT/results.tsv.
 #
 #   scripts/base_policy_diagnosis.sh [OUT]        (default runs/diagnosis; needs target/release/lcdrive)
 #

@@ -48,7 +48,7 @@ pub enum PlannerKind {
     ConstantVelocity,
     /// A trained run (needs `--run`).
     Model,
-    /// Trajectories another program wrote (needs `--predictions`, a safetensors file; README).
+    /// Trajectories another program wrote (needs `--predictions`, a safetensors file; docs/evaluation.md).
     File,
 }
 

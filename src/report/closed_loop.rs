@@ -391,7 +391,7 @@ pub fn markdown(rows: &[Driven], root: &Path) -> String {
          v1)** = NC · DAC · (5·EP + 5·TTC + 2·C) / 12 and **EPDMS (NAVSIM v2)** = NC · DAC · DDC · TLC · (5·EP + \
          5·TTC + 2·LK + 2·HC + 2·EC) / 16 with the human filter (a penalty the expert incurs on the same clip is \
          not counted; \"Filtered\": % of clips where that happened); the sub-scores are unfiltered means, rates \
-         in % of clips, EP against the better of the driver and the expert (README \"Closed loop\"); the last \
+         in % of clips, EP against the better of the driver and the expert (docs/closed-loop.md); the last \
          columns are the mean distance to the expert's closed-loop positions and the open-loop ADE.\n\n",
         first.split,
         e.horizon_s,
