@@ -1,7 +1,8 @@
-//! Docs that cannot rot: every `lcdrive …` command line in README.md and docs/*.md (fenced code
-//! blocks and inline code; `cargo run --release -- …` and `target/release/lcdrive …` count too)
-//! must parse with the real command-line definition, every `--config` it names must exist, and
-//! every relative link and image must resolve, anchors into Markdown files included.
+//! Docs that cannot rot: every `lcdrive …` command line in README.md, BENCHMARKS.md and
+//! docs/*.md (fenced code blocks and inline code; `cargo run --release -- …` and
+//! `target/release/lcdrive …` count too) must parse with the real command-line definition, every
+//! `--config` it names must exist, and every relative link and image must resolve, anchors into
+//! Markdown files included.
 //!
 //! A command in a code block must be complete (clap parses it without error). Inline code often
 //! names a command and only the flags the sentence is about, so there a missing required argument
@@ -17,9 +18,10 @@ fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// README.md and every Markdown file directly in docs/.
+/// README.md, BENCHMARKS.md (its commands say how each figure was made) and every Markdown file
+/// directly in docs/.
 fn doc_files() -> Vec<PathBuf> {
-    let mut files = vec![root().join("README.md")];
+    let mut files = vec![root().join("README.md"), root().join("BENCHMARKS.md")];
     let mut docs: Vec<PathBuf> = std::fs::read_dir(root().join("docs"))
         .unwrap()
         .map(|e| e.unwrap().path())
