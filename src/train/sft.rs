@@ -330,15 +330,7 @@ impl<'a> Objective for Sft<'a> {
     fn loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
         let (clips, codes, bank) = self.rows(self.train, &self.train_codes, batch);
         let p = if self.token_noise > 0.0 {
-            let k = self.codebook.k() as u32;
-            let noisy: Vec<Vec<u32>> = codes
-                .iter()
-                .map(|c| {
-                    c.iter()
-                        .map(|&x| if rng.random_bool(self.token_noise) { rng.random_range(0..k) } else { x })
-                        .collect()
-                })
-                .collect();
+            let noisy = noisy_codes(&codes, self.token_noise, self.codebook.k(), rng);
             let fed: Vec<&Vec<u32>> = noisy.iter().collect();
             self.parts_fed(&clips, &codes, &fed, &bank)?
         } else {
@@ -403,6 +395,19 @@ pub struct TextSft<'a> {
     pub tokenizer: &'a crate::text::tokenizer::TextTokenizer,
     /// [/TXT] is forced after this many text tokens (`text.max_len`).
     pub max_len: usize,
+    /// As [`Sft`]'s, so every row trains its action tokens the same way.
+    pub token_noise: f64,
+}
+
+/// Each code replaced by a uniformly drawn one with probability `p` (the fed inputs of
+/// `train.token_noise`; the targets stay the ground truth).
+fn noisy_codes(codes: &[&Vec<u32>], p: f64, k: usize, rng: &mut Rng) -> Vec<Vec<u32>> {
+    codes
+        .iter()
+        .map(|c| {
+            c.iter().map(|&x| if rng.random_bool(p) { rng.random_range(0..k as u32) } else { x }).collect()
+        })
+        .collect()
 }
 
 struct TextParts {
@@ -436,10 +441,12 @@ impl TextSft<'_> {
         )
     }
 
+    /// `fed`: the action tokens given as inputs (the targets `codes`, or a noisy copy).
     fn parts(
         &self,
         clips: &[&Clip],
         codes: &[&Vec<u32>],
+        fed: &[&Vec<u32>],
         text: &[&crate::text::TextRow],
     ) -> Result<TextParts> {
         use crate::text::teacher::{target_logp, teacher_forward, TextSeq};
@@ -447,7 +454,7 @@ impl TextSft<'_> {
         let images = self.vla.vision_batch(clips)?;
         let ego = ego_batch(clips, &self.vla.spec.vla, dev)?;
         let rows: Vec<TextSeq> =
-            text.iter().zip(codes).map(|(t, c)| TextSeq { text: &t.ids, ended: t.ended, codes: c }).collect();
+            text.iter().zip(fed).map(|(t, c)| TextSeq { text: &t.ids, ended: t.ended, codes: c }).collect();
         let f = teacher_forward(self.vla, &self.vla.embed_prefix(&images, &ego)?, &rows)?;
         let code_refs: Vec<&[u32]> = codes.iter().map(|c| c.as_slice()).collect();
         let lp = target_logp(self.vla, &f, &code_refs, 1.0)?;
@@ -474,11 +481,14 @@ impl TextSft<'_> {
 }
 
 impl Objective for TextSft<'_> {
-    fn loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
+    fn loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<(Tensor, BTreeMap<String, f64>)> {
         let clips: Vec<&Clip> = batch.iter().map(|&i| &self.train[i]).collect();
         let codes: Vec<&Vec<u32>> = batch.iter().map(|&i| &self.train_codes[i]).collect();
         let text: Vec<&crate::text::TextRow> = batch.iter().map(|&i| &self.train_text[i]).collect();
-        let p = self.parts(&clips, &codes, &text)?;
+        let noisy =
+            (self.token_noise > 0.0).then(|| noisy_codes(&codes, self.token_noise, self.codebook.k(), rng));
+        let fed: Vec<&Vec<u32>> = noisy.as_ref().map_or_else(|| codes.clone(), |n| n.iter().collect());
+        let p = self.parts(&clips, &codes, &fed, &text)?;
         Ok((p.loss, p.metrics))
     }
 
@@ -491,7 +501,7 @@ impl Objective for TextSft<'_> {
             let clips: Vec<&Clip> = idx.iter().map(|&i| &self.val[i]).collect();
             let codes: Vec<&Vec<u32>> = idx.iter().map(|&i| &self.val_codes[i]).collect();
             let text: Vec<&crate::text::TextRow> = idx.iter().map(|&i| &self.val_text[i]).collect();
-            let p = self.parts(&clips, &codes, &text)?;
+            let p = self.parts(&clips, &codes, &codes, &text)?;
             *sums.entry("loss".into()).or_default() += p.loss.to_scalar::<f32>()? as f64;
             for (k, v) in p.metrics {
                 *sums.entry(k).or_default() += v;
@@ -510,5 +520,24 @@ impl Objective for TextSft<'_> {
         let mean_text =
             self.train_text.iter().map(|t| t.ids.len()).sum::<usize>() / self.train_text.len().max(1);
         crate::text::teacher::layout(self.vla, mean_text).len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::noisy_codes;
+
+    #[test]
+    fn token_noise_replaces_inputs_at_its_rate_and_stays_in_the_vocabulary() {
+        let codes: Vec<Vec<u32>> = (0..50).map(|i| (0..64).map(|j| (i * 64 + j) % 256).collect()).collect();
+        let refs: Vec<&Vec<u32>> = codes.iter().collect();
+        let draw = |p, seed| noisy_codes(&refs, p, 256, &mut crate::rng::rng_for(seed, "noise-test", 0));
+        assert_eq!(draw(0.0, 1), codes);
+        let noisy = draw(0.5, 1);
+        assert_eq!(noisy, draw(0.5, 1), "same seed, same inputs");
+        let changed = noisy.iter().flatten().zip(codes.iter().flatten()).filter(|(a, b)| a != b).count();
+        // p · (1 − 1/k) of 3 200 tokens ≈ 1 594; 6 standard deviations either side.
+        assert!((1420..1770).contains(&changed), "{changed} of 3200 changed");
+        assert!(noisy.iter().flatten().all(|&c| c < 256));
     }
 }

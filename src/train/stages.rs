@@ -196,6 +196,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
                 codebook: &cb,
                 tokenizer: tok,
                 max_len: cfg.text.max_len,
+                token_noise: cfg.train.token_noise,
             })
         }
         None => {
