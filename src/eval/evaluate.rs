@@ -38,6 +38,10 @@ pub struct ClipMetrics {
     pub samples: usize,
     pub ade: f64,
     pub min_ade: f64,
+    /// ADE of the samples' pose-wise mean trajectory: what the policy's spread costs `ade` (the
+    /// mean of the samples' ADEs, the paper's protocol) shows as their difference.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mean_plan_ade: Option<f64>,
     pub fde: f64,
     pub corner_dist: f64,
     /// Fractions of samples in [0, 1]; `null` without a map.
@@ -98,6 +102,7 @@ impl ClipMetrics {
             samples: s.len(),
             ade: mean(&|m| m.ade),
             min_ade: s.iter().map(|m| m.ade).fold(f64::INFINITY, f64::min),
+            mean_plan_ade: None,
             fde: mean(&|m| m.fde),
             corner_dist: mean(&|m| m.corner_dist),
             offroad_2_5: has_map.then(|| frac(&|m| m.offroad_within(WINDOW_2_5))),
@@ -119,6 +124,9 @@ pub struct Summary {
     pub clips: usize,
     pub ade: f64,
     pub min_ade: f64,
+    /// Mean of the clips' `mean_plan_ade`; `null` when a clip lacks it (older eval.json files).
+    #[serde(default)]
+    pub mean_plan_ade: Option<f64>,
     pub fde: f64,
     pub corner_dist: f64,
     /// `null` when no clip has a map.
@@ -146,6 +154,12 @@ impl Summary {
             clips: rows.len(),
             ade: mean(&|r| r.ade),
             min_ade: mean(&|r| r.min_ade),
+            mean_plan_ade: rows
+                .iter()
+                .map(|r| r.mean_plan_ade)
+                .sum::<Option<f64>>()
+                .filter(|_| !rows.is_empty())
+                .map(|t| t / n),
             fde: mean(&|r| r.fde),
             corner_dist: mean(&|r| r.corner_dist),
             offroad_2_5: off(&|r| r.offroad_2_5),
@@ -326,7 +340,7 @@ pub fn evaluate_at(
         for (p, c) in plans.iter().zip(chunk) {
             check_plan(p, cfg.samples, &name, c)?;
         }
-        type Scored = (bool, Vec<SampleMetrics>, Option<Reasoning>);
+        type Scored = (bool, Vec<SampleMetrics>, Option<Reasoning>, f64);
         let scored: Vec<Result<Scored>> = chunk
             .par_iter()
             .zip(plans.par_iter())
@@ -334,12 +348,13 @@ pub fn evaluate_at(
                 let t = ClipTruth::new(c, &metrics_box(c));
                 let s = p.trajectories.iter().map(|tr| t.sample(tr)).collect();
                 let r = clip_reasoning(p, &t.gt).with_context(|| format!("planner {name}, clip {}", c.id))?;
-                Ok((t.has_map(), s, r))
+                Ok((t.has_map(), s, r, crate::geometry::ade(&mean_trajectory(&p.trajectories), &t.gt)))
             })
             .collect();
         for (((c, p), &i), sc) in chunk.iter().zip(plans).zip(idx).zip(scored) {
-            let (has_map, s, r) = sc?;
+            let (has_map, s, r, mean_plan_ade) = sc?;
             let mut row = ClipMetrics::from_samples(c, has_map, &s);
+            row.mean_plan_ade = Some(mean_plan_ade);
             row.ego_box_differs = !c.ego_dims.same_as(ego);
             if let Some(e) = export.as_deref_mut() {
                 e.push(c, &p, &s, &metrics_box(c));
@@ -354,6 +369,24 @@ pub fn evaluate_at(
     pb.finish_and_clear();
     let ego_box = EgoBoxUse { rule: cfg.ego_box, config: *ego, clips_differing: 0 };
     Evaluation::from_rows(name, cfg.samples, seed, ego_box, cfg.interactive_threshold_m, rows)
+}
+
+/// The pose-wise mean of trajectories of equal length (positions averaged; yaw from the mean
+/// heading vector).
+pub fn mean_trajectory(ts: &[Vec<crate::geometry::Pose2>]) -> Vec<crate::geometry::Pose2> {
+    let n = ts.len().max(1) as f64;
+    (0..ts.first().map_or(0, |t| t.len()))
+        .map(|i| {
+            let (mut x, mut y, mut c, mut s) = (0.0, 0.0, 0.0, 0.0);
+            for t in ts {
+                x += t[i].x;
+                y += t[i].y;
+                c += t[i].yaw.cos();
+                s += t[i].yaw.sin();
+            }
+            crate::geometry::Pose2 { x: x / n, y: y / n, yaw: s.atan2(c) }
+        })
+        .collect()
 }
 
 /// The App.-B analysis of a plan with proposals (mean over its samples).
@@ -690,6 +723,37 @@ mod tests {
                 .collect();
             Ok(Plan { trajectories, ..Default::default() })
         }
+    }
+
+    /// Half the samples 2 m left of the expert, half 2 m right.
+    struct Spread;
+    impl Planner for Spread {
+        fn name(&self) -> String {
+            "spread".into()
+        }
+        fn plan(&self, clip: &Clip, samples: usize, _rng: &mut Rng) -> Result<Plan> {
+            let gt = clip.future_poses();
+            let side = |s: usize| if s % 2 == 0 { 2.0 } else { -2.0 };
+            let trajectories = (0..samples)
+                .map(|s| gt.iter().map(|p| Pose2::new(p.x, p.y + side(s), p.yaw)).collect())
+                .collect();
+            Ok(Plan { trajectories, ..Default::default() })
+        }
+    }
+
+    #[test]
+    fn the_samples_mean_plan_is_scored_beside_the_samples() {
+        let cfg = EvalConfig { samples: 6, batch_size: 3, ..Default::default() };
+        let e = evaluate(&clips(), &Spread, &EgoBox::default(), &cfg, 0, None).unwrap();
+        // Every sample is 2 m off; their mean is the expert's trajectory.
+        assert!((e.overall.ade - 2.0).abs() < 1e-9, "{:?}", e.overall);
+        assert!(e.overall.mean_plan_ade.unwrap() < 1e-9, "{:?}", e.overall);
+        assert!(e.clips.iter().all(|c| c.mean_plan_ade.unwrap() < 1e-9));
+        // A row written before the field existed reads as unknown, not as 0.
+        let mut j = serde_json::to_value(&e.clips[0]).unwrap();
+        j.as_object_mut().unwrap().remove("mean_plan_ade");
+        let old: ClipMetrics = serde_json::from_value(j).unwrap();
+        assert_eq!(Summary::of([&old]).mean_plan_ade, None);
     }
 
     /// Foreign data recorded by a 5 × 2 m car passing a parked car 0.1 m away: scored with the

@@ -167,6 +167,7 @@ mod tests {
                 samples: 1,
                 ade: v,
                 min_ade: v,
+                mean_plan_ade: Some(v),
                 fde: v,
                 corner_dist: v,
                 offroad_2_5: None,

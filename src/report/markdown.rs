@@ -23,7 +23,7 @@ fn cell(s: Option<Stat>, bold: bool) -> String {
 
 type Metric = (&'static str, fn(&Summary) -> Option<f64>);
 
-const METRICS: [Metric; 8] = [
+const METRICS: [Metric; 9] = [
     ("ADE ↓", |s| Some(s.ade)),
     ("OffRoad₂.₅ ↓", |s| s.offroad_2_5),
     ("OffRoad₅.₀ ↓", |s| s.offroad_5_0),
@@ -31,6 +31,7 @@ const METRICS: [Metric; 8] = [
     ("Coll₅.₀ ↓", |s| Some(s.coll_5_0)),
     ("Corner Dist. ↓", |s| Some(s.corner_dist)),
     ("minADE ↓", |s| Some(s.min_ade)),
+    ("ADE of the samples' mean ↓", |s| s.mean_plan_ade),
     ("FDE ↓", |s| Some(s.fde)),
 ];
 
