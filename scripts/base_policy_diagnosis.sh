@@ -2,7 +2,7 @@
 # The "Base policy" diagnosis table (docs/base-policy.md): Stage 0 `none` and the privileged ego
 # planner under each change, training seeds 0 1 2 on one benchmark (seed 0's), every row evaluated
 # on all 240 val clips at the paper's protocol (T 0.6 / top-p 0.98, 6 samples) and greedily. Two
-# processes side by side, one thread each; ≈ 40 min on 2 cores (AVX-512). Results: OUT/results.tsv.
+# processes side by side, one thread each; ≈ 2 h on 2 cores (AVX-512). Results: OUT/results.tsv.
 #
 #   scripts/base_policy_diagnosis.sh [OUT]        (default runs/diagnosis; needs target/release/lcdrive)
 #
@@ -37,11 +37,13 @@ row() { # NAME SEED SETS... : Stage 0 none, then both evaluations; one line in r
     "$B" eval --config "$OUT/demo.toml" "${sets[@]}" --set sampling.temperature=0 --set eval.samples=1 --seed "$seed" \
         --data "$OUT/data" --split val --planner model --run "$run" --out "$OUT/e/$name-s$seed-greedy" --latency 0 \
         > "$log.evalg.log" 2>&1
-    local a g r
+    local a g r m
     a=$(grep -m1 '^| none' "$log.eval.log" | awk -F'|' '{print $3}')
     g=$(grep -m1 '^| none' "$log.evalg.log" | awk -F'|' '{print $3}')
     r=$(tail -n 1 "$run/metrics.jsonl" | grep -o '"val_reg_ade":[0-9.]*' | cut -d: -f2 || true)
-    echo -e "$name\ts$seed\tT0.6=$a\tgreedy=$g\treg=${r:-}\t$*" >> "$OUT/results.tsv"
+    # The ADE of the samples' pose-wise mean (the first occurrence is the overall summary's).
+    m=$(grep -o '"mean_plan_ade": *[0-9.]*' "$OUT/e/$name-s$seed/eval.json" | head -n 1 | grep -o "[0-9.]*$" || true)
+    echo -e "$name\ts$seed\tT0.6=$a\tmean-of-samples=${m:-}\tgreedy=$g\treg=${r:-}\t$*" >> "$OUT/results.tsv"
 }
 privileged() { # NAME SEED SETS...
     local name=$1 seed=$2; shift 2
@@ -57,6 +59,7 @@ privileged() { # NAME SEED SETS...
 }
 F=(vit.trainable=false)
 L=(train.stage0.steps=4000)
+R=(vit.trainable=false vla.route_command=true train.token_noise=0.15)
 jobs=()
 for s in 0 1 2; do
     jobs+=("row scratch-750 $s")
@@ -67,7 +70,12 @@ for s in 0 1 2; do
     jobs+=("row regression-only-4000 $s ${F[*]} ${L[*]} vla.regression_weight=1 vla.regression_only=true")
     jobs+=("privileged ego-mlp-4000 $s ${L[*]}")
     jobs+=("privileged ego-mlp-4000-command $s ${L[*]} privileged.route_command=true")
+    jobs+=("row recipe-4000 $s ${R[*]} ${L[*]}")
+    jobs+=("row recipe-8000 $s ${R[*]} train.stage0.steps=8000")
+    jobs+=("privileged ego-mlp-8000-command $s train.stage0.steps=8000 privileged.route_command=true")
 done
+jobs+=("row recipe-4000-token-noise-0.3 0 ${R[*]} ${L[*]} train.token_noise=0.3")
+jobs+=("row recipe-4000-token-noise-0.5 0 ${R[*]} ${L[*]} train.token_noise=0.5")
 jobs+=("row scratch-4000 0 ${L[*]}")
 jobs+=("row frozen-8000 0 ${F[*]} train.stage0.steps=8000")
 jobs+=("row frozen-4000-batch32 0 ${F[*]} ${L[*]} train.stage0.batch=32")
