@@ -10,6 +10,7 @@ use crate::config::{Config, DeviceSpec, LwmSource};
 use crate::data::Split;
 use crate::eval::closed_loop::SimPlanner;
 use crate::eval::evaluate::{EvalPlanner, ShardSpec};
+use crate::eval::model::Ablation;
 use crate::eval::planner::PlannerKind;
 use crate::lock::DirLock;
 use crate::model::privileged::PrivilegedInputs;
@@ -107,6 +108,10 @@ pub enum Command {
         /// Evaluate only the first N clips of the split.
         #[arg(long)]
         limit: Option<usize>,
+        /// A usage ablation of a latent run (`--planner model`): what the final action reads
+        /// instead of its own reasoning (docs/reasoning.md).
+        #[arg(long, value_enum)]
+        ablate: Option<Ablation>,
     },
     /// Closed-loop evaluation in the synthetic world: the planner drives from each val clip's
     /// rebuilt t0 state, replanning on what it sees, the agents react; NAVSIM-style scores.
@@ -601,7 +606,11 @@ pub fn run(cli: Cli) -> Result<()> {
             out,
             export,
             limit,
+            ablate,
         } => {
+            if ablate.is_some() && planner != PlannerKind::Model {
+                bail!("--ablate is for --planner model (got --planner {})", planner.name());
+            }
             let sets = cfg.sets.clone();
             let cfg = cfg.load()?;
             let args = crate::eval::evaluate::EvalArgs {
@@ -620,6 +629,7 @@ pub fn run(cli: Cli) -> Result<()> {
                 out: &out,
                 export: export.as_deref(),
                 limit,
+                ablate,
             };
             let model = match args.planner {
                 EvalPlanner::Model { run, .. } => Ok(run),

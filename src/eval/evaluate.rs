@@ -530,6 +530,8 @@ pub struct EvalArgs<'a> {
     pub out: &'a Path,
     pub export: Option<&'a Path>,
     pub limit: Option<usize>,
+    /// A usage ablation of a latent model row (`--ablate`).
+    pub ablate: Option<super::model::Ablation>,
 }
 
 impl<'a> EvalArgs<'a> {
@@ -546,6 +548,7 @@ impl<'a> EvalArgs<'a> {
             out,
             export: None,
             limit: None,
+            ablate: None,
         }
     }
 }
@@ -567,13 +570,21 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     match a.planner {
         // A privileged run reads the ground truth itself: no LWM source applies.
         EvalPlanner::Model { run, lwm } if crate::run::privileged::is_privileged_run(run) => {
-            if lwm != LwmSource::Pred {
-                bail!("{}: a privileged planner has no LWM tokens (leave out --lwm)", run.display());
+            if lwm != LwmSource::Pred || a.ablate.is_some() {
+                bail!(
+                    "{}: a privileged planner has no LWM tokens or reasoning (leave out --lwm and --ablate)",
+                    run.display()
+                );
             }
             privileged = Some(super::privileged::PrivilegedEval::load(run, &crate::run::device(cfg)?)?)
         }
         EvalPlanner::Model { run, lwm } => {
-            model = Some(ModelPlanner::load(run, lwm, &cfg.sampling, &crate::run::device(cfg)?)?)
+            let dev = crate::run::device(cfg)?;
+            let m = ModelPlanner::load(run, lwm, &cfg.sampling, &dev)?;
+            model = Some(match a.ablate {
+                Some(ab) => m.with_ablation(ab, &dev)?,
+                None => m,
+            })
         }
         EvalPlanner::File { predictions } => file = Some(FilePlanner::load(predictions)?),
         EvalPlanner::Reference(kind) => {
@@ -581,13 +592,6 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
             baseline = Some(super::planner::reference(kind, codebook)?);
         }
     }
-    let planner: &dyn Planner = match (&model, &baseline, &file, &privileged) {
-        (Some(m), _, _, _) => m,
-        (_, Some(b), _, _) => b.as_ref(),
-        (_, _, Some(f), _) => f,
-        (_, _, _, Some(p)) => p,
-        _ => unreachable!("one planner is built"),
-    };
     // A predictions file sets the sample count (the written config says so too).
     let mut cfg = cfg.clone();
     let mut out = String::new();
@@ -615,6 +619,10 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     if clips.is_empty() {
         bail!("{}: split `{}` has no clips", a.data.display(), a.split);
     }
+    if let Some(m) = model.as_mut().filter(|m| m.row.ablation == Some(super::model::Ablation::OtherClipLwm)) {
+        // Donors come from the whole split, so a shard's rows equal the unsharded run's.
+        m.set_donors(&clips)?;
+    }
     let split_clips = clips.len();
     let (clips, index): (Vec<Clip>, Vec<usize>) = match a.shard {
         Some(s) => {
@@ -638,6 +646,13 @@ pub fn run(cfg: &Config, a: &EvalArgs) -> Result<String> {
     }
     let mut export = a.export.map(|_| Export::default());
     let t = std::time::Instant::now();
+    let planner: &dyn Planner = match (&model, &baseline, &file, &privileged) {
+        (Some(m), _, _, _) => m,
+        (_, Some(b), _, _) => b.as_ref(),
+        (_, _, Some(f), _) => f,
+        (_, _, _, Some(p)) => p,
+        _ => unreachable!("one planner is built"),
+    };
     let ev = evaluate_at(&clips, &index, planner, &cfg.ego, &cfg.eval, cfg.seed, export.as_mut())?;
     let secs = t.elapsed().as_secs_f64();
     if ev.ego_box.clips_differing > 0 {

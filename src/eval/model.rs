@@ -26,12 +26,60 @@ use crate::config::LwmSource;
 use crate::config::SamplingConfig;
 use crate::data::Clip;
 use crate::geometry::Pose2;
-use crate::model::generate::{generate, GenInputs, Rollout};
+use crate::model::generate::{generate, GenInputs, Rewrite, Rollout};
 use crate::model::inputs::ego_batch;
 use crate::model::sampling::Sampler;
-use crate::model::sequence::{reasoning_tokens, Layout, LayoutSpec, Variant, TRAJ_LEN};
+use crate::model::sequence::{reasoning_tokens, Layout, LayoutSpec, Variant, BLOCK, TRAJ_LEN};
 use crate::rng::Rng;
 use crate::run::{load_run, Model, RunInfo};
+
+/// An evaluation-time usage ablation of a latent row (`eval --ablate`): the reasoning is sampled
+/// as usual, then the final action reads it rewritten ([`Rewrite`]). Each asks whether the
+/// action reads a part of its reasoning; a row that uses it loses ADE under each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// Every LWM_{t+1} encoded from another clip's GT boxes (clip i of the split reads clip
+    /// i + n/2's) along the row's own proposals: a scene that is not this one (`--lwm gt`).
+    OtherClipLwm,
+    /// Every LWM_{t+1} replaced by the clip's LWM_0: the proposals' consequences removed, the
+    /// scene kept.
+    Lwm0,
+    /// The branches' proposal blocks swapped (rotated for B > 2), each LWM state left in place:
+    /// every proposal is followed by another proposal's consequences.
+    SwapProposals,
+    /// The proposal blocks replaced by the frozen teacher's samples (the first non-reasoning run
+    /// in the row's `init` chain, sampled as the proposal bank is: GT LWM_0, the row's
+    /// temperature and top-p), the LWM states computed along them.
+    TeacherProposals,
+}
+
+impl Ablation {
+    pub const ALL: [Ablation; 4] =
+        [Ablation::OtherClipLwm, Ablation::Lwm0, Ablation::SwapProposals, Ablation::TeacherProposals];
+
+    /// The name on the command line and in eval.json.
+    pub fn name(self) -> String {
+        clap::ValueEnum::to_possible_value(&self).expect("every ablation has a name").get_name().to_string()
+    }
+
+    /// What the final action reads instead, for tables.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Ablation::OtherClipLwm => "every LWM_{t+1} from another clip's boxes",
+            Ablation::Lwm0 => "every LWM_{t+1} replaced by LWM₀",
+            Ablation::SwapProposals => "the two branches' proposals swapped, LWM states in place",
+            Ablation::TeacherProposals => "proposals replaced by the frozen teacher's samples",
+        }
+    }
+}
+
+/// The frozen teacher of [`Ablation::TeacherProposals`].
+pub struct TeacherPlanner {
+    pub run: PathBuf,
+    pub model: Model,
+    pub layout: Layout,
+}
 
 /// What a model row is, as written to eval.json (`model`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -59,6 +107,11 @@ pub struct ModelRow {
     /// Text rows: what the run was taught to write (`text.rationale`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rationale: Option<crate::config::RationaleSource>,
+    /// A usage ablation (`--ablate`), and the teacher run of `teacher-proposals`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ablation: Option<Ablation>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<PathBuf>,
 }
 
 impl ModelRow {
@@ -72,7 +125,8 @@ impl ModelRow {
             Some(LwmSource::Pred) => " (pred LWM)",
             None => "",
         };
-        format!("{}{star}{rl}{src}", self.variant.name())
+        let ablated = self.ablation.map(|a| format!(", ablated: {}", a.name())).unwrap_or_default();
+        format!("{}{star}{rl}{src}{ablated}", self.variant.name())
     }
 }
 
@@ -87,6 +141,10 @@ pub struct ModelPlanner {
     pub row: ModelRow,
     /// Text-CoT runs: the run's tokenizer and text length limit.
     pub text: Option<crate::eval::text::TextPlanning>,
+    /// `--ablate`: the teacher (`teacher-proposals`) and each clip's donor (`other-clip-lwm`,
+    /// by clip id; [`ModelPlanner::set_donors`]).
+    pub teacher: Option<TeacherPlanner>,
+    pub donors: std::collections::HashMap<String, Clip>,
 }
 
 impl ModelPlanner {
@@ -134,8 +192,64 @@ impl ModelPlanner {
             top_p: sampling.top_p,
             train_steps: crate::run::training_steps(run),
             rationale: (info.variant == Variant::Text).then_some(run_cfg.text.rationale),
+            ablation: None,
+            teacher: None,
         };
-        Ok(ModelPlanner { model, info, codebook, layout, source, sampling: sampling.clone(), row, text })
+        Ok(ModelPlanner {
+            model,
+            info,
+            codebook,
+            layout,
+            source,
+            sampling: sampling.clone(),
+            row,
+            text,
+            teacher: None,
+            donors: Default::default(),
+        })
+    }
+
+    /// Evaluate under `ablation`: a latent row only; `other-clip-lwm` needs `--lwm gt`;
+    /// `teacher-proposals` loads the teacher from the row's `init` chain onto `dev`.
+    pub fn with_ablation(mut self, ablation: Ablation, dev: &candle_core::Device) -> Result<Self> {
+        let run = self.row.run.display().to_string();
+        if self.info.variant != Variant::Latent {
+            bail!(
+                "{run}: --ablate {}: variant `{}` has no latent reasoning",
+                ablation.name(),
+                self.info.variant.name()
+            );
+        }
+        if ablation == Ablation::OtherClipLwm && self.source != LwmSource::Gt {
+            bail!("{run}: --ablate other-clip-lwm encodes another clip's GT boxes: it needs --lwm gt");
+        }
+        if ablation == Ablation::SwapProposals && self.layout.spec.b < 2 {
+            bail!("{run}: --ablate swap-proposals needs two branches (vla.b = {})", self.layout.spec.b);
+        }
+        if ablation == Ablation::TeacherProposals {
+            let dir = teacher_of(&self.row.run)?;
+            let (model, tinfo, _) = load_run(&dir, dev)?;
+            if tinfo.codebook_hash != self.info.codebook_hash {
+                bail!("{run}: its teacher {} speaks another codebook", dir.display());
+            }
+            let spec = model.vla.spec.clone();
+            let layout = spec.layout_spec(tinfo.variant, 0).build(&spec.vocab());
+            self.row.teacher = Some(std::fs::canonicalize(&dir).unwrap_or(dir.clone()));
+            self.teacher = Some(TeacherPlanner { run: dir, model, layout });
+        }
+        self.row.ablation = Some(ablation);
+        Ok(self)
+    }
+
+    /// `other-clip-lwm`: clip i of `split` reads the LWM states of clip (i + n/2) mod n (another
+    /// clip for n ≥ 2, the same whatever the batching or sharding).
+    pub fn set_donors(&mut self, split: &[Clip]) -> Result<()> {
+        let n = split.len();
+        if n < 2 {
+            bail!("--ablate other-clip-lwm needs at least two clips (the split has {n})");
+        }
+        self.donors = (0..n).map(|i| (split[i].id.clone(), split[(i + n / 2) % n].clone())).collect();
+        Ok(())
     }
 
     /// The clips must have the camera geometry the model was built for.
@@ -170,6 +284,50 @@ impl ModelPlanner {
         streams
     }
 
+    /// `[completion][branch][block]`: the teacher's samples, B per completion, their first K·10
+    /// codes. Their streams are drawn from the clips' RNGs after the completions' own.
+    fn teacher_blocks(
+        &self,
+        t: &TeacherPlanner,
+        clips: &[&Clip],
+        samples: usize,
+        rngs: &mut [Rng],
+    ) -> Result<Vec<Vec<Vec<[u32; BLOCK]>>>> {
+        let (k, b) = (self.layout.spec.k, self.layout.spec.b);
+        let vla = &t.model.vla;
+        let streams = Self::streams(rngs, samples * b);
+        let mut sampler = Sampler::per_row(self.sampling.temperature, self.sampling.top_p, streams);
+        let rolls = generate(
+            vla,
+            &GenInputs {
+                layout: &t.layout,
+                clips,
+                images: &vla.vision_batch(clips)?,
+                ego: &ego_batch(clips, &vla.spec.vla, vla.device())?,
+                samples: samples * b,
+                source: LwmSource::Gt,
+                lwm: Some(&t.model.lwm),
+                code_deltas: &self.codebook.deltas,
+                rewrite: None,
+            },
+            &mut sampler,
+        )
+        .with_context(|| format!("teacher {}", t.run.display()))?;
+        Ok(rolls
+            .chunks(b)
+            .map(|branches| {
+                branches
+                    .iter()
+                    .map(|r| {
+                        (0..k)
+                            .map(|i| r.codes[i * BLOCK..(i + 1) * BLOCK].try_into().expect("a block"))
+                            .collect()
+                    })
+                    .collect()
+            })
+            .collect())
+    }
+
     fn rollouts(&self, clips: &[&Clip], samples: usize, rngs: &mut [Rng]) -> Result<Vec<Rollout>> {
         let vla = &self.model.vla;
         let dev = vla.device();
@@ -177,6 +335,29 @@ impl ModelPlanner {
         let ego = ego_batch(clips, &vla.spec.vla, dev)?;
         let streams = Self::streams(rngs, samples);
         let mut sampler = Sampler::per_row(self.sampling.temperature, self.sampling.top_p, streams);
+        let (donors, blocks) = match (self.row.ablation, &self.teacher) {
+            (Some(Ablation::OtherClipLwm), _) => {
+                let d = clips
+                    .iter()
+                    .map(|c| self.donors.get(&c.id).with_context(|| format!("clip {}: no donor clip", c.id)))
+                    .collect::<Result<Vec<&Clip>>>()?;
+                (d, Vec::new())
+            }
+            (Some(Ablation::TeacherProposals), Some(t)) => {
+                (Vec::new(), self.teacher_blocks(t, clips, samples, rngs)?)
+            }
+            _ => (Vec::new(), Vec::new()),
+        };
+        let rewrite = match self.row.ablation {
+            None => None,
+            Some(Ablation::OtherClipLwm) => Some(Rewrite::OtherClip(&donors)),
+            Some(Ablation::Lwm0) => Some(Rewrite::Lwm0),
+            Some(Ablation::SwapProposals) => Some(Rewrite::RotateProposals),
+            Some(Ablation::TeacherProposals) => {
+                ensure!(self.teacher.is_some(), "--ablate teacher-proposals: no teacher loaded");
+                Some(Rewrite::Proposals(&blocks))
+            }
+        };
         generate(
             vla,
             &GenInputs {
@@ -188,10 +369,28 @@ impl ModelPlanner {
                 source: self.source,
                 lwm: Some(&self.model.lwm),
                 code_deltas: &self.codebook.deltas,
+                rewrite,
             },
             &mut sampler,
         )
     }
+}
+
+/// The frozen teacher of a reasoning run: the first run along its `init` chain (Stage 2 → its
+/// Stage 1 → its Stage 0) that does not reason (`none` or `lwm0`), the run Stage 1 sampled its
+/// proposal bank from unless `train --teacher` named another.
+pub fn teacher_of(run: &Path) -> Result<PathBuf> {
+    let mut dir = run.to_path_buf();
+    for _ in 0..8 {
+        let info = RunInfo::read(&dir)?;
+        if matches!(info.variant, Variant::None | Variant::Lwm0) {
+            return Ok(dir);
+        }
+        dir = info.init.with_context(|| {
+            format!("{}: no --init recorded, so no frozen teacher to sample proposals from", dir.display())
+        })?;
+    }
+    bail!("{}: no non-reasoning run within 8 steps of its init chain", run.display())
 }
 
 /// Reasoning positions a rollout actually fed (markers, LWM vectors, proposal codes), counted
@@ -483,6 +682,8 @@ mod tests {
             top_p: 0.98,
             train_steps: Some(1),
             rationale: None,
+            ablation: None,
+            teacher: None,
         };
         assert_eq!(r.label(), "latent (pred LWM)");
         r.lwm = Some(LwmSource::Gt);
@@ -492,5 +693,9 @@ mod tests {
         r.lwm = None;
         r.rl = false;
         assert_eq!(r.label(), "none");
+        r.variant = Variant::Latent;
+        r.lwm = Some(LwmSource::Gt);
+        r.ablation = Some(Ablation::Lwm0);
+        assert_eq!(r.label(), "latent* (GT LWM), ablated: lwm0");
     }
 }

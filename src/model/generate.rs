@@ -39,6 +39,40 @@ pub struct Rollout {
     pub decoder_calls: usize,
 }
 
+/// An evaluation-time rewrite of the reasoning the final action reads (the usage ablations).
+/// The reasoning is generated as usual; then, before [TRAJ], it is fed again from the fork,
+/// rewritten, and the final tokens are sampled after the rewritten reasoning with the draws they
+/// would have had without it (fed tokens draw nothing), so only what the action reads differs.
+#[derive(Debug, Clone, Copy)]
+pub enum Rewrite<'a> {
+    /// Every LWM_{t+1} replaced by the completion's own LWM_0.
+    Lwm0,
+    /// Every LWM_{t+1} encoded from another clip's GT boxes (`donors[c]` for clip c of the call)
+    /// along the completion's own proposal blocks. Needs `LwmSource::Gt`.
+    OtherClip(&'a [&'a Clip]),
+    /// Branch b's proposal blocks replaced by branch (b + 1) mod B's (B = 2: the two swapped);
+    /// every LWM state stays in place, so each now follows a proposal it does not describe.
+    RotateProposals,
+    /// The proposal blocks replaced by `blocks[row]` (`[B][K]`, one per completion); the LWM
+    /// states are computed along them as in generation.
+    Proposals(&'a [Vec<Vec<[u32; BLOCK]>>]),
+}
+
+/// What the rewritten pass feeds: every completion's proposal blocks, and its LWM states.
+struct Forced<'a> {
+    proposals: Vec<Vec<Vec<[u32; BLOCK]>>>,
+    lwm: ForcedLwm<'a>,
+}
+
+enum ForcedLwm<'a> {
+    /// As in generation (f_phi, or the GT encoder along the fed proposals).
+    Computed,
+    /// `[row][b][t]`, `M · d_lwm` each.
+    Fixed(Vec<Vec<Vec<Vec<f32>>>>),
+    /// The GT encoder over `donors[clip]` along the fed proposals.
+    Donors(&'a [&'a Clip]),
+}
+
 /// What a generation call needs besides the model.
 pub struct GenInputs<'a> {
     pub layout: &'a Layout,
@@ -52,6 +86,8 @@ pub struct GenInputs<'a> {
     pub lwm: Option<&'a LatentWorldModel>,
     /// Δ-pose of each motion code (the codebook), to integrate proposals for `Gt` targets.
     pub code_deltas: &'a [Pose2],
+    /// A usage ablation of the latent reasoning (evaluation only); `None` in training and RL.
+    pub rewrite: Option<Rewrite<'a>>,
 }
 
 fn rows_of(t: &Tensor) -> Result<Vec<Vec<f32>>> {
@@ -122,9 +158,11 @@ struct Walk<'a, 'g> {
     /// (sample `r % samples` of clip `r / samples`).
     forked: bool,
     out: Vec<Rollout>,
+    /// Set for the rewritten pass: what it feeds instead of sampling and computing.
+    forced: Option<Forced<'g>>,
 }
 
-impl Walk<'_, '_> {
+impl<'g> Walk<'_, 'g> {
     fn rows(&self) -> usize {
         if self.forked {
             self.out.len()
@@ -155,7 +193,18 @@ impl Walk<'_, '_> {
             Slot::Special(id) => Ok((Input::Ids(vec![id; self.rows()]), p + 1)),
             Slot::Lwm(state, _) => {
                 let last = last.context("generate: an LWM state with no hidden state before it")?;
-                let v = self.lwm_state(state, last)?;
+                let v = match (&self.forced, state) {
+                    (Some(f), LwmRef::Branch { b, t }) => match &f.lwm {
+                        ForcedLwm::Computed => self.lwm_state(state, last, None)?,
+                        ForcedLwm::Fixed(v) => {
+                            let rows: Vec<f32> = v.iter().flat_map(|r| r[b][t].iter().copied()).collect();
+                            let (m, n) = (layout.spec.m, self.out.len());
+                            Tensor::from_vec(rows, (n, m, self.vla.spec.d_lwm), self.vla.device())?
+                        }
+                        ForcedLwm::Donors(d) => self.lwm_state(state, last, Some(d))?,
+                    },
+                    _ => self.lwm_state(state, last, None)?,
+                };
                 let rows = rows_of(&v)?;
                 for r in 0..self.out.len() {
                     let row = rows[self.row_of(r)].clone();
@@ -169,7 +218,13 @@ impl Walk<'_, '_> {
             Slot::Token(token) => {
                 ensure!(self.forked, "generate: a sampled token inside the shared prefix");
                 let last = last.context("generate: a token with no hidden state before it")?;
-                let (ids, lps) = self.sampler.sample(&self.vla.action_logits(last)?)?;
+                let (ids, lps) = match (&self.forced, token) {
+                    // A fed proposal token was not sampled: it has no log-prob.
+                    (Some(f), TokenRef::Proposal { b, t, j }) => {
+                        (f.proposals.iter().map(|r| r[b][t][j]).collect(), vec![f32::NAN; self.out.len()])
+                    }
+                    _ => self.sampler.sample(&self.vla.action_logits(last)?)?,
+                };
                 for (r, o) in self.out.iter_mut().enumerate() {
                     match token {
                         TokenRef::Proposal { b, t, j } => {
@@ -192,14 +247,16 @@ impl Walk<'_, '_> {
 
     /// The M vectors of `state`, `(rows, M, d_lwm)`: f_phi at `last` (the hidden state at the
     /// state's head position), or with `Gt` the encoder over GT boxes — the history window for
-    /// LWM_0, and for LWM_{t+1} the window re-centred along the row's sampled block t.
-    fn lwm_state(&self, state: LwmRef, last: &Tensor) -> Result<Tensor> {
+    /// LWM_0, and for LWM_{t+1} the window re-centred along the row's sampled block t — of
+    /// clip `donors[c]` instead of clip c where given.
+    fn lwm_state(&self, state: LwmRef, last: &Tensor, donors: Option<&[&Clip]>) -> Result<Tensor> {
         let x = self.x;
-        if x.source == LwmSource::Pred {
+        if x.source == LwmSource::Pred && donors.is_none() {
             return Ok(self.vla.lwm_head(last)?);
         }
         let lwm = x.lwm.expect("checked by generate");
-        let clip = |row: usize| if self.forked { x.clips[row / self.samples] } else { x.clips[row] };
+        let clips = donors.unwrap_or(x.clips);
+        let clip = |row: usize| if self.forked { clips[row / self.samples] } else { clips[row] };
         let ws: Vec<Window> = match state {
             LwmRef::Zero => (0..self.rows()).map(|row| history_window(clip(row), lwm.cfg.agents)).collect(),
             LwmRef::Branch { b, t } => {
@@ -217,6 +274,46 @@ impl Walk<'_, '_> {
         };
         let refs: Vec<&Window> = ws.iter().collect();
         Ok(lwm.encode(&WindowBatch::new(&refs, self.vla.device())?)?)
+    }
+
+    /// What the rewritten pass feeds, from the generated reasoning in `self.out`.
+    fn forced(&self, rw: Rewrite<'g>) -> Result<Forced<'g>> {
+        let (b, k) = (self.x.layout.spec.b, self.x.layout.spec.k);
+        let own = || self.out.iter().map(|o| o.proposals.clone()).collect::<Vec<_>>();
+        Ok(match rw {
+            Rewrite::Lwm0 => Forced {
+                proposals: own(),
+                lwm: ForcedLwm::Fixed(self.out.iter().map(|o| vec![vec![o.lwm0.clone(); k]; b]).collect()),
+            },
+            Rewrite::OtherClip(donors) => {
+                ensure!(self.x.source == LwmSource::Gt, "generate: LWM tokens of another clip need --lwm gt");
+                ensure!(
+                    donors.len() == self.x.clips.len(),
+                    "generate: {} donor clips for {} clips",
+                    donors.len(),
+                    self.x.clips.len()
+                );
+                Forced { proposals: own(), lwm: ForcedLwm::Donors(donors) }
+            }
+            Rewrite::RotateProposals => {
+                ensure!(b >= 2, "generate: swapping proposals needs two branches or more (B = {b})");
+                let rotated =
+                    self.out.iter().map(|o| (0..b).map(|i| o.proposals[(i + 1) % b].clone()).collect());
+                Forced {
+                    proposals: rotated.collect(),
+                    lwm: ForcedLwm::Fixed(self.out.iter().map(|o| o.lwm.clone()).collect()),
+                }
+            }
+            Rewrite::Proposals(blocks) => {
+                ensure!(
+                    blocks.len() == self.out.len()
+                        && blocks.iter().all(|r| r.len() == b && r.iter().all(|x| x.len() == k)),
+                    "generate: replacement proposals must be [{}][{b}][{k}] blocks",
+                    self.out.len()
+                );
+                Forced { proposals: blocks.to_vec(), lwm: ForcedLwm::Computed }
+            }
+        })
     }
 
     /// The decoder input embeddings `(rows, T, d)` of a taken input.
@@ -249,8 +346,14 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
     if layout.spec.variant.uses_lwm() && x.source == LwmSource::Gt && x.lwm.is_none() {
         bail!("generate: --lwm gt needs the latent world model");
     }
+    if x.rewrite.is_some() && (layout.spec.variant != Variant::Latent || x.lwm.is_none()) {
+        bail!("generate: a reasoning rewrite needs the latent layout and the latent world model");
+    }
     let calls = decoder_calls(layout);
     let shared = layout.shared_len();
+    // The rewritten pass replays the calls from the fork up to [TRAJ].
+    let replay = calls.iter().position(|c| c.start == shared).unwrap_or(calls.len());
+    let traj = calls.iter().position(|c| c.start == layout.traj_pos);
     let out = (0..n)
         .map(|r| Rollout {
             clip: r / s,
@@ -264,11 +367,25 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
             decoder_calls: calls.len(),
         })
         .collect();
-    let mut w = Walk { vla, x, sampler, samples: s, forked: false, out };
+    let mut w = Walk { vla, x, sampler, samples: s, forked: false, out, forced: None };
     let mut cache = vla.decoder.new_cache(c, layout.len())?;
-    // The hidden state at the last fed position, one row per batch row.
+    // The hidden state at the last fed position, one row per batch row, and at the fork.
     let mut last: Option<Tensor> = None;
-    for call in &calls {
+    let mut at_fork: Option<Tensor> = None;
+    let mut i = 0;
+    while i < calls.len() {
+        let call = &calls[i];
+        if let (Some(rw), None, Some(true)) = (x.rewrite, &w.forced, traj.map(|t| t == i)) {
+            w.forced = Some(w.forced(rw)?);
+            cache.truncate(shared)?;
+            last = at_fork.clone();
+            let extra = i - replay;
+            for o in &mut w.out {
+                o.decoder_calls += extra;
+            }
+            i = replay;
+            continue;
+        }
         let mut embs = Vec::new();
         let mut p = call.start;
         while p < call.end {
@@ -286,8 +403,10 @@ pub fn generate(vla: &Vla, x: &GenInputs, sampler: &mut Sampler) -> Result<Vec<R
             let rep: Vec<u32> = (0..n).map(|r| (r / s) as u32).collect();
             h = h.index_select(&Tensor::new(rep, &dev)?, 0)?;
             w.forked = true;
+            at_fork = Some(h.clone());
         }
         last = Some(h);
+        i += 1;
     }
     let mut p = calls.last().map_or(0, |c| c.end);
     while p < layout.len() {
@@ -424,6 +543,17 @@ pub(crate) mod tests {
         samples: usize,
         sampler: &mut Sampler,
     ) -> (Layout, Vec<Rollout>) {
+        rollouts_with(t, variant, source, samples, sampler, None)
+    }
+
+    fn rollouts_with(
+        t: &Tiny,
+        variant: Variant,
+        source: LwmSource,
+        samples: usize,
+        sampler: &mut Sampler,
+        rewrite: Option<Rewrite>,
+    ) -> (Layout, Vec<Rollout>) {
         let dev = Device::Cpu;
         let layout = t.vla.spec.layout_spec(variant, 0).build(&t.vla.spec.vocab());
         let clips: Vec<&Clip> = t.clips.iter().collect();
@@ -440,11 +570,186 @@ pub(crate) mod tests {
                 source,
                 lwm: Some(&t.lwm),
                 code_deltas: &t.deltas,
+                rewrite,
             },
             sampler,
         )
         .unwrap();
         (layout, r)
+    }
+
+    /// Each row's log-prob of its final codes in one teacher-forced pass over the sequence it
+    /// fed (its proposals and LWM vectors as recorded).
+    fn final_logp_teacher_forced(t: &Tiny, layout: &Layout, rs: &[Rollout]) -> Vec<Vec<f32>> {
+        let dev = Device::Cpu;
+        let clips: Vec<&Clip> = rs.iter().map(|r| &t.clips[r.clip]).collect();
+        let images = image_batch(&clips, &dev).unwrap();
+        let ego = ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap();
+        let mut ids = Vec::new();
+        let mut v = Vec::new();
+        for r in rs {
+            ids.extend(t.vla.discrete_ids(layout, |k| match k {
+                TokenRef::Final { i } => r.codes[*i],
+                TokenRef::Proposal { b, t, j } => r.proposals[*b][*t][*j],
+                TokenRef::Text { .. } => unreachable!(),
+            }));
+            for (_, st) in &layout.lwm_heads {
+                v.extend(match st {
+                    LwmRef::Zero => r.lwm0.clone(),
+                    LwmRef::Branch { b, t } => r.lwm[*b][*t].clone(),
+                });
+            }
+        }
+        let n = rs.len();
+        let nd = ids.len() / n;
+        let discrete = Tensor::from_vec(ids, (n, nd), &dev).unwrap();
+        let lwm = Tensor::from_vec(v, (n, layout.lwm_heads.len(), 2, 16), &dev).unwrap();
+        let out = t
+            .vla
+            .teacher_forward(&TeacherInputs {
+                layout,
+                images: &images,
+                ego: &ego,
+                discrete: &discrete,
+                lwm: Some(&lwm),
+            })
+            .unwrap();
+        let lsm = candle_nn::ops::log_softmax(&t.vla.action_logits(&out.hidden).unwrap(), D::Minus1).unwrap();
+        let lsm: Vec<Vec<Vec<f32>>> = lsm.to_vec3().unwrap();
+        rs.iter()
+            .enumerate()
+            .map(|(ri, r)| {
+                layout
+                    .predictions
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(pi, (_, k))| match k {
+                        TokenRef::Final { i } => Some(lsm[ri][pi][r.codes[*i] as usize]),
+                        _ => None,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// GT LWM_{t+1} of `clip` along `block` (what generation feeds after that block).
+    fn gt_state(t: &Tiny, clip: &Clip, block: usize, codes: &[u32; BLOCK]) -> Vec<f32> {
+        let deltas: Vec<Pose2> = codes.iter().map(|&c| t.deltas[c as usize]).collect();
+        let ws = block_windows(&[BlockRequest { clip, block, deltas: &deltas }], 4).unwrap();
+        let b = WindowBatch::new(&[&ws[0]], &Device::Cpu).unwrap();
+        t.lwm.encode(&b).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+    }
+
+    /// Each usage ablation feeds exactly what it says (and nothing else changes): the proposals
+    /// are the sampled ones (rotated, or replaced), the LWM states LWM_0, another clip's, the
+    /// sampled ones left in place, or the GT encoding along the replacement; the final codes
+    /// are sampled after that reasoning (a teacher-forced pass over it gives their log-probs)
+    /// with the unablated run's draws (replacing the proposals by the sampled ones changes
+    /// nothing).
+    #[test]
+    fn rewrites_feed_what_they_say() {
+        let t = tiny();
+        let streams = || {
+            let rngs = (0..4).map(|i| crate::rng::rng_for(7, "rewrite", i)).collect();
+            Sampler::per_row(1.0, 1.0, rngs)
+        };
+        let run =
+            |rw: Option<Rewrite>| rollouts_with(&t, Variant::Latent, LwmSource::Gt, 2, &mut streams(), rw);
+        let (layout, base) = run(None);
+        // The replay adds one call per fed reasoning slot after the fork: [BR2] and B·K·(10 + 1).
+        let replayed = 1 + 2 * 2 * (BLOCK + 1);
+        let check_final = |rs: &[Rollout], what: &str| {
+            let tf = final_logp_teacher_forced(&t, &layout, rs);
+            for (r, tf) in rs.iter().zip(&tf) {
+                let err = r.logp.iter().zip(tf).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                assert!(
+                    err < 1e-4,
+                    "{what}: the final codes were not sampled after the fed reasoning ({err})"
+                );
+                assert_eq!(r.decoder_calls, base[0].decoder_calls + replayed, "{what}");
+            }
+        };
+        let same = |a: &Rollout, b: &Rollout| a.proposals == b.proposals && a.lwm == b.lwm;
+
+        let blocks: Vec<Vec<Vec<[u32; BLOCK]>>> = base.iter().map(|r| r.proposals.clone()).collect();
+        let (_, again) = run(Some(Rewrite::Proposals(&blocks)));
+        check_final(&again, "own proposals");
+        for (a, b) in again.iter().zip(&base) {
+            assert!(
+                same(a, b) && a.codes == b.codes && a.logp == b.logp,
+                "feeding the sampled reasoning again"
+            );
+            assert!(
+                a.proposal_logp.iter().flatten().flatten().all(|x| x.is_nan()),
+                "fed tokens have no log-prob"
+            );
+        }
+
+        let (_, l0) = run(Some(Rewrite::Lwm0));
+        check_final(&l0, "lwm0");
+        for (a, b) in l0.iter().zip(&base) {
+            assert_eq!((&a.proposals, &a.lwm0), (&b.proposals, &b.lwm0));
+            assert!(a.lwm.iter().flatten().all(|v| *v == b.lwm0), "every LWM_t+1 is LWM_0");
+            assert_ne!(a.lwm, b.lwm);
+        }
+        assert!(l0.iter().zip(&base).any(|(a, b)| a.codes != b.codes), "the action reads the LWM states");
+
+        let donors: Vec<&Clip> = vec![&t.clips[1], &t.clips[0]];
+        let (_, other) = run(Some(Rewrite::OtherClip(&donors)));
+        check_final(&other, "other clip");
+        for (a, b) in other.iter().zip(&base) {
+            assert_eq!(a.proposals, b.proposals);
+            for (bi, blocks) in a.proposals.iter().enumerate() {
+                for (ti, codes) in blocks.iter().enumerate() {
+                    assert_eq!(a.lwm[bi][ti], gt_state(&t, donors[a.clip], ti, codes), "donor's boxes");
+                    assert_eq!(b.lwm[bi][ti], gt_state(&t, &t.clips[b.clip], ti, codes), "own boxes");
+                }
+            }
+            assert_ne!(a.lwm, b.lwm);
+        }
+
+        let (_, swapped) = run(Some(Rewrite::RotateProposals));
+        check_final(&swapped, "swap");
+        for (a, b) in swapped.iter().zip(&base) {
+            assert_eq!(
+                (a.proposals[0].clone(), a.proposals[1].clone()),
+                (b.proposals[1].clone(), b.proposals[0].clone())
+            );
+            assert_eq!(a.lwm, b.lwm, "the LWM states stay where they were");
+        }
+
+        // Another clip's proposals: the LWM states follow them.
+        let foreign: Vec<Vec<Vec<[u32; BLOCK]>>> =
+            (0..4).map(|r| base[(r + 2) % 4].proposals.clone()).collect();
+        let (_, taught) = run(Some(Rewrite::Proposals(&foreign)));
+        check_final(&taught, "replaced proposals");
+        for (r, a) in taught.iter().enumerate() {
+            assert_eq!(a.proposals, foreign[r]);
+            assert_eq!(a.lwm[1][1], gt_state(&t, &t.clips[a.clip], 1, &foreign[r][1][1]));
+        }
+        let short = vec![foreign[0][..1].to_vec(); 4];
+        let e = generate_err(&t, LwmSource::Gt, Rewrite::Proposals(&short));
+        assert!(e.contains("[4][2][2]"), "{e}");
+        let e = generate_err(&t, LwmSource::Pred, Rewrite::OtherClip(&donors));
+        assert!(e.contains("--lwm gt"), "{e}");
+    }
+
+    fn generate_err(t: &Tiny, source: LwmSource, rw: Rewrite) -> String {
+        let dev = Device::Cpu;
+        let layout = t.vla.spec.layout_spec(Variant::Latent, 0).build(&t.vla.spec.vocab());
+        let clips: Vec<&Clip> = t.clips.iter().collect();
+        let x = GenInputs {
+            layout: &layout,
+            clips: &clips,
+            images: &image_batch(&clips, &dev).unwrap(),
+            ego: &ego_batch(&clips, &crate::config::VlaConfig::default(), &dev).unwrap(),
+            samples: 2,
+            source,
+            lwm: Some(&t.lwm),
+            code_deltas: &t.deltas,
+            rewrite: Some(rw),
+        };
+        format!("{:#}", generate(&t.vla, &x, &mut Sampler::greedy()).unwrap_err())
     }
 
     /// The cached step-by-step generation and one teacher-forced pass over the generated sequence

@@ -144,6 +144,7 @@ fn sample(meta: &BankMeta, teacher: &Teacher, clips: &[Clip], batch: usize) -> R
                 source: LwmSource::Gt,
                 lwm: teacher.lwm,
                 code_deltas: teacher.code_deltas,
+                rewrite: None,
             },
             &mut sampler,
         )

@@ -318,6 +318,7 @@ impl<'a> Sft<'a> {
                     source: crate::config::LwmSource::Pred,
                     lwm: self.lwm,
                     code_deltas: &self.codebook.deltas,
+                    rewrite: None,
                 };
                 let rollouts = crate::model::generate::generate(self.vla, &inputs, &mut sampler)?;
                 Ok(rollouts.into_iter().map(|r| (r.clip, r.codes)).collect())

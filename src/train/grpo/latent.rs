@@ -96,6 +96,7 @@ impl<'a> LatentPolicy<'a> {
                 source: cfg.lwm,
                 lwm: self.lwm,
                 code_deltas: self.code_deltas,
+                rewrite: None,
             },
             sampler,
         )
