@@ -26,6 +26,7 @@ use crate::config::Config;
 use crate::config::{LwmSource, SeedScope};
 use crate::data::Split;
 use crate::eval::closed_loop::SimPlanner;
+use crate::eval::model::Ablation;
 use crate::eval::planner::PlannerKind;
 use crate::model::privileged::PrivilegedInputs;
 use crate::model::sequence::Variant;
@@ -296,6 +297,19 @@ impl Planner<'_> {
 
     /// A model evaluation of run `run` with `lwm` (pred | gt) into `eval/<name>/`.
     fn eval_model(&mut self, name: &str, run: &str, lwm: LwmSource, seed: u64, extra: &[String]) {
+        self.eval_model_with(name, run, lwm, seed, extra, None)
+    }
+
+    /// [`Self::eval_model`] under a usage ablation (not timed: its latency is the row's).
+    fn eval_model_with(
+        &mut self,
+        name: &str,
+        run: &str,
+        lwm: LwmSource,
+        seed: u64,
+        extra: &[String],
+        ablate: Option<Ablation>,
+    ) {
         let r = &self.cfg.reproduce;
         let n = r.eval_shards;
         let dir = self.out(&format!("eval/{name}"));
@@ -315,8 +329,11 @@ impl Planner<'_> {
                 s(&out),
                 // Latency is timed once per row (the first shard), at batch 1.
                 "--latency".into(),
-                if i == 0 { r.latency_clips.to_string() } else { "0".into() },
+                if i == 0 && ablate.is_none() { r.latency_clips.to_string() } else { "0".into() },
             ]);
+            if let Some(a) = ablate {
+                c.extend(["--ablate".into(), a.name()]);
+            }
             if n > 1 {
                 c.extend(["--shard".into(), format!("{i}/{n}")]);
             }
@@ -515,6 +532,13 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             p.eval_model(&r("lwm0-matched-gt"), &r("s0-lwm0-matched"), LwmSource::Gt, seed, &matched);
         }
         p.eval_model(&r("latent-gt"), &r("s1-latent"), LwmSource::Gt, seed, &[]);
+        if cfg.reproduce.usage_ablations {
+            // Does the action read its reasoning: the same row, its reasoning rewritten.
+            for ab in Ablation::ALL {
+                let name = r(&format!("latent-gt-ablate-{}", ab.name()));
+                p.eval_model_with(&name, &r("s1-latent"), LwmSource::Gt, seed, &[], Some(ab));
+            }
+        }
         // Latent CoT* + RL: its own GRPO run on GT-LWM rollouts, the regime of LWM0-only* + RL,
         // so the two sides of the RL-gain claim are trained alike.
         p.train(
@@ -989,6 +1013,40 @@ mod tests {
         let pos = |i: usize| order.iter().position(|&o| o == i).unwrap();
         assert!(pos(s1) < pos(at("eval/seed0/none")));
         assert!(pos(at("synth")) == 0);
+    }
+
+    /// Every seed's Latent CoT* is evaluated again under each usage ablation (untimed, on the
+    /// evaluation split, after its Stage-1 run), unless `reproduce.usage_ablations = false`.
+    #[test]
+    fn usage_ablations_evaluate_every_seeds_latent_star() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let path = root.join("configs/demo.toml");
+        let out = Path::new("/nonexistent/demo");
+        for on in [true, false] {
+            let sets = [format!("reproduce.usage_ablations={on}")];
+            let cfg = Config::load(Some(&path), &sets).unwrap();
+            let steps = plan(&cfg, &JobArgs { config_path: &path, sets: &sets, out }).unwrap();
+            let ablated: Vec<&Step> = steps.iter().filter(|s| s.name.contains("-ablate-")).collect();
+            assert_eq!(ablated.len(), if on { 4 * cfg.reproduce.seeds } else { 0 });
+            for seed in 0..cfg.reproduce.seeds * on as usize {
+                for a in Ablation::ALL {
+                    let st = ablated
+                        .iter()
+                        .find(|s| s.name == format!("eval/seed{seed}/latent-gt-ablate-{}", a.name()))
+                        .unwrap();
+                    assert_eq!(st.needs, vec![format!("seed{seed}/s1-latent")]);
+                    for c in &st.commands {
+                        let c = c.join(" ");
+                        assert!(c.contains(&format!("--ablate {}", a.name())), "{c}");
+                        assert!(
+                            c.contains("--lwm gt") && c.contains("--latency 0") && c.contains("--split test"),
+                            "{c}"
+                        );
+                        assert!(c.contains(&format!("/nonexistent/demo/seed{seed}/s1-latent ")), "{c}");
+                    }
+                }
+            }
+        }
     }
 
     /// `seed_scope = "all"`: every seed after the master has its own benchmark, codebook and LWM

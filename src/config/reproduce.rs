@@ -40,6 +40,9 @@ pub struct ReproduceConfig {
     /// Latent CoT's Stage 0 + Stage 1 (a latent sequence is longer than None's): the second view
     /// of a matched budget. Off in the demo, whose 45 minutes do not hold it.
     pub tokens_matched_baseline: bool,
+    /// Evaluate every seed's Latent CoT* again under each usage ablation (`eval --ablate`) for
+    /// RESULTS.md's "Does the action use the reasoning?" (no training: four more evaluations).
+    pub usage_ablations: bool,
 }
 
 /// What a seed of `lcdrive reproduce` replicates.
@@ -64,6 +67,7 @@ impl Default for ReproduceConfig {
             seed_scope: SeedScope::All,
             observable_text: true,
             tokens_matched_baseline: false,
+            usage_ablations: true,
         }
     }
 }

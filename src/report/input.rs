@@ -38,6 +38,9 @@ pub struct ModelInfo {
     /// Text rows: the rationales the run was taught.
     #[serde(default)]
     pub rationale: Option<crate::config::RationaleSource>,
+    /// A usage ablation (`eval --ablate`).
+    #[serde(default)]
+    pub ablation: Option<crate::eval::model::Ablation>,
 }
 
 /// The `privileged` block of a privileged reference planner's eval.json.
@@ -199,7 +202,7 @@ pub fn merge_shards(inputs: Vec<EvalInput>) -> Result<Vec<Member>> {
     let mut groups: BTreeMap<Key, Vec<EvalInput>> = BTreeMap::new();
     for e in inputs {
         let (run, lwm) = match (&e.model, &e.privileged) {
-            (Some(m), _) => (m.run.display().to_string(), format!("{:?}", m.lwm)),
+            (Some(m), _) => (m.run.display().to_string(), format!("{:?} {:?}", m.lwm, m.ablation)),
             (None, Some(p)) => (p.run.display().to_string(), String::new()),
             (None, None) => (String::new(), String::new()),
         };

@@ -815,6 +815,8 @@ pub fn results_md(
          branches of ADE(proposal, GT), Final-Action = ADE(final, GT).\n\n",
     );
     s.push_str(&reasoning(res));
+    s.push_str("\n## Does the action use the reasoning?\n\n");
+    s.push_str(&super::usage::markdown(res));
     s.push_str("\n## Inference cost (App. C)\n\n");
     s.push_str(&cost(res));
     s.push_str("\n## Efficiency curve (App. C)\n\n");

@@ -17,6 +17,7 @@ pub mod markdown;
 pub mod plot;
 #[cfg(test)]
 mod tests;
+pub mod usage;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -27,6 +28,7 @@ pub use input::{EvalInput, Member};
 
 use crate::config::LwmSource;
 use crate::eval::find_eval_files;
+use crate::eval::model::Ablation;
 use crate::model::sequence::Variant;
 
 /// Which row of the report an evaluation belongs to.
@@ -35,8 +37,18 @@ pub enum RowKind {
     /// A planner without a model (gt, codebook-gt, constant-velocity): keyed by its name.
     Reference(String),
     /// A trained model: variant, RL (stage 2), the LWM source at evaluation, (K, B) of latent
-    /// rows, and its training budget (optimiser steps along its chain of runs).
-    Model { variant: VariantKey, rl: bool, gt_lwm: bool, k: usize, b: usize, steps: u64 },
+    /// rows, its training budget (optimiser steps along its chain of runs), and the usage
+    /// ablation it was evaluated under (`None`: its own reasoning; ablated rows are only in
+    /// [`usage`]).
+    Model {
+        variant: VariantKey,
+        rl: bool,
+        gt_lwm: bool,
+        k: usize,
+        b: usize,
+        steps: u64,
+        ablation: Option<Ablation>,
+    },
     /// A privileged reference planner (no camera, ground-truth inputs): whether it reads the
     /// agents, and its training steps.
     Privileged { agents: bool, steps: u64 },
@@ -201,6 +213,7 @@ impl RowKind {
                     k: if latent { mi.k } else { 0 },
                     b: if latent { mi.b } else { 0 },
                     steps: mi.train_steps.unwrap_or(mi.step),
+                    ablation: mi.ablation,
                 }
             }
         }
@@ -214,7 +227,7 @@ impl RowKind {
                 let inputs = if *agents { "ego + agents" } else { "ego" };
                 format!("privileged ({inputs}, {steps} steps)")
             }
-            RowKind::Model { variant, rl, gt_lwm, k, b, steps } => {
+            RowKind::Model { variant, rl, gt_lwm, k, b, steps, ablation } => {
                 let v = match variant {
                     VariantKey::Lwm0 => "lwm0",
                     VariantKey::Latent => "latent",
@@ -225,7 +238,8 @@ impl RowKind {
                 let star = if *gt_lwm { "*" } else { "" };
                 let kb = if *k > 0 { format!(" K={k} B={b}") } else { String::new() };
                 let rl = if *rl { " + RL" } else { "" };
-                format!("{v}{star}{kb}{rl} ({steps} steps)")
+                let ab = ablation.map(|a| format!(", ablated: {}", a.name())).unwrap_or_default();
+                format!("{v}{star}{kb}{rl} ({steps} steps){ab}")
             }
         }
     }
@@ -321,7 +335,9 @@ impl Results {
             .rows
             .iter()
             .filter_map(|row| match row.kind {
-                RowKind::Model { variant, rl, gt_lwm, k, b, steps } if (variant, rl, gt_lwm, k, b) == key => {
+                RowKind::Model { variant, rl, gt_lwm, k, b, steps, ablation: None }
+                    if (variant, rl, gt_lwm, k, b) == key =>
+                {
                     Some((row, steps))
                 }
                 _ => None,
@@ -352,7 +368,16 @@ impl Results {
             .rows
             .iter()
             .filter(|r| {
-                matches!(r.kind, RowKind::Model { variant: VariantKey::Latent, rl: false, gt_lwm: true, .. })
+                matches!(
+                    r.kind,
+                    RowKind::Model {
+                        variant: VariantKey::Latent,
+                        rl: false,
+                        gt_lwm: true,
+                        ablation: None,
+                        ..
+                    }
+                )
             })
             .collect();
         v.sort_by_key(|r| (reasoning_tokens(r), r.kind.clone()));
@@ -369,7 +394,12 @@ impl Results {
             .filter(|r| {
                 !t1.contains(&r.kind)
                     && !sweep.contains(&r.kind)
-                    && !matches!(r.kind, RowKind::Reference(_) | RowKind::Privileged { .. })
+                    && !matches!(
+                        r.kind,
+                        RowKind::Reference(_)
+                            | RowKind::Privileged { .. }
+                            | RowKind::Model { ablation: Some(_), .. }
+                    )
             })
             .collect()
     }
@@ -478,6 +508,11 @@ pub fn run(a: &ReportArgs) -> Result<String> {
             c.z,
             if c.met { "met" } else { "not met" }
         ));
+    }
+    for u in usage::check(&res) {
+        for l in u.summary() {
+            s.push_str(&format!("usage: {l}\n"));
+        }
     }
     for d in &driven {
         s.push_str(&format!(

@@ -424,3 +424,78 @@ fn a_longer_baseline_is_the_tokens_matched_row() {
     assert!(!md.contains("matched tokens |"), "{md}");
     assert!(md.contains("| ∅ (None), matched steps |  |  | **0.700** |"), "{md}");
 }
+
+/// An ablated evaluation of the latent* row is its own row, paired with the row's own reasoning:
+/// one that costs a constant 0.3 m, one that changes nothing and one that helps get their
+/// verdicts; none of them enters Table 1; the final action beats its proposals by 0.5 m.
+#[test]
+fn usage_ablations_are_paired_with_the_row_they_ablate() {
+    let d = tempfile::tempdir().unwrap();
+    let mut files = Vec::new();
+    for seed in [0, 1] {
+        let own = write_row(
+            d.path(),
+            &format!("s1/{seed}/own"),
+            "latent",
+            false,
+            Some("gt"),
+            (5, 2),
+            seed,
+            1.0,
+            None,
+        );
+        files.push(own);
+        for (ab, ade) in [("lwm0", 1.3), ("swap-proposals", 1.0), ("teacher-proposals", 0.8)] {
+            // The same run and LWM source as the row it ablates: only the ablation tells them apart.
+            let p = write_row(
+                d.path(),
+                &format!("s1/{seed}/{ab}"),
+                "latent",
+                false,
+                Some("gt"),
+                (5, 2),
+                seed,
+                ade,
+                None,
+            );
+            let mut v: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+            v["model"]["ablation"] = json!(ab);
+            std::fs::write(&p, serde_json::to_string(&v).unwrap()).unwrap();
+            files.push(p);
+        }
+    }
+    let inputs = files.iter().map(|f| EvalInput::read(f).unwrap()).collect();
+    let res = Results::new(input::merge_shards(inputs).unwrap(), (5, 2));
+    assert_eq!(res.rows.len(), 4);
+    let star = res.table1(Table1Row::LatentStar).unwrap();
+    assert!(matches!(star.kind, RowKind::Model { ablation: None, .. }));
+    assert!((star.ade().mean() - 1.0).abs() < 1e-9);
+    assert!(res.others().is_empty() && res.sweep().len() == 1);
+    let us = usage::check(&res);
+    assert_eq!(us.len(), 1);
+    assert_eq!(us[0].name, "Latent CoT*");
+    let got: Vec<(Ablation, f64, f64)> =
+        us[0].ablated.iter().map(|a| (a.ablation, a.diff.unwrap().lo, a.diff.unwrap().hi)).collect();
+    let want = [(Ablation::Lwm0, 0.3), (Ablation::SwapProposals, 0.0), (Ablation::TeacherProposals, -0.2)];
+    assert_eq!(got.len(), 3);
+    for ((a, lo, hi), (wa, w)) in got.iter().zip(want) {
+        assert_eq!(*a, wa);
+        assert!((lo - w).abs() < 1e-9 && (hi - w).abs() < 1e-9, "{a:?}: [{lo}, {hi}] vs {w}");
+    }
+    let g = us[0].over_proposals.unwrap();
+    assert!((g.estimate + 0.5).abs() < 1e-9);
+    let md = usage::markdown(&res);
+    assert!(md.contains("seeds 0, 1"), "{md}");
+    assert!(md.contains("| every LWM_{t+1} replaced by LWM₀ (`lwm0`) | 1.300 [1.300, 1.300] | +0.300 [+0.300, +0.300] | costs ADE: the action reads it |"), "{md}");
+    assert!(
+        md.contains(
+            "(`swap-proposals`) | 1.000 [1.000, 1.000] | +0.000 [+0.000, +0.000] | no clear difference |"
+        ),
+        "{md}"
+    );
+    assert!(md.contains("| -0.200 [-0.200, -0.200] | helps |"), "{md}");
+    assert!(md.contains("the final action beats its proposals"), "{md}");
+    assert!(!md.contains("other-clip-lwm"), "an ablation not evaluated has no line: {md}");
+    assert!(usage::markdown(&Results::new(vec![], (5, 2))).starts_with("Not evaluated"));
+}
