@@ -102,12 +102,14 @@ rm -rf "$p"
 sets=(--set data.train_clips=64 --set data.val_clips=16 --set model.device="$device")
 step paper_synth "$bin" data synth --config "$paper" "${sets[@]}" --out "$p/data"
 step paper_codebook "$bin" codebook fit --config "$paper" "${sets[@]}" --data "$p/data" --out "$p/cb.safetensors"
-train_sets=(--set train.stage0.log_every=1 --set train.stage0.val_every=1000 --set train.stage0.checkpoint_every=1000)
+# The device check times micro-batches of 8 clips (paper.toml accumulates 8 × 16 per step).
+train_sets=(--set train.stage0.batch=8 --set train.stage0.accum=1 --set train.stage0.log_every=1
+    --set train.stage0.val_every=1000 --set train.stage0.checkpoint_every=1000)
 step paper_stage0 "$bin" train --stage 0 --variant lwm0 --config "$paper" "${sets[@]}" "${train_sets[@]}" \
     --set train.stage0.steps=6 --data "$p/data" --codebook "$p/cb.safetensors" --out "$p/s0"
 step paper_stage1 "$bin" train --stage 1 --variant latent --config "$paper" "${sets[@]}" \
-    --set train.stage1.steps=2 --set train.stage1.log_every=1 --set train.stage1.val_every=1000 \
-    --set train.stage1.checkpoint_every=1000 --data "$p/data" --codebook "$p/cb.safetensors" \
+    --set train.stage1.steps=2 --set train.stage1.batch=8 --set train.stage1.accum=1 \
+    --set train.stage1.log_every=1 --set train.stage1.val_every=1000 --set train.stage1.checkpoint_every=1000 --data "$p/data" --codebook "$p/cb.safetensors" \
     --init "$p/s0" --out "$p/s1"
 # (4) Generation: batch-1 latency over 8 clips, batch-8 throughput.
 step paper_generate "$bin" eval --planner model --run "$p/s1" --config "$paper" "${sets[@]}" \

@@ -188,6 +188,20 @@ pub enum Command {
     /// Inspect or run HF-format weights (Qwen3 decoder, DINOv2 ViT); build the `[model]` backbone.
     #[command(subcommand)]
     Weights(WeightsCommand),
+    /// Configs: print one resolved, with every key's meaning.
+    #[command(subcommand)]
+    Config(ConfigCommand),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum ConfigCommand {
+    /// Print the resolved config (`--config`, the files it `extends`, `--set`) as TOML: every
+    /// key with its value, defaults included, under its doc comment. The output loads as a
+    /// config that resolves to the same values.
+    Show {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+    },
 }
 
 /// What `lcdrive train` trains.
@@ -720,6 +734,14 @@ pub fn run(cli: Cli) -> Result<()> {
                     println!("wrote {name} {shape:?} to {}", o.display());
                 }
             }
+            Ok(())
+        }
+        Command::Config(ConfigCommand::Show { cfg }) => {
+            let config = cfg.load()?;
+            let from = cfg.config.as_ref().map_or("the defaults".to_string(), |p| p.display().to_string());
+            let sets: String = cfg.sets.iter().map(|s| format!(" --set {s}")).collect();
+            let seed = cfg.seed.map(|s| format!(" --seed {s}")).unwrap_or_default();
+            print!("{}", crate::config::docs::show(&config, &format!("Resolved from {from}{sets}{seed}.")));
             Ok(())
         }
         Command::Weights(WeightsCommand::Init { cfg, forward, out }) => {

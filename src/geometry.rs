@@ -114,8 +114,11 @@ pub struct OrientedBox {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EgoBox {
+    /// Footprint length (m).
     pub length: f64,
+    /// Footprint width (m).
     pub width: f64,
+    /// Distance from the rear axle forward to the footprint's centre (m).
     pub rear_axle_to_center: f64,
 }
 

@@ -6,37 +6,52 @@ use serde::{Deserialize, Serialize};
 /// `config.json` are ignored (HF files carry many).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Qwen3Config {
+    /// Rows of the token embedding (and output head); must hold every token the layout uses.
     pub vocab_size: usize,
+    /// Width of the residual stream (d_model).
     pub hidden_size: usize,
+    /// Width of each SwiGLU feed-forward block.
     pub intermediate_size: usize,
+    /// Decoder layers.
     pub num_hidden_layers: usize,
+    /// Query heads per layer.
     pub num_attention_heads: usize,
+    /// Key/value heads per layer (grouped-query attention; divides the query heads).
     pub num_key_value_heads: usize,
+    /// Width of one attention head (unset: `hidden_size / num_attention_heads`).
     #[serde(default)]
     pub head_dim: Option<usize>,
+    /// Longest sequence the RoPE tables cover (tokens).
     #[serde(default = "default_max_pos")]
     pub max_position_embeddings: usize,
+    /// ε of every RMSNorm.
     #[serde(default = "default_rms_eps")]
     pub rms_norm_eps: f64,
-    /// transformers < 5 writes `rope_theta` at the top level …
+    /// RoPE base frequency θ; transformers < 5 writes it here at the top level …
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rope_theta: Option<f64>,
-    /// … transformers ≥ 5 inside `rope_parameters`.
+    /// … transformers ≥ 5 inside `rope_parameters` (which then takes precedence).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rope_parameters: Option<RopeParameters>,
+    /// The output head reuses the token embedding matrix.
     #[serde(default)]
     pub tie_word_embeddings: bool,
+    /// Biases on the q/k/v/o projections.
     #[serde(default)]
     pub attention_bias: bool,
+    /// Feed-forward activation (only `silu`).
     #[serde(default = "default_act")]
     pub hidden_act: String,
+    /// Std of the seeded normal initialisation of the weights.
     #[serde(default = "default_init_range")]
     pub initializer_range: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct RopeParameters {
+    /// RoPE base frequency θ.
     pub rope_theta: f64,
+    /// RoPE scaling (only `default`: none).
     #[serde(default = "default_rope_type")]
     pub rope_type: String,
 }
@@ -99,33 +114,46 @@ impl Qwen3Config {
 /// Mirrors HF `Dinov2Config` (and `Dinov2WithRegistersConfig`'s `num_register_tokens`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Dinov2Config {
+    /// Width of the patch tokens.
     #[serde(default = "d_hidden")]
     pub hidden_size: usize,
+    /// Transformer layers.
     #[serde(default = "d_layers")]
     pub num_hidden_layers: usize,
+    /// Attention heads per layer.
     #[serde(default = "d_heads")]
     pub num_attention_heads: usize,
+    /// Feed-forward width as a multiple of `hidden_size`.
     #[serde(default = "d_mlp_ratio")]
     pub mlp_ratio: usize,
+    /// Feed-forward activation (only `gelu`).
     #[serde(default = "d_act")]
     pub hidden_act: String,
+    /// Std of the seeded normal initialisation of the weights.
     #[serde(default = "d_init")]
     pub initializer_range: f64,
+    /// ε of every LayerNorm.
     #[serde(default = "d_eps")]
     pub layer_norm_eps: f64,
     /// Side of the square grid the position embeddings were trained for (pixels).
     #[serde(default = "d_image")]
     pub image_size: usize,
+    /// Side of a square patch (pixels).
     #[serde(default = "d_patch")]
     pub patch_size: usize,
+    /// Input channels (3: RGB).
     #[serde(default = "d_channels")]
     pub num_channels: usize,
+    /// Biases on the q/k/v projections.
     #[serde(default = "d_true")]
     pub qkv_bias: bool,
+    /// Initial LayerScale factor on each residual branch.
     #[serde(default = "d_one")]
     pub layerscale_value: f64,
+    /// SwiGLU feed-forward (not supported: must be `false`).
     #[serde(default)]
     pub use_swiglu_ffn: bool,
+    /// Register tokens appended to the patch tokens (DINOv2 with registers).
     #[serde(default)]
     pub num_register_tokens: usize,
     /// Not used here (masked image modelling); written `false` so HF expects no `mask_token`.

@@ -9,7 +9,9 @@ use super::check;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
+    /// Clips in the train split.
     pub train_clips: usize,
+    /// Clips in the val split (learning curves, tuning).
     pub val_clips: usize,
     /// Held out: read by no training or tuning code, only by the final evaluations.
     pub test_clips: usize,
@@ -96,14 +98,19 @@ impl Default for WorldConfig {
 pub struct CameraConfig {
     /// Render camera frames into clips (`false`: trajectories, agents and maps only — fast).
     pub enabled: bool,
+    /// Image width (pixels).
     pub width: usize,
+    /// Image height (pixels).
     pub height: usize,
     /// Frames per camera, 0.1 s apart, the last at t0 (paper: 4, at t0−0.3 … t0).
     pub frames: usize,
+    /// Horizontal field of view of the wide camera (degrees).
     pub wide_hfov_deg: f64,
+    /// Horizontal field of view of the telephoto camera (degrees).
     pub tele_hfov_deg: f64,
-    /// Mounting height above ground (m) and forward offset from the rear axle (m).
+    /// Mounting height above ground (m).
     pub mount_height: f64,
+    /// Mounting offset ahead of the rear axle (m).
     pub mount_forward: f64,
 }
 

@@ -9,7 +9,9 @@ use super::check;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SamplingConfig {
+    /// Softmax temperature (0: greedy).
     pub temperature: f64,
+    /// Nucleus: sample from the smallest set of tokens holding this much probability (1: all).
     pub top_p: f64,
 }
 

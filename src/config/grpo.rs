@@ -24,6 +24,8 @@ pub struct GrpoConfig {
     pub group: usize,
     /// Completions per optimiser step (paper 32): `train.stage2.batch × accum × group`.
     pub completions_per_update: usize,
+    /// How the loss is normalised: `sum` (the paper's, over a completion's tokens) or
+    /// `token` (also divided by the tokens per completion).
     pub normalize: GrpoNorm,
     /// Divide the centred advantage by the group's std (original GRPO); the paper does not.
     pub std_advantage: bool,
@@ -31,8 +33,10 @@ pub struct GrpoConfig {
     pub kl_coef: f64,
     /// Where rollout LWM tokens come from: `pred` (f_phi) or `gt` (the encoder over GT boxes).
     pub lwm: LwmSource,
-    /// Rollout sampling. 1.0 / 1.0 samples π itself (the on-policy case the loss assumes).
+    /// Rollout softmax temperature; 1.0 with `top_p` 1.0 samples π itself (the on-policy case
+    /// the loss assumes).
     pub temperature: f64,
+    /// Rollout nucleus (1: all tokens).
     pub top_p: f64,
 }
 

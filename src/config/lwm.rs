@@ -50,9 +50,11 @@ pub struct LwmConfig {
     /// forecasting only, as the paper does; its forecasting head reads each agent's own token, so
     /// nothing there makes the two LWM tokens keep the agents.
     pub box_weight: f64,
-    /// Probe (LWM → nearest agents' boxes): agents decoded, optimiser steps, lr.
+    /// Probe (LWM tokens → the nearest agents' boxes, `train --stage lwm`): agents decoded.
     pub probe_agents: usize,
+    /// Probe optimiser steps.
     pub probe_steps: usize,
+    /// Probe learning rate.
     pub probe_lr: f64,
 }
 

@@ -13,6 +13,7 @@ pub mod backbone;
 mod closed_loop;
 mod codebook;
 mod data;
+pub mod docs;
 mod eval;
 mod grpo;
 mod lwm;
@@ -24,7 +25,7 @@ mod train;
 mod vit;
 mod vla;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
@@ -120,16 +121,11 @@ impl Default for Config {
 }
 
 impl Config {
-    /// Load `path` (or the defaults when `None`), apply `--set` overrides, validate.
+    /// Load `path` (or the defaults when `None`) with the files it `extends`, apply `--set`
+    /// overrides, validate.
     pub fn load(path: Option<&Path>, sets: &[String]) -> Result<Self> {
         let (mut table, origin) = match path {
-            Some(p) => {
-                let text =
-                    std::fs::read_to_string(p).with_context(|| format!("reading config {}", p.display()))?;
-                let t: toml::Table =
-                    toml::from_str(&text).with_context(|| format!("parsing config {}", p.display()))?;
-                (t, p.display().to_string())
-            }
+            Some(p) => (read_extended(p, &mut Vec::new())?, p.display().to_string()),
             None => (toml::Table::new(), "<defaults>".to_string()),
         };
         for s in sets {
@@ -145,6 +141,13 @@ impl Config {
     }
 
     fn from_table(table: toml::Table, origin: &str) -> Result<Self> {
+        let cfg = Self::from_table_unchecked(table, origin)?;
+        cfg.validate().with_context(|| format!("config {origin}"))?;
+        Ok(cfg)
+    }
+
+    /// Keys and types only: `table` over the defaults, no range checks.
+    fn from_table_unchecked(table: toml::Table, origin: &str) -> Result<Self> {
         check_backbone_keys(&table).with_context(|| format!("config {origin}"))?;
         // Keys a table leaves out take the *enclosing* default's values, not their own type's
         // `Default`: e.g. `[train.stage2]` with only `steps` keeps Stage 2's lr 1e-6 (serde's
@@ -152,12 +155,10 @@ impl Config {
         // decoder's keys (HF config structs have required fields).
         let mut value = toml::Value::try_from(Config::default()).expect("the default config serialises");
         merge(&mut value, toml::Value::Table(table));
-        let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+        serde_path_to_error::deserialize(value).map_err(|e| {
             let path = e.path().to_string();
             anyhow::anyhow!("config {origin}: key `{path}`: {}", e.into_inner())
-        })?;
-        cfg.validate().with_context(|| format!("config {origin}"))?;
-        Ok(cfg)
+        })
     }
 
     /// Range checks; each message names the key. Each section checks its own keys; the few
@@ -197,9 +198,43 @@ fn check(ok: bool, key: &str, msg: &str) -> Result<()> {
     }
 }
 
-/// Apply one `a.b.c=value` override. The value is read as TOML (numbers, booleans, arrays,
-/// quoted strings) and falls back to a bare string.
-/// Overlay `over` on `base`: tables merge key by key, anything else replaces.
+/// The top-level key by which a config file names the file it builds on.
+pub const EXTENDS: &str = "extends";
+
+/// Read the config file `path` as one table: the file it `extends` (a path relative to `path`'s
+/// directory) first, recursively, then `path`'s own keys over it. Each file's keys are checked
+/// on their own, so an unknown key names the file it is in. `chain` holds the files that
+/// include this one, to refuse a cycle naming it.
+fn read_extended(path: &Path, chain: &mut Vec<(PathBuf, String)>) -> Result<toml::Table> {
+    let name = path.display().to_string();
+    let canon = path.canonicalize().with_context(|| format!("reading config {name}"))?;
+    if let Some(i) = chain.iter().position(|(c, _)| *c == canon) {
+        let names: Vec<&str> = chain[i..].iter().map(|(_, n)| n.as_str()).chain([name.as_str()]).collect();
+        bail!("config {}: `{EXTENDS}` cycle: {}", chain[0].1, names.join(" → "));
+    }
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading config {name}"))?;
+    let mut own: toml::Table = toml::from_str(&text).with_context(|| format!("parsing config {name}"))?;
+    let base = match own.remove(EXTENDS) {
+        None => None,
+        Some(toml::Value::String(b)) => Some(path.parent().unwrap_or(Path::new("")).join(b)),
+        Some(v) => bail!(
+            "config {name}: key `{EXTENDS}`: expected the path of a config file, got a {}",
+            v.type_str()
+        ),
+    };
+    Config::from_table_unchecked(own.clone(), &name)?;
+    let Some(base) = base else { return Ok(own) };
+    chain.push((canon, name));
+    let mut table = read_extended(&base, chain)?;
+    chain.pop();
+    let mut value = toml::Value::Table(std::mem::take(&mut table));
+    merge(&mut value, toml::Value::Table(own));
+    match value {
+        toml::Value::Table(t) => Ok(t),
+        _ => unreachable!("a table merged over a table is a table"),
+    }
+}
+
 /// The field names serde knows for struct `T` (its `deserialize_struct` call lists them).
 fn struct_fields<'de, T: Deserialize<'de>>() -> &'static [&'static str] {
     use serde::de::{value::Error, Error as _, Visitor};
@@ -250,6 +285,7 @@ fn check_backbone_keys(table: &toml::Table) -> Result<()> {
     Ok(())
 }
 
+/// Overlay `over` on `base`: tables merge key by key, anything else replaces.
 fn merge(base: &mut toml::Value, over: toml::Value) {
     match (base, over) {
         (toml::Value::Table(b), toml::Value::Table(o)) => {
@@ -266,6 +302,8 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
     }
 }
 
+/// Apply one `a.b.c=value` override. The value is read as TOML (numbers, booleans, arrays,
+/// quoted strings) and falls back to a bare string.
 pub fn apply_set(table: &mut toml::Table, set: &str) -> Result<()> {
     let (key, raw) = set.split_once('=').with_context(|| format!("--set `{set}`: expected KEY=VALUE"))?;
     let key = key.trim();

@@ -105,9 +105,15 @@ pub struct ModelConfig {
     /// Left out of the stored config when f32, so runs from before the key resume unchanged.
     #[serde(skip_serializing_if = "ModelDtype::is_f32")]
     pub dtype: ModelDtype,
+    /// HF directory (config.json + model.safetensors) of a released decoder, e.g. Qwen3-0.6B:
+    /// its shape and weights replace `[model.decoder]` (unset: inline, seeded init).
     pub decoder_hf_dir: Option<std::path::PathBuf>,
+    /// HF directory of a released ViT, e.g. dinov2-small: its shape and weights replace
+    /// `[model.vit]` (unset: inline, seeded init).
     pub vit_hf_dir: Option<std::path::PathBuf>,
+    /// The Qwen3-style decoder, in the keys of its HF `config.json`.
     pub decoder: Qwen3Config,
+    /// The DINOv2-style ViT, in the keys of its HF `config.json`.
     pub vit: Dinov2Config,
 }
 

@@ -143,3 +143,174 @@ fn shipped_configs_parse() {
     }
     assert!(n >= 2, "expected at least tiny.toml and demo.toml in {}", dir.display());
 }
+
+fn shipped_configs() -> Vec<std::path::PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let mut v: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    v.sort();
+    v
+}
+
+/// Dotted keys of a table's leaves (`train.stage0.lr`).
+fn leaf_keys(t: &toml::Table, prefix: &str, out: &mut Vec<(String, toml::Value)>) {
+    for (k, v) in t {
+        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+        match v {
+            toml::Value::Table(t) => leaf_keys(t, &key, out),
+            v => out.push((key, v.clone())),
+        }
+    }
+}
+
+fn value_at<'a>(t: &'a toml::Value, key: &str) -> Option<&'a toml::Value> {
+    key.split('.').try_fold(t, |v, k| v.get(k))
+}
+
+#[test]
+fn extends_overlays_the_base_relative_to_the_including_file() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir(dir.path().join("sub")).unwrap();
+    std::fs::write(dir.path().join("base.toml"), "seed = 3\n[data]\ntrain_clips = 10\nval_clips = 5\n")
+        .unwrap();
+    std::fs::write(dir.path().join("sub/child.toml"), "extends = \"../base.toml\"\n[data]\nval_clips = 7\n")
+        .unwrap();
+    let c = Config::load(Some(&dir.path().join("sub/child.toml")), &["data.test_clips=2".into()]).unwrap();
+    assert_eq!((c.seed, c.data.train_clips, c.data.val_clips, c.data.test_clips), (3, 10, 7, 2));
+    // A key of the base keeps the *base's* value, not the default, when the child leaves it out.
+    assert_ne!(c.data.train_clips, DataConfig::default().train_clips);
+}
+
+#[test]
+fn extends_refuses_cycles_naming_the_chain() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.toml"), dir.path().join("b.toml"));
+    std::fs::write(&a, "extends = \"b.toml\"\nseed = 1\n").unwrap();
+    std::fs::write(&b, "extends = \"a.toml\"\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&a), &[]).unwrap_err());
+    assert!(msg.contains("cycle") && msg.contains("a.toml → ") && msg.contains("b.toml → "), "{msg}");
+    std::fs::write(&a, "extends = \"a.toml\"\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&a), &[]).unwrap_err());
+    assert!(msg.contains("cycle"), "{msg}");
+    std::fs::write(&a, "extends = 3\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&a), &[]).unwrap_err());
+    assert!(msg.contains("key `extends`"), "{msg}");
+    std::fs::write(&a, "extends = \"missing.toml\"\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&a), &[]).unwrap_err());
+    assert!(msg.contains("missing.toml"), "{msg}");
+}
+
+#[test]
+fn extends_unknown_key_names_the_file_it_is_in() {
+    let dir = tempfile::tempdir().unwrap();
+    let (base, child) = (dir.path().join("base.toml"), dir.path().join("child.toml"));
+    std::fs::write(&base, "[train.stage0]\nstepz = 3\n").unwrap();
+    std::fs::write(&child, "extends = \"base.toml\"\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&child), &[]).unwrap_err());
+    assert!(msg.contains("base.toml") && msg.contains("train.stage0.stepz"), "{msg}");
+    std::fs::write(&base, "").unwrap();
+    std::fs::write(&child, "extends = \"base.toml\"\n[model.vit]\npatch = 4\n").unwrap();
+    let msg = format!("{:#}", Config::load(Some(&child), &[]).unwrap_err());
+    assert!(msg.contains("child.toml") && msg.contains("model.vit.patch"), "{msg}");
+}
+
+/// full.toml builds on demo.toml and states only what differs from it.
+#[test]
+fn full_states_only_what_differs_from_demo() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let own: toml::Table = toml::from_str(&std::fs::read_to_string(dir.join("full.toml")).unwrap()).unwrap();
+    assert_eq!(own.get(EXTENDS).and_then(toml::Value::as_str), Some("demo.toml"));
+    let demo = toml::Value::try_from(Config::load(Some(&dir.join("demo.toml")), &[]).unwrap()).unwrap();
+    let mut keys = Vec::new();
+    leaf_keys(&own, "", &mut keys);
+    for (key, v) in keys.iter().filter(|(k, _)| k != EXTENDS) {
+        assert_ne!(value_at(&demo, key), Some(v), "full.toml repeats demo.toml's `{key}`");
+    }
+    let full = Config::load(Some(&dir.join("full.toml")), &[]).unwrap();
+    assert_ne!(full, Config::load(Some(&dir.join("demo.toml")), &[]).unwrap());
+}
+
+fn leaves(schema: &docs::Schema, s: &docs::Struct) -> usize {
+    s.fields.iter().map(|f| schema.section(&f.ty).map_or(1, |(_, ss)| leaves(schema, ss))).sum()
+}
+
+/// Every key `config show` prints has its doc comment, and the output loads back to the config.
+#[test]
+fn show_documents_every_key_and_round_trips() {
+    let schema = docs::Schema::read();
+    fn walk(schema: &docs::Schema, s: &docs::Struct, path: &str, n: &mut usize) {
+        for f in &s.fields {
+            let key = if path.is_empty() { f.key.clone() } else { format!("{path}.{}", f.key) };
+            match schema.section(&f.ty) {
+                Some((_, ss)) => {
+                    assert!(!(f.doc.is_empty() && ss.doc.is_empty()), "section `{key}` has no doc comment");
+                    walk(schema, ss, &key, n);
+                }
+                None => {
+                    assert!(!f.doc.trim().is_empty(), "config key `{key}` has no doc comment");
+                    *n += 1;
+                }
+            }
+        }
+    }
+    let mut n = 0;
+    walk(&schema, schema.root(), "", &mut n);
+    assert!(n > 150, "only {n} keys read from the config structs");
+    for p in shipped_configs().into_iter().map(Some).chain([None]) {
+        let cfg = Config::load(p.as_deref(), &[]).unwrap();
+        let text = docs::show(&cfg, "header");
+        assert_eq!(Config::from_toml_str(&text, "show").unwrap(), cfg, "{p:?}");
+        let lines: Vec<&str> = text.lines().collect();
+        let mut printed = 0;
+        for (i, l) in lines.iter().enumerate() {
+            if !l.starts_with('#') && !l.is_empty() {
+                assert!(i > 0 && lines[i - 1].starts_with("# "), "{p:?}: `{l}` printed without its comment");
+                printed += usize::from(!l.starts_with('['));
+            }
+        }
+        // Every key with a value is printed (only unset optional keys are comments).
+        let unset: usize = lines
+            .iter()
+            .filter_map(|l| l.strip_prefix("# ")?.strip_suffix(" is unset"))
+            .map(|k| match k.strip_prefix('[').and_then(|k| k.strip_suffix(']')) {
+                Some(section) => {
+                    leaves(&schema, schema.section(&schema.field(section).unwrap().ty).unwrap().1)
+                }
+                None => 1,
+            })
+            .sum();
+        assert_eq!(printed + unset, n, "{p:?}");
+    }
+}
+
+/// Every key of every shipped config is a key of the schema (so `config show` documents it).
+#[test]
+fn shipped_config_keys_are_known() {
+    let schema = docs::Schema::read();
+    for p in shipped_configs() {
+        let own: toml::Table = toml::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        let mut keys = Vec::new();
+        leaf_keys(&own, "", &mut keys);
+        for (key, _) in keys.iter().filter(|(k, _)| k != EXTENDS) {
+            assert!(schema.field(key).is_some(), "{}: `{key}` is not a config key", p.display());
+        }
+    }
+}
+
+/// Every key line of a shipped config carries a comment (its meaning and unit) on the line.
+#[test]
+fn shipped_config_keys_have_comments() {
+    for p in shipped_configs() {
+        let text = std::fs::read_to_string(&p).unwrap();
+        for (i, l) in text.lines().enumerate() {
+            let code = l.split('#').next().unwrap();
+            if code.contains('=') && !l.trim_start().starts_with('#') {
+                let comment = l[code.len()..].trim_start_matches('#').trim();
+                assert!(comment.len() > 3, "{}:{}: `{l}` has no comment", p.display(), i + 1);
+            }
+        }
+    }
+}

@@ -11,9 +11,9 @@ pub struct TextConfig {
     /// The `tokenizer.json` the text variant speaks: `lcdrive text-tokenizer fit` output, or any
     /// HF tokenizer (e.g. Qwen3's). Needed to train a text run (which then keeps its own copy).
     pub tokenizer: Option<std::path::PathBuf>,
-    /// `text-tokenizer fit`: BPE vocabulary (the 256 byte symbols included) and the minimum count
-    /// of a pair to be merged.
+    /// `text-tokenizer fit`: BPE vocabulary, the 256 byte symbols included (tokens).
     pub vocab_size: usize,
+    /// `text-tokenizer fit`: the minimum count of a pair to be merged.
     pub min_frequency: u64,
     /// Longest text in tokens: longer training rationales are cut (and not taught to stop);
     /// generation forces [/TXT] there.

@@ -11,21 +11,27 @@ use super::check;
 pub struct RunConfig {
     /// Optimiser steps.
     pub steps: usize,
-    /// Clips per micro-batch; `accum` micro-batches make one optimiser step.
+    /// Clips per micro-batch.
     pub batch: usize,
+    /// Micro-batches per optimiser step (gradient accumulation).
     pub accum: usize,
-    /// Peak learning rate, linear warmup steps, floor as a fraction of the peak.
+    /// Peak learning rate (after warmup; cosine decay to `min_lr_ratio` × it).
     pub lr: f64,
+    /// Linear warmup (optimiser steps).
     pub warmup: usize,
+    /// Floor of the cosine schedule, as a fraction of the peak lr.
     pub min_lr_ratio: f64,
+    /// AdamW decoupled weight decay.
     pub weight_decay: f64,
     /// Global gradient-norm clip (≤ 0 disables).
     pub grad_clip: f64,
+    /// Log the training loss every this many steps.
     pub log_every: usize,
     /// Validation every this many steps (0: only at the end).
     pub val_every: usize,
     /// Checkpoint every this many steps (and always at the end).
     pub checkpoint_every: usize,
+    /// Scheduled checkpoints kept: each new one prunes all but the newest this many.
     pub keep_checkpoints: usize,
 }
 
@@ -74,8 +80,11 @@ impl RunConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainConfig {
+    /// Stage 0 (non-reasoning SFT) schedule.
     pub stage0: RunConfig,
+    /// Stage 1 (latent-CoT cold start) schedule.
     pub stage1: RunConfig,
+    /// Stage 2 (GRPO) schedule; its batch counts clips, each with `grpo.group` completions.
     pub stage2: RunConfig,
     /// λ of the Stage-1 loss L_token + λ·L_lwm (paper 0.1).
     pub lambda_lwm: f64,
@@ -83,8 +92,9 @@ pub struct TrainConfig {
     pub stop_grad_targets: bool,
     /// Train the LWM encoder and compressor jointly with the VLA (paper: yes, in Stage 1).
     pub train_lwm: bool,
-    /// Validation clips (0: the whole val split) and batch.
+    /// Validation clips (0: the whole val split).
     pub val_clips: usize,
+    /// Validation batch (clips).
     pub val_batch: usize,
     /// Stage 0/1 validation also decodes a greedy plan (f_phi's LWM) for the first this many
     /// validation clips and logs its ADE (`val_ade`, the learning curve); 0: off.

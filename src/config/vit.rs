@@ -16,9 +16,11 @@ pub struct VitConfig {
     /// freezes it: Stage 0 needs the pretrained ViT (`--vit-dir`), later stages inherit it.
     pub trainable: bool,
     /// BEV grid of the perception objective, in the ego frame of each camera frame's time:
-    /// forward range and half width (m), square cells (m).
+    /// forward range (m).
     pub bev_range_m: f64,
+    /// BEV grid half width (m).
     pub bev_half_width_m: f64,
+    /// BEV grid square cell side (m).
     pub bev_cell_m: f64,
     /// Width of the BEV head's per-patch projection.
     pub head_dim: usize,

@@ -12,8 +12,9 @@ pub struct VlaConfig {
     pub image_merge: usize,
     /// Egomotion tokens (the 16 history samples are grouped evenly).
     pub ego_tokens: usize,
-    /// Reasoning depth K (proposal blocks per branch) and branches B (paper 5 and 2).
+    /// Reasoning depth K: proposal blocks per branch (paper 5).
     pub k: usize,
+    /// Reasoning branches B (paper 2).
     pub b: usize,
     /// Hidden width of the LWM head f_phi.
     pub lwm_head_hidden: usize,
