@@ -365,7 +365,7 @@ fn line(name: &str, rows: usize, tokens: usize, t: &StepTimes) {
 
 fn main() -> Result<()> {
     lcdrive::nn::keep_freed_memory();
-    lcdrive::nn::on_pool(bench_main)
+    lcdrive::nn::on_pool(None, bench_main)
 }
 
 /// A second process looping Stage-0 steps (this bench's `--only stage0`), killed when dropped.

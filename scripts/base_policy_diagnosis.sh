@@ -20,8 +20,8 @@ BASE=(--set vit.trainable=true --set vla.route_command=false --set privileged.ro
       --set train.stage0.steps=750 --set train.token_noise=0 --set train.val_clips=240 --set train.val_ade_clips=0)
 export RAYON_NUM_THREADS=1
 [ -f "$OUT/data/manifest.json" ] || "$B" data synth --config "$OUT/demo.toml" --out "$OUT/data" > "$OUT/logs/synth.log"
-[ -f "$OUT/codebook.safetensors" ] || "$B" codebook fit --config "$OUT/demo.toml" --data "$OUT/data" --out "$OUT/codebook.safetensors" > "$OUT/logs/codebook.log"
-[ -f "$OUT/vit/pretrain_report.json" ] || "$B" train --stage vit --config "$OUT/demo.toml" --data "$OUT/data" --out "$OUT/vit" > "$OUT/logs/vit.log"
+[ -f "$OUT/codebook.safetensors" ] || "$B" codebook fit --config "$OUT/demo.toml" --data "$OUT/data" --out-file "$OUT/codebook.safetensors" > "$OUT/logs/codebook.log"
+[ -f "$OUT/vit/pretrain_report.json" ] || "$B" train vit --config "$OUT/demo.toml" --data "$OUT/data" --out "$OUT/vit" > "$OUT/logs/vit.log"
 
 row() { # NAME SEED SETS... : Stage 0 none, then both evaluations; one line in results.tsv
     local name=$1 seed=$2; shift 2
@@ -30,7 +30,7 @@ row() { # NAME SEED SETS... : Stage 0 none, then both evaluations; one line in r
     local vit=()
     [[ " $* " == *" vit.trainable=false "* ]] && vit=(--vit-dir "$OUT/vit")
     local run="$OUT/r/$name-s$seed" log="$OUT/logs/$name-s$seed"
-    "$B" train --stage 0 --variant none --config "$OUT/demo.toml" "${sets[@]}" --seed "$seed" --data "$OUT/data" \
+    "$B" train stage0 --variant none --config "$OUT/demo.toml" "${sets[@]}" --seed "$seed" --data "$OUT/data" \
         --codebook "$OUT/codebook.safetensors" --out "$run" --resume "${vit[@]}" > "$log.train.log" 2>&1
     "$B" eval --config "$OUT/demo.toml" "${sets[@]}" --seed "$seed" --data "$OUT/data" --split val --planner model \
         --run "$run" --out "$OUT/e/$name-s$seed" --latency 0 > "$log.eval.log" 2>&1
@@ -50,7 +50,7 @@ privileged() { # NAME SEED SETS...
     local sets=("${BASE[@]}")
     for a in "$@"; do sets+=(--set "$a"); done
     local run="$OUT/r/$name-s$seed"
-    "$B" train --stage privileged --inputs ego --config "$OUT/demo.toml" "${sets[@]}" --seed "$seed" --data "$OUT/data" \
+    "$B" train privileged --inputs ego --config "$OUT/demo.toml" "${sets[@]}" --seed "$seed" --data "$OUT/data" \
         --out "$run" --resume > "$OUT/logs/$name-s$seed.log" 2>&1
     "$B" eval --config "$OUT/demo.toml" "${sets[@]}" --data "$OUT/data" --split val --planner model --run "$run" \
         --out "$OUT/e/$name-s$seed" --latency 0 > "$OUT/logs/$name-s$seed.eval.log" 2>&1

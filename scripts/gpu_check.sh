@@ -80,10 +80,10 @@ fi
 tiny="$out/tiny"
 rm -rf "$tiny"
 step tiny_synth "$bin" data synth --config configs/tiny.toml --out "$tiny/data"
-step tiny_codebook "$bin" codebook fit --config configs/tiny.toml --data "$tiny/data" --out "$tiny/cb.safetensors"
+step tiny_codebook "$bin" codebook fit --config configs/tiny.toml --data "$tiny/data" --out-file "$tiny/cb.safetensors"
 for run in "cpu cpu" "device $device"; do
     set -- $run
-    step "tiny_step_$1" "$bin" train --stage 0 --variant lwm0 --config configs/tiny.toml --data "$tiny/data" \
+    step "tiny_step_$1" "$bin" train stage0 --variant lwm0 --config configs/tiny.toml --data "$tiny/data" \
         --codebook "$tiny/cb.safetensors" --out "$tiny/s0-$1" \
         --set model.device="$2" --set train.stage0.steps=1 --set train.stage0.log_every=1 \
         --set train.stage0.val_every=1000 --set train.stage0.checkpoint_every=1000
@@ -101,22 +101,23 @@ p="$out/paper"
 rm -rf "$p"
 sets=(--set data.train_clips=64 --set data.val_clips=16 --set model.device="$device")
 step paper_synth "$bin" data synth --config "$paper" "${sets[@]}" --out "$p/data"
-step paper_codebook "$bin" codebook fit --config "$paper" "${sets[@]}" --data "$p/data" --out "$p/cb.safetensors"
+step paper_codebook "$bin" codebook fit --config "$paper" "${sets[@]}" --data "$p/data" --out-file "$p/cb.safetensors"
 # The device check times micro-batches of 8 clips (paper.toml accumulates 8 × 16 per step).
 train_sets=(--set train.stage0.batch=8 --set train.stage0.accum=1 --set train.stage0.log_every=1
     --set train.stage0.val_every=1000 --set train.stage0.checkpoint_every=1000)
-step paper_stage0 "$bin" train --stage 0 --variant lwm0 --config "$paper" "${sets[@]}" "${train_sets[@]}" \
+step paper_stage0 "$bin" train stage0 --variant lwm0 --config "$paper" "${sets[@]}" "${train_sets[@]}" \
     --set train.stage0.steps=6 --data "$p/data" --codebook "$p/cb.safetensors" --out "$p/s0"
-step paper_stage1 "$bin" train --stage 1 --variant latent --config "$paper" "${sets[@]}" \
+step paper_stage1 "$bin" train stage1 --config "$paper" "${sets[@]}" \
     --set train.stage1.steps=2 --set train.stage1.batch=8 --set train.stage1.accum=1 \
-    --set train.stage1.log_every=1 --set train.stage1.val_every=1000 --set train.stage1.checkpoint_every=1000 --data "$p/data" --codebook "$p/cb.safetensors" \
+    --set train.stage1.log_every=1 --set train.stage1.val_every=1000 --set train.stage1.checkpoint_every=1000 \
+    --data "$p/data" --codebook "$p/cb.safetensors" \
     --init "$p/s0" --out "$p/s1"
 # (4) Generation: batch-1 latency over 8 clips, batch-8 throughput.
 step paper_generate "$bin" eval --planner model --run "$p/s1" --config "$paper" "${sets[@]}" \
     --set eval.batch_size=8 --set eval.samples=1 --limit 8 --latency 8 --data "$p/data" --split val \
     --out "$p/eval"
 # (5) GRPO with G = 8 (4 clips × 8 completions).
-step paper_grpo "$bin" train --stage 2 --config "$paper" "${sets[@]}" --set train.stage2.steps=3 \
+step paper_grpo "$bin" train stage2 --config "$paper" "${sets[@]}" --set train.stage2.steps=3 \
     --set train.stage2.log_every=1 --set train.stage2.val_every=1000 --set train.stage2.checkpoint_every=1000 \
     --data "$p/data" --codebook "$p/cb.safetensors" --init "$p/s1" --out "$p/s2"
 

@@ -1,6 +1,6 @@
 """Write lcdrive datasets (manifest.json + <split>/shard_NNNNN.safetensors) from Python.
 
-Mirrors `src/data/shard.rs` (format_version 1) exactly; `lcdrive data inspect DIR` is the
+Mirrors `src/data/shard.rs` (format_version 1) exactly; `lcdrive data inspect --data DIR` is the
 authority that validates what this writes. Per clip `cNNNNN` a shard holds
   ego_hist [16,6] f32, ego_future [64,3] f32, agent_states [N,80,7] f32, agent_class [N] u8,
   agent_valid [N,80] u8, ego_dims [3] f32, optional map_vertices [V,2] f32 / map_ring_len [R] i32 /

@@ -50,7 +50,7 @@ def run_one(exe, args, name, sets, seed):
     result = out / "size.json"
     if result.exists():
         return json.loads(result.read_text())
-    cmd = [str(exe), "train", "--stage", "0", "--variant", "none", "--config", str(ROOT / "configs/demo.toml")]
+    cmd = [str(exe), "train", "stage0", "--variant", "none", "--config", str(ROOT / "configs/demo.toml")]
     for s in ["train.stage0.val_every=0", "train.val_ade_clips=240", "train.val_clips=240"] + sets:
         cmd += ["--set", s]
     cmd += ["--seed", str(seed), "--data", str(args.data), "--codebook", str(args.codebook), "--out", str(out)]

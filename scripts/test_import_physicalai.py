@@ -373,7 +373,7 @@ def main() -> int:
     def lcdrive_inspect_validates_the_shards():
         exe = Path(a.lcdrive)
         assert exe.is_file(), f"{exe} not built (cargo build --release)"
-        r2 = subprocess.run([str(exe), "data", "inspect", str(out)], capture_output=True, text=True)
+        r2 = subprocess.run([str(exe), "data", "inspect", "--data", str(out)], capture_output=True, text=True)
         assert r2.returncode == 0, r2.stdout + r2.stderr
         assert r2.stdout.count("all validated") == 2 and "2 cams × 4 frames × 40×64" in r2.stdout, r2.stdout
         # No simulator behind logged drives: the agent dependence is unknown, and said so.
@@ -411,7 +411,7 @@ def main() -> int:
         assert t["scenarios"]["Cut-In"]["unknown"] == 1 and t["threshold_m"] == 1.0, t
         with safe_open(str(d / "val/shard_00000.safetensors"), "np") as f:
             assert f.get_tensor("c00000.agent_dependence").shape == () and "c00001.agent_dependence_key" not in f.keys()
-        r2 = subprocess.run([str(exe), "data", "inspect", str(d)], capture_output=True, text=True)
+        r2 = subprocess.run([str(exe), "data", "inspect", "--data", str(d)], capture_output=True, text=True)
         assert r2.returncode == 0, r2.stdout + r2.stderr
         overall = [ln.split() for ln in r2.stdout.splitlines() if ln.strip().startswith("Overall")]
         assert overall == [["Overall", "3", "1", "1.25", "1.00", "2.20", "33", "%", "0.50"]], r2.stdout

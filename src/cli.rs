@@ -1,6 +1,11 @@
 //! Command-line definitions and dispatch. Raw arguments become typed values here (clap value
-//! enums, parsed specs), every check that involves several flags is in [`eval_planner`] and the
-//! train arms, and each arm loads the typed config and calls one library function.
+//! enums, parsed specs). One grammar: `--data DIR` is the dataset, `--out DIR` a directory the
+//! command writes (`--out-file FILE` where it writes one file), `--config`/`--set`/`--seed` the
+//! config, `--device` where a computing command runs, `--threads N` (global) the worker threads.
+//! Required options are required by clap, and each `train` stage is a subcommand with only the
+//! flags it takes; the cross-flag checks clap cannot express are `eval`'s ([`eval_planner`] and
+//! `--ablate`). Each arm loads the typed config and calls one library function.
+use std::num::NonZeroUsize;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
@@ -23,6 +28,9 @@ use crate::model::sequence::Variant;
     about = "LCDrive: latent chain-of-thought world modeling for end-to-end driving"
 )]
 pub struct Cli {
+    /// Worker threads of the compute pool (default: RAYON_NUM_THREADS, else one per core).
+    #[arg(long, global = true, value_name = "N")]
+    pub threads: Option<NonZeroUsize>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -43,11 +51,31 @@ pub struct ConfigArgs {
 
 impl ConfigArgs {
     pub fn load(&self) -> Result<Config> {
+        Config::load(self.config.as_deref(), &self.all_sets(None))
+    }
+
+    /// The `--set`s with `--seed` (and `--device`) as the keys they stand for.
+    fn all_sets(&self, device: Option<DeviceSpec>) -> Vec<String> {
         let mut sets = self.sets.clone();
-        if let Some(s) = self.seed {
-            sets.push(format!("seed={s}"));
-        }
-        Config::load(self.config.as_deref(), &sets)
+        sets.extend(self.seed.map(|s| format!("seed={s}")));
+        sets.extend(device.map(|d| format!("model.device={d}")));
+        sets
+    }
+}
+
+/// The config of a command that computes, and `--device` (a shorthand for `--set model.device=D`).
+#[derive(Debug, Args, Clone, Default)]
+pub struct ComputeArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Where the model runs: cpu, cuda:N or auto (overrides `model.device`).
+    #[arg(long, value_name = "cpu|cuda:N|auto")]
+    pub device: Option<DeviceSpec>,
+}
+
+impl ComputeArgs {
+    pub fn load(&self) -> Result<Config> {
+        Config::load(self.cfg.config.as_deref(), &self.cfg.all_sets(self.device))
     }
 }
 
@@ -62,15 +90,18 @@ pub enum Command {
     /// The trajectory codebook (k-means over Δ-poses).
     #[command(subcommand)]
     Codebook(CodebookCommand),
-    /// Train a stage: `lwm` (encoder pretraining), `0`, `1` or `2` (GRPO).
-    Train(TrainArgs),
+    /// Train one stage: `lwm` or `vit` pretraining, `stage0`, `stage1`, `stage2` (GRPO), or a
+    /// `privileged` reference planner. Each writes a run directory (`--out`).
+    #[command(subcommand)]
+    Train(TrainCommand),
     /// Evaluate a planner on a split (ADE, OffRoad, Coll, Corner Dist); writes OUT/eval.json.
     Eval {
         #[command(flatten)]
-        cfg: ConfigArgs,
+        cfg: ComputeArgs,
         /// Dataset directory.
         #[arg(long)]
         data: PathBuf,
+        /// Split to evaluate on.
         #[arg(long, value_enum, default_value_t = Split::Val)]
         split: Split,
         /// A reference planner, `model` (a trained run: `--run`) or `file` (trajectories another
@@ -78,15 +109,15 @@ pub enum Command {
         #[arg(long, value_enum)]
         planner: PlannerKind,
         /// Codebook file (for codebook-gt; a model run names its own).
-        #[arg(long)]
+        #[arg(long, required_if_eq("planner", "codebook-gt"))]
         codebook: Option<PathBuf>,
         /// Run directory of a trained model (`lcdrive train` output), for `--planner model`.
-        #[arg(long)]
+        #[arg(long, required_if_eq("planner", "model"))]
         run: Option<PathBuf>,
         /// Predictions file for `--planner file`: safetensors with `trajectories` [clips, samples,
         /// 64, 3] in rig(t0), optional `proposals`, and metadata `clip_ids` (README, "Scoring
         /// predictions made elsewhere").
-        #[arg(long)]
+        #[arg(long, required_if_eq("planner", "file"))]
         predictions: Option<PathBuf>,
         /// LWM tokens during generation: `pred` (f_phi, the deployable model) or `gt` (oracle
         /// rows, *: encoded from GT boxes along the model's own proposals).
@@ -101,9 +132,10 @@ pub enum Command {
         /// Output directory (eval.json).
         #[arg(long)]
         out: PathBuf,
-        /// Also write clips, predictions and per-sample metrics as JSON (for scripts/metrics_ref.py;
-        /// `lcdrive predictions from-export` turns it into a `--planner file` predictions file).
-        #[arg(long)]
+        /// Also write clips, predictions and per-sample metrics to this JSON file (for
+        /// scripts/metrics_ref.py; `lcdrive predictions from-export` turns it into a `--planner
+        /// file` predictions file).
+        #[arg(long, value_name = "FILE")]
         export: Option<PathBuf>,
         /// Evaluate only the first N clips of the split.
         #[arg(long)]
@@ -118,10 +150,11 @@ pub enum Command {
     /// Writes OUT/closed_loop.json.
     Sim {
         #[command(flatten)]
-        cfg: ConfigArgs,
+        cfg: ComputeArgs,
         /// Dataset directory (written by `lcdrive data synth`).
         #[arg(long)]
         data: PathBuf,
+        /// Split whose clips are driven.
         #[arg(long, value_enum, default_value_t = Split::Val)]
         split: Split,
         /// `expert` (the world's reactive expert), `gt-replay` (its poses, replayed),
@@ -129,7 +162,7 @@ pub enum Command {
         #[arg(long, value_enum)]
         planner: SimPlanner,
         /// Run directory of a trained model, for `--planner model`.
-        #[arg(long)]
+        #[arg(long, required_if_eq("planner", "model"))]
         run: Option<PathBuf>,
         /// LWM tokens during generation: `pred` (f_phi) or `gt` (LWM_0 from the observed past;
         /// closed loop has no future to encode later states from).
@@ -151,33 +184,33 @@ pub enum Command {
     /// The Text-CoT baseline's text tokenizer.
     #[command(subcommand, name = "text-tokenizer")]
     TextTokenizer(TextTokenizerCommand),
-    /// Merge eval.json files (shards included) into RESULTS.md: Tables 1–2, reasoning analysis,
-    /// inference cost, efficiency curve (PNG), claims check, config and seed of every row.
+    /// Merge eval.json files (shards included) into OUT/RESULTS.md: Tables 1–2, reasoning
+    /// analysis, inference cost, efficiency curve (PNGs under OUT/results), claims check, config
+    /// and seed of every row.
     Report {
         #[command(flatten)]
         cfg: ConfigArgs,
-        /// eval.json files, or directories searched for them.
+        /// eval.json (and closed_loop.json) files, or directories searched for them.
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
-        /// The Markdown file to write.
-        #[arg(long, default_value = "RESULTS.md")]
-        out: PathBuf,
-        /// Directory for the figures (linked relative to `--out`).
-        #[arg(long, default_value = "results")]
-        figures: PathBuf,
-        /// `timings.json` of `lcdrive reproduce` (wall time per step).
+        /// Output directory: RESULTS.md and its figures (results/).
         #[arg(long)]
+        out: PathBuf,
+        /// `timings.json` of `lcdrive reproduce` (wall time per step).
+        #[arg(long, value_name = "FILE")]
         timings: Option<PathBuf>,
-        /// Replace an existing `--out` outside a directory lcdrive writes (such as a committed
-        /// RESULTS.md); in a `reproduce` job directory it is replaced without asking.
+        /// Replace an existing OUT/RESULTS.md outside a directory lcdrive writes (such as the
+        /// repository's committed RESULTS.md); in a `reproduce` job directory it is replaced
+        /// without asking.
         #[arg(long)]
         force: bool,
     },
     /// The main job: synthesize → codebook → LWM → Stage 0/1/2 of every row → eval → report.
     /// Resumable: rerunning skips every step whose final artefact exists.
+    #[command(mut_arg("config", |a| a.required(true)))]
     Reproduce {
         #[command(flatten)]
-        cfg: ConfigArgs,
+        cfg: ComputeArgs,
         /// Directory for everything the job writes (data, runs, evals, logs, RESULTS.md).
         #[arg(long)]
         out: PathBuf,
@@ -204,36 +237,11 @@ pub enum ConfigCommand {
     },
 }
 
-/// What `lcdrive train` trains.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Stage {
-    /// LWM agent-encoder pretraining by trajectory forecasting.
-    Lwm,
-    /// ViT pretraining on the frames' BEV grid (drivable area, vehicles, VRUs).
-    Vit,
-    /// Stage 0: non-reasoning SFT.
-    #[value(name = "0")]
-    S0,
-    /// Stage 1: latent-CoT cold start.
-    #[value(name = "1")]
-    S1,
-    /// Stage 2: GRPO.
-    #[value(name = "2")]
-    S2,
-    /// A privileged reference planner: no camera, ground-truth inputs (`--inputs`).
-    Privileged,
-}
-
+/// What every `lcdrive train` stage takes: its config, the dataset, the run directory.
 #[derive(Debug, Args)]
-pub struct TrainArgs {
-    #[arg(long, value_enum)]
-    pub stage: Stage,
-    /// Model variant where a stage has several (stage 0: none (default), lwm0, text; stage 1:
-    /// latent; stage 2: that of `--init`).
-    #[arg(long, value_enum)]
-    pub variant: Option<Variant>,
+pub struct TrainRun {
     #[command(flatten)]
-    pub cfg: ConfigArgs,
+    pub cfg: ComputeArgs,
     /// Dataset directory (holds manifest.json).
     #[arg(long)]
     pub data: PathBuf,
@@ -243,52 +251,97 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
-    /// Codebook (`lcdrive codebook fit` output) the model's action tokens index (stages 0–2).
-    #[arg(long)]
-    pub codebook: Option<PathBuf>,
-    /// Pretrained LWM directory (`train --stage lwm` output) to start the encoder from.
-    #[arg(long)]
-    pub lwm_dir: Option<PathBuf>,
-    /// Pretrained ViT directory (`train --stage vit` output) to start the image encoder from
-    /// (stage 0; later stages inherit it through `--init`). Required with `vit.trainable = false`.
-    #[arg(long)]
-    pub vit_dir: Option<PathBuf>,
-    /// Run directory whose newest checkpoint initialises the model (stage 1: the Stage-0 run).
-    #[arg(long)]
-    pub init: Option<PathBuf>,
-    /// Frozen Stage-0 run that samples the Stage-1 proposal bank (default: `--init`).
-    #[arg(long)]
-    pub teacher: Option<PathBuf>,
-    /// `--stage privileged`: the ground truth it reads, `ego` (history) or `ego-agents` (and
-    /// the other road users' history).
-    #[arg(long, value_enum)]
-    pub inputs: Option<PrivilegedInputs>,
 }
 
-impl TrainArgs {
-    fn sft(&self, stage: u8, default_variant: Variant) -> Result<()> {
-        let cfg = self.cfg.load()?;
-        let codebook =
-            self.codebook.as_deref().ok_or_else(|| anyhow::anyhow!("--codebook FILE is required"))?;
-        let _lock = DirLock::acquire(&self.out)?;
-        let summary = crate::train::stages::run_sft(
-            &cfg,
-            &crate::train::stages::SftArgs {
-                stage,
-                variant: self.variant.unwrap_or(default_variant),
-                data: &self.data,
-                out: &self.out,
-                codebook,
-                lwm_dir: self.lwm_dir.as_deref(),
-                vit_dir: self.vit_dir.as_deref(),
-                init: self.init.as_deref(),
-                teacher: self.teacher.as_deref(),
-                resume: self.resume,
-            },
-        )?;
-        print!("{summary}");
-        Ok(())
-    }
+/// The stages of `lcdrive train`, each with exactly the flags it takes.
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// LWM agent-encoder pretraining by trajectory forecasting.
+    Lwm {
+        #[command(flatten)]
+        run: TrainRun,
+    },
+    /// ViT pretraining on the frames' BEV grid (drivable area, vehicles, VRUs).
+    Vit {
+        #[command(flatten)]
+        run: TrainRun,
+    },
+    /// Stage 0: non-reasoning SFT of `none`, `lwm0` or `text`.
+    Stage0 {
+        #[command(flatten)]
+        run: TrainRun,
+        /// Model variant.
+        #[arg(long, default_value = "none", value_parser = variants(&[Variant::None, Variant::Lwm0, Variant::Text]))]
+        variant: Variant,
+        /// Codebook (`lcdrive codebook fit` output) the model's action tokens index.
+        #[arg(long)]
+        codebook: PathBuf,
+        /// Pretrained LWM directory (`train lwm` output) to start the encoder from.
+        #[arg(long)]
+        lwm_dir: Option<PathBuf>,
+        /// Pretrained ViT directory (`train vit` output) to start the image encoder from.
+        /// Required with `vit.trainable = false` unless `--init` brings the ViT.
+        #[arg(long, conflicts_with = "init")]
+        vit_dir: Option<PathBuf>,
+        /// Run directory whose newest checkpoint initialises the model (continuing a Stage-0 run).
+        #[arg(long)]
+        init: Option<PathBuf>,
+    },
+    /// Stage 1: latent-CoT cold start of the `latent` variant from a Stage-0 run.
+    Stage1 {
+        #[command(flatten)]
+        run: TrainRun,
+        /// Codebook (`lcdrive codebook fit` output) the model's action tokens index.
+        #[arg(long)]
+        codebook: PathBuf,
+        /// The Stage-0 run whose newest checkpoint initialises the model (its ViT included).
+        #[arg(long)]
+        init: PathBuf,
+        /// Frozen Stage-0 run that samples the proposal bank (default: `--init`).
+        #[arg(long)]
+        teacher: Option<PathBuf>,
+        /// Pretrained LWM directory (`train lwm` output) to start the encoder from.
+        #[arg(long)]
+        lwm_dir: Option<PathBuf>,
+    },
+    /// Stage 2: GRPO from a Stage-0 or Stage-1 run (its LWM, ViT and codebook come with it).
+    Stage2 {
+        #[command(flatten)]
+        run: TrainRun,
+        /// The run whose newest checkpoint initialises the policy.
+        #[arg(long)]
+        init: PathBuf,
+        /// Model variant (default, and the only one accepted: that of `--init`).
+        #[arg(long, value_enum)]
+        variant: Option<Variant>,
+        /// Codebook, checked against the one `--init` was trained with.
+        #[arg(long)]
+        codebook: Option<PathBuf>,
+    },
+    /// A privileged reference planner: no camera, ground-truth inputs.
+    Privileged {
+        #[command(flatten)]
+        run: TrainRun,
+        /// The ground truth it reads: `ego` (history) or `ego-agents` (and the other road users'
+        /// history).
+        #[arg(long, value_enum)]
+        inputs: PrivilegedInputs,
+    },
+}
+
+/// A `--variant` parser accepting only `allowed` (clap names the accepted values).
+fn variants(allowed: &'static [Variant]) -> impl clap::builder::TypedValueParser<Value = Variant> {
+    use clap::builder::TypedValueParser;
+    use clap::ValueEnum;
+    clap::builder::PossibleValuesParser::new(allowed.iter().filter_map(Variant::to_possible_value))
+        .map(|s| Variant::from_str(&s, false).expect("a possible value names a variant"))
+}
+
+fn train_sft(run: &TrainRun, a: crate::train::stages::SftArgs) -> Result<()> {
+    let cfg = run.cfg.load()?;
+    let _lock = DirLock::acquire(&run.out)?;
+    print!("{}", crate::train::stages::run_sft(&cfg, &a)?);
+    Ok(())
 }
 
 #[derive(Debug, Subcommand)]
@@ -307,7 +360,8 @@ pub enum DataCommand {
         #[command(flatten)]
         cfg: ConfigArgs,
         /// Dataset directory (holds manifest.json).
-        dir: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
     },
 }
 
@@ -320,7 +374,7 @@ pub enum PredictionsCommand {
         export: PathBuf,
         /// The predictions file to write (.safetensors).
         #[arg(long)]
-        out: PathBuf,
+        out_file: PathBuf,
         /// The row's name (default: the exported planner's); the row is labelled `file:NAME`.
         #[arg(long)]
         name: Option<String>,
@@ -339,7 +393,7 @@ pub enum TextTokenizerCommand {
         data: PathBuf,
         /// Output tokenizer.json (set it as `text.tokenizer`).
         #[arg(long)]
-        out: PathBuf,
+        out_file: PathBuf,
     },
 }
 
@@ -352,22 +406,24 @@ pub enum WeightsCommand {
         /// HF-format directory (config.json + model.safetensors).
         dir: PathBuf,
         /// safetensors file with `input_ids` or `pixel_values`.
-        #[arg(long, requires = "out")]
+        #[arg(long, requires = "out_file")]
         inputs: Option<PathBuf>,
         /// safetensors file to write the outputs to.
         #[arg(long, requires = "inputs")]
-        out: Option<PathBuf>,
-        /// cpu, cuda:N or auto.
-        #[arg(long, default_value = "cpu")]
+        out_file: Option<PathBuf>,
+        /// Where the model runs: cpu, cuda:N or auto.
+        #[arg(long, value_name = "cpu|cuda:N|auto", default_value = "cpu")]
         device: DeviceSpec,
     },
     /// Build the config's `[model]` backbone: parameter counts, optionally one forward
     /// (`--forward`) and HF directories of the initial weights (`--out DIR`).
     Init {
         #[command(flatten)]
-        cfg: ConfigArgs,
+        cfg: ComputeArgs,
+        /// Also run one forward pass of each part and print its output statistics.
         #[arg(long)]
         forward: bool,
+        /// Directory to write HF directories of the initial weights to (decoder/, vit/).
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -384,9 +440,10 @@ pub enum CodebookCommand {
         data: PathBuf,
         /// Output codebook (.safetensors).
         #[arg(long)]
-        out: PathBuf,
-        /// Also write the scaled Δ-poses that were clustered as .npy (for scripts/kmeans_ref.py).
-        #[arg(long)]
+        out_file: PathBuf,
+        /// Also write the scaled Δ-poses that were clustered to this .npy file (for
+        /// scripts/kmeans_ref.py).
+        #[arg(long, value_name = "FILE")]
         export_points: Option<PathBuf>,
     },
 }
@@ -396,7 +453,8 @@ pub enum VizCommand {
     /// Both camera views and a BEV plot of one clip, as PNG.
     Clip {
         /// Dataset directory.
-        dir: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
         /// Clip id.
         #[arg(long)]
         id: String,
@@ -405,19 +463,20 @@ pub enum VizCommand {
         split: Split,
         /// Output PNG.
         #[arg(long)]
-        out: PathBuf,
+        out_file: PathBuf,
         /// Show every camera frame (default: only the t0 frame).
         #[arg(long)]
         all_frames: bool,
     },
-    /// Fig. 4 for an evaluated row: camera frames + BEV with GT, agents, proposal branches and
-    /// final trajectories, for a few clips per scenario.
-    Run {
+    /// Fig. 4 for an evaluated row (`lcdrive eval` output): camera frames + BEV with GT, agents,
+    /// proposal branches and final trajectories, for a few clips per scenario.
+    Eval {
         /// An eval.json of a model row, or a directory of its shard files.
         eval: PathBuf,
         /// Dataset directory the row was evaluated on.
         #[arg(long)]
         data: PathBuf,
+        /// Split the row was evaluated on.
         #[arg(long, value_enum, default_value_t = Split::Val)]
         split: Split,
         /// Output directory (PNGs and index.md).
@@ -462,31 +521,28 @@ fn warn_unread(
     Ok(())
 }
 
-/// `--planner`, `--run`, `--predictions`, `--lwm` and `--codebook` of `lcdrive eval` as one typed
-/// choice.
+/// `--planner`, `--run`, `--predictions` and `--lwm` of `lcdrive eval` as one typed choice. Clap
+/// requires `--run` with `--planner model` and `--predictions` with `--planner file`; that neither
+/// comes with another planner is the check clap cannot express.
 fn eval_planner<'a>(
     planner: PlannerKind,
     run: Option<&'a Path>,
     predictions: Option<&'a Path>,
     lwm: LwmSource,
-    codebook: Option<&Path>,
 ) -> Result<EvalPlanner<'a>> {
     if predictions.is_some() && planner != PlannerKind::File {
         bail!("--predictions is for --planner file (got --planner {})", planner.name());
     }
-    match (planner, run) {
-        (PlannerKind::Model, Some(run)) => Ok(EvalPlanner::Model { run, lwm }),
-        (PlannerKind::Model, None) => bail!("--planner model needs --run RUN_DIR (a `lcdrive train` output)"),
-        (p, Some(_)) => bail!("--run is for --planner model (got --planner {})", p.name()),
-        (PlannerKind::File, None) => match predictions {
-            Some(predictions) => Ok(EvalPlanner::File { predictions }),
-            None => bail!("--planner file needs --predictions FILE (safetensors: `trajectories` and metadata `clip_ids`)"),
-        },
-        (PlannerKind::CodebookGt, None) if codebook.is_none() => {
-            bail!("planner `codebook-gt` needs --codebook FILE (from `lcdrive codebook fit`)")
-        }
-        (p, None) => Ok(EvalPlanner::Reference(p)),
+    if run.is_some() && planner != PlannerKind::Model {
+        bail!("--run is for --planner model (got --planner {})", planner.name());
     }
+    Ok(match planner {
+        PlannerKind::Model => EvalPlanner::Model { run: run.expect("clap requires --run"), lwm },
+        PlannerKind::File => {
+            EvalPlanner::File { predictions: predictions.expect("clap requires --predictions") }
+        }
+        p => EvalPlanner::Reference(p),
+    })
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -500,17 +556,17 @@ pub fn run(cli: Cli) -> Result<()> {
             println!("wrote {n} clips to {} in {:.1} s", out.display(), t.elapsed().as_secs_f64());
             Ok(())
         }
-        Command::Data(DataCommand::Inspect { cfg, dir }) => {
+        Command::Data(DataCommand::Inspect { cfg, data }) => {
             let cfg = cfg.load()?;
             let report =
-                crate::data::inspect::inspect(&dir, &cfg.data.limits, cfg.eval.interactive_threshold_m)?;
+                crate::data::inspect::inspect(&data, &cfg.data.limits, cfg.eval.interactive_threshold_m)?;
             print!("{report}");
             Ok(())
         }
-        Command::Viz(VizCommand::Clip { dir, id, split, out, all_frames }) => {
-            crate::viz::viz_clip(&dir, split, &id, &out, all_frames)
+        Command::Viz(VizCommand::Clip { data, id, split, out_file, all_frames }) => {
+            crate::viz::viz_clip(&data, split, &id, &out_file, all_frames)
         }
-        Command::Viz(VizCommand::Run { eval, data, split, out, per_scenario }) => {
+        Command::Viz(VizCommand::Eval { eval, data, split, out, per_scenario }) => {
             print!("{}", crate::viz::viz_run(&eval, &data, split, &out, per_scenario)?);
             Ok(())
         }
@@ -518,94 +574,79 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", crate::viz::viz_sim(&sim, data.as_deref(), &out, per_scenario, panels)?);
             Ok(())
         }
-        Command::Codebook(CodebookCommand::Fit { cfg, data, out, export_points }) => {
+        Command::Codebook(CodebookCommand::Fit { cfg, data, out_file, export_points }) => {
             let cfg = cfg.load()?;
-            print!("{}", crate::codebook::run_fit(&cfg, &data, &out, export_points.as_deref())?);
+            print!("{}", crate::codebook::run_fit(&cfg, &data, &out_file, export_points.as_deref())?);
             Ok(())
         }
-        Command::Train(a) if a.stage == Stage::Privileged => {
-            let inputs = a.inputs.ok_or_else(|| {
-                anyhow::anyhow!(
-                    "--stage privileged needs --inputs ego|ego-agents (what ground truth it reads)"
-                )
-            })?;
-            if a.variant.is_some()
-                || a.codebook.is_some()
-                || a.lwm_dir.is_some()
-                || a.vit_dir.is_some()
-                || a.init.is_some()
-                || a.teacher.is_some()
-            {
-                bail!("--stage privileged takes only --inputs, --data, --out and --resume (no --variant, --codebook, --lwm-dir, --vit-dir, --init, --teacher)");
-            }
-            let cfg = a.cfg.load()?;
-            let _lock = DirLock::acquire(&a.out)?;
+        Command::Train(TrainCommand::Lwm { run }) => {
+            let cfg = run.cfg.load()?;
+            let _lock = DirLock::acquire(&run.out)?;
+            print!("{}", crate::train::lwm::run(&cfg, &run.data, &run.out, run.resume)?.summary());
+            Ok(())
+        }
+        Command::Train(TrainCommand::Vit { run }) => {
+            let cfg = run.cfg.load()?;
+            let _lock = DirLock::acquire(&run.out)?;
+            print!("{}", crate::train::vit::run(&cfg, &run.data, &run.out, run.resume)?.summary());
+            Ok(())
+        }
+        Command::Train(TrainCommand::Stage0 { run, variant, codebook, lwm_dir, vit_dir, init }) => train_sft(
+            &run,
+            crate::train::stages::SftArgs {
+                stage: 0,
+                variant,
+                data: &run.data,
+                out: &run.out,
+                codebook: &codebook,
+                lwm_dir: lwm_dir.as_deref(),
+                vit_dir: vit_dir.as_deref(),
+                init: init.as_deref(),
+                teacher: None,
+                resume: run.resume,
+            },
+        ),
+        Command::Train(TrainCommand::Stage1 { run, codebook, init, teacher, lwm_dir }) => train_sft(
+            &run,
+            crate::train::stages::SftArgs {
+                stage: 1,
+                variant: Variant::Latent,
+                data: &run.data,
+                out: &run.out,
+                codebook: &codebook,
+                lwm_dir: lwm_dir.as_deref(),
+                vit_dir: None,
+                init: Some(&init),
+                teacher: teacher.as_deref(),
+                resume: run.resume,
+            },
+        ),
+        Command::Train(TrainCommand::Stage2 { run, init, variant, codebook }) => {
+            let cfg = run.cfg.load()?;
+            let _lock = DirLock::acquire(&run.out)?;
+            let args = crate::train::stages::GrpoArgs {
+                init: &init,
+                variant,
+                data: &run.data,
+                out: &run.out,
+                codebook: codebook.as_deref(),
+                resume: run.resume,
+            };
+            print!("{}", crate::train::stages::run_grpo(&cfg, &args)?);
+            Ok(())
+        }
+        Command::Train(TrainCommand::Privileged { run, inputs }) => {
+            let cfg = run.cfg.load()?;
+            let _lock = DirLock::acquire(&run.out)?;
             let args = crate::train::privileged::PrivilegedArgs {
                 inputs,
-                data: &a.data,
-                out: &a.out,
-                resume: a.resume,
+                data: &run.data,
+                out: &run.out,
+                resume: run.resume,
             };
             print!("{}", crate::train::privileged::run_privileged(&cfg, &args)?);
             Ok(())
         }
-        Command::Train(a) if a.inputs.is_some() => {
-            bail!("--inputs is for --stage privileged")
-        }
-        Command::Train(a) => match a.stage {
-            Stage::Privileged => unreachable!("dispatched above"),
-            Stage::Lwm => {
-                if let Some(v) = a.variant {
-                    bail!("`train --stage lwm` has no variants (got `--variant {}`)", v.name());
-                }
-                let cfg = a.cfg.load()?;
-                let _lock = DirLock::acquire(&a.out)?;
-                let report = crate::train::lwm::run(&cfg, &a.data, &a.out, a.resume)?;
-                print!("{}", report.summary());
-                Ok(())
-            }
-            Stage::Vit => {
-                if a.variant.is_some()
-                    || a.codebook.is_some()
-                    || a.lwm_dir.is_some()
-                    || a.vit_dir.is_some()
-                    || a.init.is_some()
-                    || a.teacher.is_some()
-                {
-                    bail!("`train --stage vit` takes only --data, --out and --resume");
-                }
-                let cfg = a.cfg.load()?;
-                let _lock = DirLock::acquire(&a.out)?;
-                let report = crate::train::vit::run(&cfg, &a.data, &a.out, a.resume)?;
-                print!("{}", report.summary());
-                Ok(())
-            }
-            Stage::S0 => a.sft(0, Variant::None),
-            Stage::S1 => a.sft(1, Variant::Latent),
-            Stage::S2 => {
-                let cfg = a.cfg.load()?;
-                let init = a.init.as_deref().ok_or_else(|| {
-                    anyhow::anyhow!("stage 2 starts from a trained run: pass --init RUN_DIR (Stage 0 or 1)")
-                })?;
-                if a.lwm_dir.is_some() || a.teacher.is_some() || a.vit_dir.is_some() {
-                    bail!("stage 2 takes its LWM, ViT and model from --init (no --lwm-dir / --vit-dir / --teacher)");
-                }
-                let _lock = DirLock::acquire(&a.out)?;
-                let summary = crate::train::stages::run_grpo(
-                    &cfg,
-                    &crate::train::stages::GrpoArgs {
-                        init,
-                        variant: a.variant,
-                        data: &a.data,
-                        out: &a.out,
-                        codebook: a.codebook.as_deref(),
-                        resume: a.resume,
-                    },
-                )?;
-                print!("{summary}");
-                Ok(())
-            }
-        },
         Command::Eval {
             cfg,
             data,
@@ -625,18 +666,12 @@ pub fn run(cli: Cli) -> Result<()> {
             if ablate.is_some() && planner != PlannerKind::Model {
                 bail!("--ablate is for --planner model (got --planner {})", planner.name());
             }
-            let sets = cfg.sets.clone();
+            let sets = cfg.cfg.sets.clone();
             let cfg = cfg.load()?;
             let args = crate::eval::evaluate::EvalArgs {
                 data: &data,
                 split,
-                planner: eval_planner(
-                    planner,
-                    run.as_deref(),
-                    predictions.as_deref(),
-                    lwm,
-                    codebook.as_deref(),
-                )?,
+                planner: eval_planner(planner, run.as_deref(), predictions.as_deref(), lwm)?,
                 codebook: codebook.as_deref(),
                 shard,
                 latency,
@@ -655,18 +690,18 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", crate::eval::evaluate::run(&cfg, &args)?);
             Ok(())
         }
-        Command::Predictions(PredictionsCommand::FromExport { export, out, name }) => {
-            print!("{}", crate::eval::predictions::run_from_export(&export, &out, name.as_deref())?);
+        Command::Predictions(PredictionsCommand::FromExport { export, out_file, name }) => {
+            print!("{}", crate::eval::predictions::run_from_export(&export, &out_file, name.as_deref())?);
             Ok(())
         }
-        Command::TextTokenizer(TextTokenizerCommand::Fit { cfg, data, out }) => {
+        Command::TextTokenizer(TextTokenizerCommand::Fit { cfg, data, out_file }) => {
             let cfg = cfg.load()?;
-            print!("{}", crate::text::tokenizer::run_fit(&cfg, &data, &out)?);
+            print!("{}", crate::text::tokenizer::run_fit(&cfg, &data, &out_file)?);
             Ok(())
         }
-        Command::Report { cfg, inputs, out, figures, timings, force } => {
-            let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-            if out.exists() && !force && !crate::lock::is_run_dir(dir) {
+        Command::Report { cfg, inputs, out: dir, timings, force } => {
+            let (out, figures) = (dir.join("RESULTS.md"), dir.join("results"));
+            if out.exists() && !force && !crate::lock::is_run_dir(&dir) {
                 bail!(
                     "{} exists and {} is not a directory lcdrive writes (no {}): pass --force to \
                      replace it, or choose another --out",
@@ -692,7 +727,7 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim { cfg, data, split, planner, run, lwm, shard, limit, out } => {
-            let sets = cfg.sets.clone();
+            let sets = cfg.cfg.sets.clone();
             let cfg = cfg.load()?;
             let model = run.as_deref().ok_or_else(|| format!("--planner {}", planner.name()));
             warn_unread(crate::eval::overrides::Command::Sim, &sets, &cfg, model)?;
@@ -711,11 +746,8 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Reproduce { cfg, out, dry_run } => {
             let config = cfg.load()?;
-            let path = cfg.config.clone().ok_or_else(|| anyhow::anyhow!("reproduce needs --config FILE"))?;
-            let mut sets = cfg.sets.clone();
-            if let Some(s) = cfg.seed {
-                sets.push(format!("seed={s}"));
-            }
+            let path = cfg.cfg.config.clone().expect("clap requires --config");
+            let sets = cfg.cfg.all_sets(cfg.device);
             let job = crate::reproduce::JobArgs { config_path: &path, sets: &sets, out: &out };
             if dry_run {
                 print!("{}", crate::reproduce::describe(&config, &job)?);
@@ -726,10 +758,10 @@ pub fn run(cli: Cli) -> Result<()> {
             crate::reproduce::run(&exe, &config, &job, &mut |l| println!("{l}"))?;
             Ok(())
         }
-        Command::Weights(WeightsCommand::Inspect { dir, inputs, out, device }) => {
+        Command::Weights(WeightsCommand::Inspect { dir, inputs, out_file, device }) => {
             let dev = device.open()?;
             print!("{}", crate::model::hf::inspect(&dir, &dev)?);
-            if let (Some(i), Some(o)) = (inputs, out) {
+            if let (Some(i), Some(o)) = (inputs, out_file) {
                 for (name, shape) in crate::model::hf::run_inputs(&dir, &i, &o, &dev)? {
                     println!("wrote {name} {shape:?} to {}", o.display());
                 }
@@ -758,25 +790,22 @@ mod tests {
 
     fn planner(kind: PlannerKind, run: Option<&str>, preds: Option<&str>) -> Result<EvalPlanner<'static>> {
         let leak = |s: Option<&str>| s.map(|s| &*Box::leak(PathBuf::from(s).into_boxed_path()));
-        eval_planner(kind, leak(run), leak(preds), LwmSource::Pred, None)
+        eval_planner(kind, leak(run), leak(preds), LwmSource::Pred)
     }
 
     #[test]
     fn eval_planner_cross_flag_checks() {
         let p = planner(PlannerKind::File, None, Some("p.safetensors")).unwrap();
         assert_eq!(p, EvalPlanner::File { predictions: Path::new("p.safetensors") });
-        let e = planner(PlannerKind::File, None, None).unwrap_err().to_string();
-        assert!(e.contains("--planner file needs --predictions"), "{e}");
         for k in [PlannerKind::Gt, PlannerKind::ConstantVelocity, PlannerKind::Model] {
             let e = planner(k, Some("run"), Some("p.safetensors")).unwrap_err().to_string();
             assert!(e.contains("--predictions is for --planner file"), "{e}");
         }
         let e = planner(PlannerKind::File, Some("run"), Some("p.safetensors")).unwrap_err().to_string();
         assert!(e.contains("--run is for --planner model") && e.contains("file"), "{e}");
-        // The existing choices are unchanged.
+        let e = planner(PlannerKind::Gt, Some("run"), None).unwrap_err().to_string();
+        assert!(e.contains("--run is for --planner model") && e.contains("gt"), "{e}");
         assert_eq!(planner(PlannerKind::Gt, None, None).unwrap(), EvalPlanner::Reference(PlannerKind::Gt));
         assert!(matches!(planner(PlannerKind::Model, Some("run"), None).unwrap(), EvalPlanner::Model { .. }));
-        assert!(planner(PlannerKind::Model, None, None).is_err());
-        assert!(planner(PlannerKind::CodebookGt, None, None).unwrap_err().to_string().contains("--codebook"));
     }
 }

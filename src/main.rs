@@ -5,7 +5,7 @@ use clap::Parser;
 fn main() {
     lcdrive::nn::keep_freed_memory();
     let cli = lcdrive::cli::Cli::parse();
-    if let Err(e) = lcdrive::nn::on_pool(|| lcdrive::cli::run(cli)) {
+    if let Err(e) = lcdrive::nn::on_pool(cli.threads, || lcdrive::cli::run(cli)) {
         if lcdrive::interrupt::is_interrupted(&e) {
             eprintln!("stopped: {e:#}");
             std::process::exit(lcdrive::interrupt::EXIT_STATUS);

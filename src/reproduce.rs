@@ -219,7 +219,7 @@ impl Planner<'_> {
         } as u64)
     }
 
-    /// A training step: `train --stage S --variant V [--init RUN]` into `run`.
+    /// A training step: `train stageS [--variant V] [--init RUN]` into `run`.
     #[allow(clippy::too_many_arguments)]
     fn train(
         &mut self,
@@ -232,13 +232,11 @@ impl Planner<'_> {
         needs: &[&str],
     ) -> Result<()> {
         let run = self.out(name);
-        let mut c = vec![
-            "train".into(),
-            "--stage".into(),
-            stage.to_string(),
-            "--variant".into(),
-            variant.name().into(),
-        ];
+        let mut c = vec!["train".into(), format!("stage{stage}")];
+        if stage != 1 {
+            // Stage 1 trains only `latent`.
+            c.extend(["--variant".into(), variant.name().into()]);
+        }
         c.extend(self.cfg_args(Some(seed), extra));
         c.extend([
             "--data".into(),
@@ -268,8 +266,7 @@ impl Planner<'_> {
     /// A privileged reference planner reading `inputs`, trained with `[train.stage0]` into `name`.
     fn train_privileged(&mut self, name: &str, inputs: PrivilegedInputs, seed: u64) -> Result<()> {
         let run = self.out(name);
-        let mut c =
-            vec!["train".into(), "--stage".into(), "privileged".into(), "--inputs".into(), inputs.name()];
+        let mut c = vec!["train".into(), "privileged".into(), "--inputs".into(), inputs.name()];
         c.extend(self.cfg_args(Some(seed), &[]));
         c.extend(["--data".into(), s(&self.inputs.data), "--out".into(), s(&run), "--resume".into()]);
         let steps = self.steps_of(0, &[])?;
@@ -396,15 +393,15 @@ impl Planner<'_> {
         self.push(&inputs.synth, "synth", vec![c], Done::Files(vec![data.join("manifest.json")]), &[]);
         let mut c = vec!["codebook".into(), "fit".into()];
         c.extend(self.cfg_args(seed, &[]));
-        c.extend(["--data".into(), s(data), "--out".into(), s(cb)]);
+        c.extend(["--data".into(), s(data), "--out-file".into(), s(cb)]);
         self.push(&inputs.codebook, "codebook", vec![c], Done::Files(vec![cb.clone()]), &[&inputs.synth]);
-        let mut c = vec!["train".into(), "--stage".into(), "lwm".into()];
+        let mut c = vec!["train".into(), "lwm".into()];
         c.extend(self.cfg_args(seed, &[]));
         c.extend(["--data".into(), s(data), "--out".into(), s(lwm), "--resume".into()]);
         let done = Done::Files(vec![lwm.join("pretrain_report.json")]);
         self.push(&inputs.lwm, "lwm pretrain", vec![c], done, &[&inputs.synth]);
         let vit = &inputs.vit_dir;
-        let mut c = vec!["train".into(), "--stage".into(), "vit".into()];
+        let mut c = vec!["train".into(), "vit".into()];
         c.extend(self.cfg_args(seed, &[]));
         c.extend(["--data".into(), s(data), "--out".into(), s(vit), "--resume".into()]);
         let done = Done::Files(vec![vit.join("pretrain_report.json")]);
@@ -559,7 +556,7 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
             let (step, tok) = (format!("{dir}{name}"), p.out(&format!("{dir}{name}.json")));
             let mut c = vec!["text-tokenizer".into(), "fit".into()];
             c.extend(p.cfg_args(tok_seed, extra));
-            c.extend(["--data".into(), s(&p.inputs.data), "--out".into(), s(&tok)]);
+            c.extend(["--data".into(), s(&p.inputs.data), "--out-file".into(), s(&tok)]);
             p.push(&step, "text", vec![c], Done::Files(vec![tok.clone()]), &[&synth]);
             (step, s(&tok))
         };
@@ -644,7 +641,7 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
     let figures = p.out("results");
     let fig4 = figures.join("fig4");
     let lcdrive_eval = p.out(&format!("eval/seed{base}/lcdrive-pred"));
-    let mut c = vec!["viz".into(), "run".into(), s(&lcdrive_eval), "--data".into(), s(&data)];
+    let mut c = vec!["viz".into(), "eval".into(), s(&lcdrive_eval), "--data".into(), s(&data)];
     c.extend(["--split".into(), p.eval_split().name().into()]);
     c.extend(["--out".into(), s(&fig4), "--per-scenario".into(), cfg.reproduce.viz_per_scenario.to_string()]);
     let lcd_name = format!("eval/seed{base}/lcdrive-pred");
@@ -675,15 +672,7 @@ pub fn plan(cfg: &Config, a: &JobArgs) -> Result<Vec<Step>> {
     let results = p.out("RESULTS.md");
     let mut c = vec!["report".into()];
     c.extend(p.cfg_args(None, &[]));
-    c.extend([
-        "--out".into(),
-        s(&results),
-        "--figures".into(),
-        s(&figures),
-        "--timings".into(),
-        s(p.out("timings.json")),
-        s(p.out("eval")),
-    ]);
+    c.extend(["--out".into(), s(p.a.out), "--timings".into(), s(p.out("timings.json")), s(p.out("eval"))]);
     let sims: Vec<PathBuf> = p
         .steps
         .iter()
@@ -779,10 +768,8 @@ pub fn run(exe: &Path, cfg: &Config, a: &JobArgs, progress: &mut dyn FnMut(&str)
     let tpath = a.out.join("timings.json");
     let old = if tpath.exists() { Timings::read(&tpath)? } else { Timings::default() };
     let slots = job_slots(cfg);
-    let threads = std::env::var("RAYON_NUM_THREADS")
-        .ok()
-        .and_then(|v| v.parse::<usize>().ok())
-        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    // The pool this job runs on: `--threads`, else RAYON_NUM_THREADS, else one per core.
+    let threads = rayon::current_num_threads();
     let secs: Vec<f64> = steps
         .iter()
         .map(|st| {

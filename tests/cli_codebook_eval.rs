@@ -25,7 +25,7 @@ fn fit_then_eval_every_baseline() {
         "fit",
         "--data",
         d,
-        "--out",
+        "--out-file",
         cbs,
         "--set",
         "codebook.k=24",
@@ -68,7 +68,7 @@ fn fit_then_eval_every_baseline() {
 
     // Clear errors.
     let o = lcdrive(&["eval", "--data", d, "--planner", "codebook-gt", "--out", "/tmp/x"]);
-    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("needs --codebook"));
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--codebook <CODEBOOK>"));
     let o = lcdrive(&["eval", "--data", d, "--planner", "oracle", "--out", "/tmp/x"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("'oracle'"), "{err}");
@@ -85,5 +85,5 @@ fn fit_then_eval_every_baseline() {
     assert!(!o.status.success() && err.contains("--run is for --planner model (got --planner gt)"), "{err}");
     let o = lcdrive(&["eval", "--data", d, "--planner", "model", "--out", "/tmp/x"]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && err.contains("--planner model needs --run"), "{err}");
+    assert!(!o.status.success() && err.contains("--run <RUN>"), "{err}");
 }

@@ -49,7 +49,7 @@ fn exports_of_reference_planners_score_the_same_through_the_binary() {
     let d = data.to_str().unwrap();
     let p = |name: &str| runs.join(name).to_str().unwrap().to_string();
     let cb = p("cb.safetensors");
-    ok(&["codebook", "fit", "--data", d, "--out", &cb, "--set", "codebook.k=24"]);
+    ok(&["codebook", "fit", "--data", d, "--out-file", &cb, "--set", "codebook.k=24"]);
     for (planner, extra) in [("constant-velocity", vec![]), ("codebook-gt", vec!["--codebook", cb.as_str()])]
     {
         let (own, export, preds, file) = (
@@ -73,7 +73,7 @@ fn exports_of_reference_planners_score_the_same_through_the_binary() {
         ];
         a.extend(&extra);
         ok(&a);
-        let out = ok(&["predictions", "from-export", &export, "--out", &preds]);
+        let out = ok(&["predictions", "from-export", &export, "--out-file", &preds]);
         assert!(out.contains(&format!("12 clips × 6 samples (planner `{planner}")), "{out}");
         let tables = ok(&["eval", "--data", d, "--planner", "file", "--predictions", &preds, "--out", &file]);
         assert!(tables.contains(&format!("| file:{planner}")), "{tables}");
@@ -86,7 +86,7 @@ fn exports_of_reference_planners_score_the_same_through_the_binary() {
     }
     // `lcdrive report` tables the file rows beside the planners' own.
     let md = p("RESULTS.md");
-    ok(&["report", runs.to_str().unwrap(), "--out", &md, "--figures", &p("fig")]);
+    ok(&["report", runs.to_str().unwrap(), "--out", runs.to_str().unwrap()]);
     let md = std::fs::read_to_string(&md).unwrap();
     for row in ["| constant-velocity |", "| file:constant-velocity |", "| file:codebook-gt (k=24) |"] {
         assert!(md.contains(row), "{row} missing from RESULTS.md:\n{md}");
@@ -111,7 +111,7 @@ fn exports_of_reference_planners_score_the_same_through_the_binary() {
     ]);
     let part = p("part.json");
     ok(&["eval", "--data", d, "--planner", "gt", "--limit", "5", "--export", &part, "--out", &p("y")]);
-    ok(&["predictions", "from-export", &part, "--out", &p("part.safetensors"), "--name", "mine"]);
+    ok(&["predictions", "from-export", &part, "--out-file", &p("part.safetensors"), "--name", "mine"]);
     let e = fails(&[
         "eval",
         "--data",
@@ -147,10 +147,10 @@ fn exports_of_reference_planners_score_the_same_through_the_binary() {
     );
     // Flags.
     let e = fails(&["eval", "--data", d, "--planner", "file", "--out", &p("z")]);
-    assert!(e.contains("--planner file needs --predictions"), "{e}");
+    assert!(e.contains("--predictions <PREDICTIONS>"), "{e}");
     let e = fails(&["eval", "--data", d, "--planner", "gt", "--predictions", &cv, "--out", &p("z")]);
     assert!(e.contains("--predictions is for --planner file (got --planner gt)"), "{e}");
-    let e = fails(&["predictions", "from-export", &cv, "--out", &p("z.safetensors")]);
+    let e = fails(&["predictions", "from-export", &cv, "--out-file", &p("z.safetensors")]);
     assert!(e.contains("constant-velocity.safetensors"), "{e}");
     // A file whose trajectories are in map coordinates.
     let mut world = Predictions::read(Path::new(&cv)).unwrap();

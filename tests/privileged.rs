@@ -1,4 +1,4 @@
-//! The privileged reference planners through the binary, on `configs/tiny.toml`: `train --stage
+//! The privileged reference planners through the binary, on `configs/tiny.toml`: `train
 //! privileged --inputs …` trains with `[train.stage0]`'s schedule (at `privileged.lr`) and refuses flags that are not
 //! its own; `eval --planner model --run` and `sim --planner model --run` recognise the run; a resume
 //! with other inputs is refused.
@@ -25,17 +25,16 @@ fn trains_evaluates_and_refuses_what_is_not_its_own() {
     let run = root.path().join("priv-agents");
     let r = run.display().to_string();
     let train = |extra: &[&str]| {
-        let mut a = vec!["train", "--stage", "privileged", "--config", &cfg, "--data", &d, "--out", &r];
+        let mut a = vec!["train", "privileged", "--config", &cfg, "--data", &d, "--out", &r];
         a.extend_from_slice(extra);
         lcdrive(&a)
     };
     let o = train(&[]);
-    assert!(!o.status.success() && text(&o).contains("--inputs ego|ego-agents"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("--inputs <INPUTS>"), "{}", text(&o));
     let o = train(&["--inputs", "ego", "--codebook", "cb.safetensors"]);
-    assert!(!o.status.success() && text(&o).contains("takes only --inputs"), "{}", text(&o));
-    let o =
-        lcdrive(&["train", "--stage", "0", "--inputs", "ego", "--config", &cfg, "--data", &d, "--out", &r]);
-    assert!(!o.status.success() && text(&o).contains("--inputs is for --stage privileged"), "{}", text(&o));
+    assert!(!o.status.success() && text(&o).contains("unexpected argument '--codebook'"), "{}", text(&o));
+    let o = lcdrive(&["train", "stage0", "--inputs", "ego", "--config", &cfg, "--data", &d, "--out", &r]);
+    assert!(!o.status.success() && text(&o).contains("unexpected argument '--inputs'"), "{}", text(&o));
     assert!(!run.exists(), "a refused command writes nothing");
 
     let o = train(&["--inputs", "ego-agents"]);

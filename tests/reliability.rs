@@ -81,7 +81,7 @@ fn synth_and_codebook(root: &Path) -> (PathBuf, PathBuf) {
     let (data, cb) = (root.join("data"), root.join("codebook.safetensors"));
     let cfg = tiny();
     ok(&["data", "synth", "--config", &cfg, "--set", "data.test_clips=0", "--out", s(&data)]);
-    ok(&["codebook", "fit", "--config", &cfg, "--data", s(&data), "--out", s(&cb)]);
+    ok(&["codebook", "fit", "--config", &cfg, "--data", s(&data), "--out-file", s(&cb)]);
     (data, cb)
 }
 
@@ -112,10 +112,9 @@ fn a_directory_in_use_refuses_a_second_writer_by_name() {
     let (cfg, run) = (tiny(), root.path().join("lwm"));
     let long = ["--set", "lwm.pretrain.steps=1000000", "--set", "lwm.pretrain.checkpoint_every=5"];
     let train = |extra: &[&str]| -> Vec<String> {
-        let mut a: Vec<String> =
-            ["train", "--stage", "lwm", "--config", &cfg, "--data", s(&data), "--out", s(&run)]
-                .map(String::from)
-                .to_vec();
+        let mut a: Vec<String> = ["train", "lwm", "--config", &cfg, "--data", s(&data), "--out", s(&run)]
+            .map(String::from)
+            .to_vec();
         a.extend(extra.iter().map(|x| x.to_string()));
         a
     };
@@ -129,7 +128,7 @@ fn a_directory_in_use_refuses_a_second_writer_by_name() {
     let e = stderr(&second);
     assert_eq!(second.status.code(), Some(1), "{e}");
     assert!(
-        e.contains(&format!("pid {}", first.id())) && e.contains("train --stage lwm") && e.contains("in use"),
+        e.contains(&format!("pid {}", first.id())) && e.contains("train lwm") && e.contains("in use"),
         "{e}"
     );
     // Another command on the same directory too.
@@ -193,8 +192,7 @@ fn a_stopped_stage_checkpoints_and_resumes_exactly() {
     let train = |out: &Path, resume: bool| -> Vec<String> {
         let mut a: Vec<String> = [
             "train",
-            "--stage",
-            "0",
+            "stage0",
             "--config",
             &cfg,
             "--data",
@@ -255,7 +253,7 @@ fn a_set_key_the_command_does_not_read_is_named() {
     let (data, cb) = synth_and_codebook(root.path());
     let (cfg, run) = (tiny(), root.path().join("s0"));
     let two = ["--set", "train.stage0.steps=2"];
-    let mut a = vec!["train", "--stage", "0", "--config", &cfg, "--data", s(&data), "--codebook", s(&cb)];
+    let mut a = vec!["train", "stage0", "--config", &cfg, "--data", s(&data), "--codebook", s(&cb)];
     a.extend(["--out", s(&run)]);
     a.extend(two);
     ok(&a);
@@ -348,23 +346,30 @@ fn report_keeps_a_results_file_it_did_not_write() {
     let repo = root.path().join("repo");
     std::fs::create_dir_all(&repo).unwrap();
     std::fs::write(repo.join("RESULTS.md"), "committed\n").unwrap();
-    // No --out, from the "repository root".
-    let o = Command::new(env!("CARGO_BIN_EXE_lcdrive"))
-        .args(["report", "--config", &cfg, s(&ev)])
-        .current_dir(&repo)
-        .output()
-        .unwrap();
+    // From the "repository root": no --out is refused by clap, `--out .` by the overwrite check.
+    let report = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_lcdrive"))
+            .args(["report", "--config", &cfg, s(&ev)])
+            .args(args)
+            .current_dir(&repo)
+            .output()
+            .unwrap()
+    };
+    let o = report(&[]);
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("--out <OUT>"), "{e}");
+    let o = report(&["--out", "."]);
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{e}");
     assert!(e.contains("RESULTS.md") && e.contains("--force"), "{e}");
     assert_eq!(std::fs::read_to_string(repo.join("RESULTS.md")).unwrap(), "committed\n");
-    let out = repo.join("RESULTS.md");
-    let figures = repo.join("results");
-    ok(&["report", "--config", &cfg, s(&ev), "--out", s(&out), "--figures", s(&figures), "--force"]);
-    assert!(std::fs::read_to_string(&out).unwrap().contains("| gt |"));
-    // Beside a directory an lcdrive command wrote (the eval's), no --force is needed.
+    assert!(!repo.join("results").exists(), "a refused report writes no figures");
+    ok(&["report", "--config", &cfg, s(&ev), "--out", s(&repo), "--force"]);
+    assert!(std::fs::read_to_string(repo.join("RESULTS.md")).unwrap().contains("| gt |"));
+    // In a directory an lcdrive command wrote (the eval's), no --force is needed.
     let out = ev.join("RESULTS.md");
     std::fs::write(&out, "old\n").unwrap();
-    ok(&["report", "--config", &cfg, s(&ev), "--out", s(&out), "--figures", s(&figures)]);
+    ok(&["report", "--config", &cfg, s(&ev), "--out", s(&ev)]);
     assert!(std::fs::read_to_string(&out).unwrap().contains("| gt |"));
 }

@@ -36,7 +36,7 @@ fn synth_then_inspect_and_determinism() {
     synth(&a, 5);
     synth(&b, 5);
     synth(&c, 6);
-    let out = lcdrive().args(["data", "inspect"]).arg(&a).output().unwrap();
+    let out = lcdrive().args(["data", "inspect", "--data"]).arg(&a).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     println!("{text}");
@@ -63,7 +63,7 @@ fn synth_then_inspect_and_determinism() {
     assert!(overall[1].contains(&pct), "{pct} in {}", overall[1]);
     // Another threshold from the config.
     let out = lcdrive()
-        .args(["data", "inspect", "--set", "eval.interactive_threshold_m=0.25"])
+        .args(["data", "inspect", "--set", "eval.interactive_threshold_m=0.25", "--data"])
         .arg(&a)
         .output()
         .unwrap();
@@ -100,7 +100,7 @@ fn inspect_refuses_implausible_values_and_takes_the_limits_from_the_config() {
     let (s, info) = w.finish();
     m.splits.insert(s, info);
     m.write(&dir).unwrap();
-    let out = lcdrive().args(["data", "inspect"]).arg(&dir).output().unwrap();
+    let out = lcdrive().args(["data", "inspect", "--data"]).arg(&dir).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "accepted an agent 4e19 m long");
     assert!(
@@ -110,8 +110,11 @@ fn inspect_refuses_implausible_values_and_takes_the_limits_from_the_config() {
             && err.contains("data.limits.max_size"),
         "{err}"
     );
-    let out =
-        lcdrive().args(["data", "inspect", "--set", "data.limits.max_size=1e20"]).arg(&dir).output().unwrap();
+    let out = lcdrive()
+        .args(["data", "inspect", "--set", "data.limits.max_size=1e20", "--data"])
+        .arg(&dir)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // A clip without a simulator behind it has no agent dependence: said so, not made up.
     let text = String::from_utf8_lossy(&out.stdout);

@@ -1,4 +1,4 @@
-//! The pretrained, frozen ViT end to end on `configs/tiny.toml`: `train --stage vit` learns the
+//! The pretrained, frozen ViT end to end on `configs/tiny.toml`: `train vit` learns the
 //! BEV grid (loss falls, the probe table is written, a killed run resumes to the same weights),
 //! Stage 0 with `vit.trainable = false` starts from it, never changes it, and refuses to start
 //! without it; Stage 1 inherits it through `--init`.

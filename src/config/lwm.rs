@@ -23,7 +23,7 @@ impl LwmSource {
     }
 }
 
-/// The latent world model (paper App. A.1) and its encoder pretraining (`train --stage lwm`).
+/// The latent world model (paper App. A.1) and its encoder pretraining (`train lwm`).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct LwmConfig {
@@ -50,7 +50,7 @@ pub struct LwmConfig {
     /// forecasting only, as the paper does; its forecasting head reads each agent's own token, so
     /// nothing there makes the two LWM tokens keep the agents.
     pub box_weight: f64,
-    /// Probe (LWM tokens → the nearest agents' boxes, `train --stage lwm`): agents decoded.
+    /// Probe (LWM tokens → the nearest agents' boxes, `train lwm`): agents decoded.
     pub probe_agents: usize,
     /// Probe optimiser steps.
     pub probe_steps: usize,

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 
 use super::check;
 
-/// The privileged reference planners (`lcdrive train --stage privileged`): no camera; the
+/// The privileged reference planners (`lcdrive train privileged`): no camera; the
 /// ground-truth ego history and, with `--inputs ego-agents`, the other road users' observed
 /// history regress the future poses. Their steps, batch and schedule are `[train.stage0]`'s
 /// (None's budget); only the peak learning rate is their own.

@@ -17,7 +17,7 @@ pub struct ReproduceConfig {
     pub eval_shards: usize,
     /// Clips timed at batch 1 per model row (`eval --latency`).
     pub latency_clips: usize,
-    /// Clips per scenario category drawn by `lcdrive viz run` (Fig. 4).
+    /// Clips per scenario category drawn by `lcdrive viz eval` (Fig. 4).
     pub viz_per_scenario: usize,
     /// Processes run side by side (independent steps, eval shards), each with an equal share of
     /// the threads; 0: one per core. The demo's small models are bound by per-op overhead, so

@@ -6,7 +6,7 @@ use super::check;
 use super::train::RunConfig;
 
 /// How the ViT is trained. The paper's starts from DINOv2; here it is pretrained once per
-/// benchmark (`train --stage vit`) on a BEV perception objective (`model::perception`), then
+/// benchmark (`train vit`) on a BEV perception objective (`model::perception`), then
 /// either frozen — its features computed once per clip and shared by every step — or trained
 /// on with the policy.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -21,7 +21,7 @@
 //! against the split: an id the split does not have, or an evaluated clip the file lacks, is an
 //! error that names them. The sample count is the file's (eval.samples is not used).
 //!
-//! `lcdrive predictions from-export EXPORT.json --out FILE` turns an `lcdrive eval --export` file
+//! `lcdrive predictions from-export EXPORT.json --out-file FILE` turns an `lcdrive eval --export` file
 //! of any planner into this format (F64, so scoring it reproduces the evaluation exactly).
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};

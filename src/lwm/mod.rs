@@ -3,7 +3,7 @@
 //!
 //! - [`features`]: agent selection and per-timestep features, the LWM_0 history window;
 //! - [`targets`]: action-conditioned targets (GT boxes re-centred along a proposal block);
-//! - [`forecast`]: the forecasting head that pretrains the encoder (`lcdrive train --stage lwm`);
+//! - [`forecast`]: the forecasting head that pretrains the encoder (`lcdrive train lwm`);
 //! - [`boxes`]: decoding the nearest agents' boxes from the LWM tokens (the probe, and an optional
 //!   auxiliary pretraining objective).
 pub mod boxes;

@@ -74,16 +74,27 @@ pub fn keep_freed_memory() {
     }
 }
 
-/// Run `f` on a worker of a rayon pool sized as the global one would be (`RAYON_NUM_THREADS`,
-/// else one per core). A parallel loop entered from a pool worker runs on that worker and its
+/// Run `f` on a worker of a rayon pool of `threads` workers (`--threads`), else sized as the
+/// global one would be (`RAYON_NUM_THREADS`, else one per core). A parallel loop entered from a pool worker runs on that worker and its
 /// pool; entered from the main thread, each one hands its work to the pool and sleeps until the
 /// pool wakes it — with one thread (the main job's processes) a round trip per call, which cost
 /// ≈ 25 % of a ViT forward on an otherwise idle VM (waking a sleeping vCPU; with both cores
 /// busy far less). The values are the same either way. Call once around a command's work (the
 /// CLI and benches do).
-pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
-    // The main thread's 8 MiB: candle's backward walks the graph recursively.
-    match rayon::ThreadPoolBuilder::new().stack_size(8 << 20).build() {
+pub fn on_pool<R: Send>(threads: Option<std::num::NonZeroUsize>, f: impl FnOnce() -> R + Send) -> R {
+    if let Some(n) = threads {
+        // candle's CPU matmul sizes its own parallelism from this variable, and child processes
+        // inherit it; called before any other thread exists.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    // The main thread's 8 MiB: candle's backward walks the graph recursively. Without `threads`
+    // rayon reads RAYON_NUM_THREADS, else takes one thread per core.
+    let builder = rayon::ThreadPoolBuilder::new().stack_size(8 << 20);
+    let builder = match threads {
+        Some(n) => builder.num_threads(n.get()),
+        None => builder,
+    };
+    match builder.build() {
         Ok(pool) => pool.install(f),
         Err(_) => f(),
     }

@@ -142,7 +142,7 @@ impl Headroom<'_> {
 pub fn markdown(res: &Results) -> String {
     let hs = check(res);
     if hs.is_empty() {
-        return "Not evaluated: no pair of privileged planners (`lcdrive train --stage privileged --inputs \
+        return "Not evaluated: no pair of privileged planners (`lcdrive train privileged --inputs \
                 ego|ego-agents`, same training steps) was evaluated.\n"
             .into();
     }

@@ -1,4 +1,4 @@
-//! Encoder pretraining (`lcdrive train --stage lwm`). The paper initialises its agent encoder
+//! Encoder pretraining (`lcdrive train lwm`). The paper initialises its agent encoder
 //! from an internal trajectory-prediction model trained end-to-end on forecasting (App. A.1);
 //! we pretrain ours the same way with [`crate::lwm::forecast::Forecaster`], whose head starts
 //! from the constant-velocity prior and must learn from the encoding what it misses; the val
@@ -119,7 +119,7 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<Pretra
     let train = ds.load_split("train")?;
     let val = ds.load_split("val")?;
     if train.is_empty() || val.is_empty() {
-        bail!("{}: train --stage lwm needs clips in both `train` and `val`", data.display());
+        bail!("{}: train lwm needs clips in both `train` and `val`", data.display());
     }
     let (train_s, _) = samples_for(&train, c);
     let (val_s, val_anchor) = samples_for(&val, c);

@@ -1,4 +1,4 @@
-//! Training of the privileged reference planners (`lcdrive train --stage privileged --inputs
+//! Training of the privileged reference planners (`lcdrive train privileged --inputs
 //! ego|ego-agents`): on the train split, with `[train.stage0]` — None's steps, batch and
 //! schedule, at the planner's own peak lr (`privileged.lr`) — through the shared runner (seeded
 //! batches, AdamW, atomic checkpoints, exact resume).
@@ -15,7 +15,7 @@ use crate::model::privileged::{loss, targets, PrivilegedBatch, PrivilegedInputs,
 use crate::rng::Rng;
 use crate::run::privileged::{PrivilegedRunInfo, PRIVILEGED_INFO};
 
-/// Everything `lcdrive train --stage privileged` is given.
+/// Everything `lcdrive train privileged` is given.
 pub struct PrivilegedArgs<'a> {
     pub inputs: PrivilegedInputs,
     pub data: &'a Path,

@@ -19,7 +19,7 @@ use crate::nn::params::Params;
 use crate::run::checkpoint::config_diff;
 use crate::run::{build, device, image_geometry, load_run, load_weights_from_run, spec, RunInfo, RUN_INFO};
 
-/// Everything `lcdrive train --stage 0|1` is given.
+/// Everything `lcdrive train stage0|stage1` is given.
 pub struct SftArgs<'a> {
     /// 0 or 1.
     pub stage: u8,
@@ -27,9 +27,9 @@ pub struct SftArgs<'a> {
     pub data: &'a Path,
     pub out: &'a Path,
     pub codebook: &'a Path,
-    /// Pretrained LWM (`train --stage lwm` output); without it the LWM starts from scratch.
+    /// Pretrained LWM (`train lwm` output); without it the LWM starts from scratch.
     pub lwm_dir: Option<&'a Path>,
-    /// Pretrained ViT (`train --stage vit` output); required for Stage 0 when the ViT is frozen.
+    /// Pretrained ViT (`train vit` output); required for Stage 0 when the ViT is frozen.
     pub vit_dir: Option<&'a Path>,
     /// Initialise from this run's newest checkpoint (Stage 1: the Stage-0 run).
     pub init: Option<&'a Path>,
@@ -92,7 +92,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
     let text_tok = if a.variant == Variant::Text {
         let path = cfg.text.tokenizer.as_deref().context(
             "key `text.tokenizer`: the text variant needs a tokenizer.json (`lcdrive text-tokenizer fit --data DIR \
-             --out FILE`, or any local HF tokenizer)",
+             --out-file FILE`, or any local HF tokenizer)",
         )?;
         let tok = crate::text::TextTokenizer::load(path)?;
         spec.text_vocab = tok.vocab_size();
@@ -106,7 +106,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
         (Some(dir), None) => crate::train::vit::load_into(dir, &cfg.model.vit, &model.varmap)?,
         (None, None) if !cfg.vit.trainable && cfg.vla.cameras => bail!(
             "key `vit.trainable` is false: Stage 0 needs the pretrained ViT (--vit-dir DIR, the output of `lcdrive \
-             train --stage vit`)"
+             train vit`)"
         ),
         _ => {}
     }
@@ -320,7 +320,7 @@ fn proposal_bank(
     Ok((bank, path, reused))
 }
 
-/// Everything `lcdrive train --stage 2` is given.
+/// Everything `lcdrive train stage2` is given.
 pub struct GrpoArgs<'a> {
     /// The Stage-0 (`none`, `lwm0`) or Stage-1 (`latent`) run to improve; also the KL reference.
     pub init: &'a Path,

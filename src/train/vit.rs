@@ -1,4 +1,4 @@
-//! ViT pretraining (`lcdrive train --stage vit`): the ViT and a [`BevHead`] learn, from each
+//! ViT pretraining (`lcdrive train vit`): the ViT and a [`BevHead`] learn, from each
 //! camera frame alone, the BEV grid of what is around the ego at that frame's time
 //! ([`crate::model::perception`]). Run once per benchmark; Stage 0 loads the ViT (`--vit-dir`)
 //! and, with `vit.trainable = false`, keeps it frozen. The report says what the features carry:
@@ -24,7 +24,7 @@ use crate::model::perception::{
 use crate::model::vit::Vit;
 use crate::nn::params::{seeded_varbuilder, sorted_params, Params};
 
-/// The ViT's weights in a `train --stage vit` directory (names under `vit.`, as in the VLA).
+/// The ViT's weights in a `train vit` directory (names under `vit.`, as in the VLA).
 pub const WEIGHTS_FILE: &str = "vit.safetensors";
 /// Its `[model.vit]` config, checked against the policy's on load.
 pub const CONFIG_FILE: &str = "vit_config.json";
@@ -176,7 +176,7 @@ pub fn run(cfg: &Config, data: &Path, out: &Path, resume: bool) -> Result<VitRep
     let train = ds.load_split("train")?;
     let val = ds.load_split("val")?;
     if train.is_empty() || val.is_empty() {
-        bail!("{}: train --stage vit needs clips in both `train` and `val`", data.display());
+        bail!("{}: train vit needs clips in both `train` and `val`", data.display());
     }
     // Every clip has the first one's camera shape (the error names the one that differs).
     crate::run::image_geometry(&train, "train split")?;
@@ -265,7 +265,7 @@ fn save(dir: &Path, vcfg: &Dinov2Config, varmap: &VarMap) -> Result<()> {
 pub fn load_into(dir: &Path, want: &Dinov2Config, varmap: &VarMap) -> Result<()> {
     let path = dir.join(CONFIG_FILE);
     let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("reading {} (a `train --stage vit` run)", path.display()))?;
+        .with_context(|| format!("reading {} (a `train vit` run)", path.display()))?;
     let saved: Dinov2Config =
         serde_json::from_str(&text).with_context(|| format!("{}: not a ViT config", path.display()))?;
     if &saved != want {

@@ -1,4 +1,4 @@
-//! `lcdrive viz run`: the paper's Fig. 4 for an evaluated row — for a few clips per scenario,
+//! `lcdrive viz eval`: the paper's Fig. 4 for an evaluated row — for a few clips per scenario,
 //! the camera frames next to the BEV with the ground truth, the agents, every proposal branch of
 //! the first sample and the final trajectories, from the trajectories the evaluator stored in
 //! eval.json (`extras.trajectories`, `extras.proposals`).
@@ -20,7 +20,7 @@ const FINAL: [u8; 3] = [215, 30, 60];
 const OTHER_FINALS: [u8; 3] = [240, 160, 175];
 const BRANCHES: [[u8; 3]; 4] = [[240, 140, 0], [140, 60, 200], [0, 150, 200], [120, 120, 0]];
 
-/// One clip's row as `viz run` reads it.
+/// One clip's row as `viz eval` reads it.
 #[derive(Debug, Clone)]
 struct Shown {
     id: String,
@@ -113,7 +113,7 @@ pub(super) fn slug(s: &str) -> String {
     out.trim_matches('-').to_string()
 }
 
-/// `lcdrive viz run`: pictures of the first `per_scenario` clips of every scenario category in
+/// `lcdrive viz eval`: pictures of the first `per_scenario` clips of every scenario category in
 /// the evaluation at `eval` (an eval.json, or a directory of shard eval.json files), with the
 /// clips read from `data`. Writes `out/NN-<scenario>-<clip>.png` and `out/index.md`.
 pub fn viz_run(
