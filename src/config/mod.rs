@@ -43,7 +43,7 @@ pub use model::{DeviceSpec, ModelConfig, ModelDtype};
 pub use privileged::PrivilegedConfig;
 pub use reproduce::{ReproduceConfig, SeedScope};
 pub use text::{RationaleSource, TextConfig};
-pub use train::{RunConfig, TrainConfig};
+pub use train::{LwmLoss, RunConfig, TrainConfig};
 pub use vit::VitConfig;
 pub use vla::VlaConfig;
 

@@ -88,6 +88,8 @@ pub struct TrainConfig {
     pub stage2: RunConfig,
     /// λ of the Stage-1 loss L_token + λ·L_lwm (paper 0.1).
     pub lambda_lwm: f64,
+    /// How L_lwm reduces the squared error over a clip's LWM states (docs/reasoning.md).
+    pub lwm_loss: LwmLoss,
     /// Detach the LWM targets inside the MSE (the encoder still trains through the LWM inputs).
     pub stop_grad_targets: bool,
     /// Train the LWM encoder and compressor jointly with the VLA (paper: yes, in Stage 1).
@@ -113,6 +115,7 @@ impl Default for TrainConfig {
             // Paper: lr 1e-6; 4 clips × G 8 = the 32 completions per update of `[grpo]`.
             stage2: RunConfig { lr: 1e-6, batch: 4, ..Default::default() },
             lambda_lwm: 0.1,
+            lwm_loss: LwmLoss::Mean,
             stop_grad_targets: true,
             train_lwm: true,
             val_clips: 0,
@@ -133,4 +136,16 @@ impl TrainConfig {
         check((0.0..1.0).contains(&t.token_noise), "train.token_noise", "must be in [0, 1)")?;
         check(t.val_batch > 0, "train.val_batch", "must be > 0")
     }
+}
+
+/// The reduction of the Stage-1 LWM loss over a clip's states (LWM_0 and every LWM_{t+1}), each
+/// M·d_lwm numbers; both are then averaged over the clips of the batch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LwmLoss {
+    /// The mean squared error over every number of every state.
+    Mean,
+    /// The paper's Σ_states ‖LWM − LWM̃‖²: the squared error summed over every number of every
+    /// state (S·M·d_lwm times the mean).
+    Sum,
 }

@@ -14,6 +14,7 @@ use candle_core::{Device, Tensor, D};
 
 use super::runner::Objective;
 use crate::codebook::Codebook;
+use crate::config::LwmLoss;
 use crate::data::Clip;
 use crate::geometry::Pose2;
 use crate::lwm::features::{history_window, Window, WindowBatch};
@@ -31,10 +32,20 @@ pub fn gt_codes(codebook: &Codebook, clips: &[Clip]) -> Vec<Vec<u32>> {
     clips.iter().map(|c| codebook.encode(&Pose2::IDENTITY, &c.future_poses())).collect()
 }
 
+/// L_lwm of the squared errors `sq` `(clips, states, M, d)`: their mean, or (the paper) their
+/// sum over each clip's states, averaged over the clips.
+pub fn lwm_loss(sq: &Tensor, kind: LwmLoss) -> Result<Tensor> {
+    Ok(match kind {
+        LwmLoss::Mean => sq.mean_all()?,
+        LwmLoss::Sum => (sq.sum_all()? / sq.dim(0)? as f64)?,
+    })
+}
+
 /// Stage-1 knobs.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Stage1Opts {
     pub lambda: f64,
+    pub lwm_loss: LwmLoss,
     /// Detach the LWM targets in the MSE (the encoder then learns only through the LWM inputs).
     pub stop_grad_targets: bool,
 }
@@ -216,7 +227,7 @@ impl<'a> Sft<'a> {
             if layout.spec.variant == Variant::Latent {
                 let tgt = if self.stage1.stop_grad_targets { tgt.detach() } else { tgt.clone() };
                 let sq = (pred - &tgt)?.sqr()?; // (Bc, S, M, d)
-                let mse = sq.mean_all()?;
+                let mse = lwm_loss(&sq, self.stage1.lwm_loss)?;
                 mse_lwm0 = Some(sq.narrow(1, 0, 1)?.mean_all()?.to_scalar::<f32>()? as f64);
                 let s = sq.dim(1)?;
                 if s > 1 {
@@ -526,7 +537,7 @@ impl Objective for TextSft<'_> {
 
 #[cfg(test)]
 mod tests {
-    use super::noisy_codes;
+    use super::*;
 
     #[test]
     fn token_noise_replaces_inputs_at_its_rate_and_stays_in_the_vocabulary() {
@@ -540,5 +551,18 @@ mod tests {
         // p · (1 − 1/k) of 3 200 tokens ≈ 1 594; 6 standard deviations either side.
         assert!((1420..1770).contains(&changed), "{changed} of 3200 changed");
         assert!(noisy.iter().flatten().all(|&c| c < 256));
+    }
+
+    /// Two clips, two states of M = 1 × d = 2: squared errors 1, 4 | 0, 1 and 9, 0 | 4, 4. The
+    /// mean is 23 / 8; the paper's sum over each clip's states is (6 + 17) / 2 clips.
+    #[test]
+    fn lwm_loss_by_hand() {
+        let dev = Device::Cpu;
+        let pred = Tensor::from_vec(vec![1f32, 2., 0., 1., 3., 0., 2., 2.], (2, 2, 1, 2), &dev).unwrap();
+        let tgt = Tensor::zeros((2, 2, 1, 2), candle_core::DType::F32, &dev).unwrap();
+        let sq = (pred - tgt).unwrap().sqr().unwrap();
+        let v = |k| lwm_loss(&sq, k).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(v(LwmLoss::Mean), 23.0 / 8.0);
+        assert_eq!(v(LwmLoss::Sum), 23.0 / 2.0);
     }
 }
