@@ -62,7 +62,11 @@ fn one_step(cfg: &Config, variant: Variant, train: &[Clip], cb: &Codebook) -> St
         train_codes: codes.clone(),
         val_codes: codes,
         bank,
-        stage1: Stage1Opts { lambda: cfg.train.lambda_lwm, stop_grad_targets: cfg.train.stop_grad_targets },
+        stage1: Stage1Opts {
+            lambda: cfg.train.lambda_lwm,
+            lwm_loss: cfg.train.lwm_loss,
+            stop_grad_targets: cfg.train.stop_grad_targets,
+        },
         val_batch: cfg.train.val_batch,
         val_ade_clips: 0,
         token_noise: 0.0,

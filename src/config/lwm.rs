@@ -56,6 +56,20 @@ pub struct LwmConfig {
     pub probe_steps: usize,
     /// Probe learning rate.
     pub probe_lr: f64,
+    /// Where the ego starts each proposal block of the action-conditioned LWM targets (Stage 1,
+    /// and GT LWM at evaluation).
+    pub target_anchor: TargetAnchor,
+}
+
+/// The ego pose a proposal block's LWM target starts from (docs/reasoning.md).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TargetAnchor {
+    /// The GT ego pose at the block's start (paper App. A.2): a proposal's drift is erased.
+    Gt,
+    /// Where the proposal itself has put the ego: its blocks integrated from t0, so each
+    /// block's tokens see the road users from that proposal's own position.
+    Proposal,
 }
 
 impl Default for LwmConfig {
@@ -84,6 +98,7 @@ impl Default for LwmConfig {
             probe_agents: 8,
             probe_steps: 1000,
             probe_lr: 1e-3,
+            target_anchor: TargetAnchor::Gt,
         }
     }
 }

@@ -38,7 +38,7 @@ pub use codebook::CodebookConfig;
 pub use data::{CameraConfig, DataConfig, DataLimits, WorldConfig};
 pub use eval::{EgoBoxRule, EvalConfig, SamplingConfig};
 pub use grpo::{GrpoConfig, GrpoNorm};
-pub use lwm::{LwmConfig, LwmSource};
+pub use lwm::{LwmConfig, LwmSource, TargetAnchor};
 pub use model::{DeviceSpec, ModelConfig, ModelDtype};
 pub use privileged::PrivilegedConfig;
 pub use reproduce::{ReproduceConfig, SeedScope};

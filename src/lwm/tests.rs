@@ -235,7 +235,8 @@ fn every_parameter_gets_a_gradient() {
     let clip = busy_clip();
     let w0 = history_window(&clip, c.agents);
     let gt: Vec<Pose2> = deltas(&Pose2::IDENTITY, &clip.future_poses()[..10]);
-    let w1 = block_window(&BlockRequest { clip: &clip, block: 0, deltas: &gt }, c.agents).unwrap();
+    let w1 =
+        block_window(&BlockRequest { clip: &clip, block: 0, deltas: &gt, earlier: None }, c.agents).unwrap();
     // Every class appears somewhere so each agent-type row can receive gradient.
     let mut w2 = w0.clone();
     for (a, cl) in w2.class.iter_mut().enumerate().take(w0.present()) {
@@ -286,7 +287,7 @@ fn recentring_along_a_block_by_hand() {
     let clip = toy_clip("c", 10.0, 0.0, None);
     // GT actions: every frame sees the lead exactly 20 m ahead, heading 0.
     let gt = deltas(&clip.future_poses()[9], &clip.future_poses()[10..20]);
-    let w = block_window(&BlockRequest { clip: &clip, block: 1, deltas: &gt }, 4).unwrap();
+    let w = block_window(&BlockRequest { clip: &clip, block: 1, deltas: &gt, earlier: None }, 4).unwrap();
     // By then the kerb pedestrian at (30, 7) is nearer than the lead (slots are nearest first).
     assert_eq!(w.agent_ids, vec![1, 0]);
     let lead = |w: &Window| w.agent_ids.iter().position(|&i| i == 0).unwrap();
@@ -298,7 +299,7 @@ fn recentring_along_a_block_by_hand() {
     // Stop at the start pose (Δ = 0) of block 1, which is the GT pose at t0 + 1.0 s = (10, 0, 0):
     // frame k (time t0 + 1.0 + 0.1(k+1)) sees the lead at 20 + 10 (1.1 + 0.1k) − 10 = 21 + k m.
     let stop = vec![Pose2::IDENTITY; 10];
-    let w = block_window(&BlockRequest { clip: &clip, block: 1, deltas: &stop }, 4).unwrap();
+    let w = block_window(&BlockRequest { clip: &clip, block: 1, deltas: &stop, earlier: None }, 4).unwrap();
     for k in 0..WINDOW {
         let x = w.feat(lead(&w), k)[0] as f64 * POS_SCALE;
         assert!((x - (21.0 + k as f64)).abs() < 1e-3, "frame {k}: {x}");
@@ -308,9 +309,9 @@ fn recentring_along_a_block_by_hand() {
     // local (0, −(20 + 10 τ)), heading −90°, velocity (0, −10).
     let mut turn = vec![Pose2::IDENTITY; 10];
     turn[0] = Pose2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2);
-    let poses = block_poses(&clip, 0, &turn).unwrap();
+    let poses = block_poses(&clip, 0, &turn, None).unwrap();
     assert!(poses.iter().all(|p| (p.yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12 && p.x == 0.0));
-    let w = block_window(&BlockRequest { clip: &clip, block: 0, deltas: &turn }, 4).unwrap();
+    let w = block_window(&BlockRequest { clip: &clip, block: 0, deltas: &turn, earlier: None }, 4).unwrap();
     for k in 0..WINDOW {
         let f = w.feat(lead(&w), k);
         let tau = 0.1 * (k + 1) as f64;
@@ -320,14 +321,52 @@ fn recentring_along_a_block_by_hand() {
         assert!(f[6].abs() < 1e-6 && (f[7] as f64 * 10.0 + 10.0).abs() < 1e-4, "velocity: {f:?}");
     }
     // Bad requests name the clip and block.
-    let msg =
-        format!("{:#}", block_window(&BlockRequest { clip: &clip, block: 6, deltas: &stop }, 4).unwrap_err());
+    let msg = format!(
+        "{:#}",
+        block_window(&BlockRequest { clip: &clip, block: 6, deltas: &stop, earlier: None }, 4).unwrap_err()
+    );
     assert!(msg.contains("clip c") && msg.contains("block 6"), "{msg}");
     let msg = format!(
         "{:#}",
-        block_window(&BlockRequest { clip: &clip, block: 0, deltas: &stop[..3] }, 4).unwrap_err()
+        block_window(&BlockRequest { clip: &clip, block: 0, deltas: &stop[..3], earlier: None }, 4)
+            .unwrap_err()
     );
     assert!(msg.contains("3 Δ-poses"), "{msg}");
+}
+
+/// `target_anchor = "proposal"`: a block starts where the proposal's earlier blocks put the ego,
+/// so a proposal that stood still for a second still stands at t0 when block 1 starts, and
+/// sees the lead 10 m further away than the GT-anchored target (which restarts at the GT pose).
+#[test]
+fn the_proposal_anchor_integrates_along_the_proposal_across_blocks() {
+    use crate::config::TargetAnchor;
+    // Ego and lead at 10 m/s, the lead 20 m ahead: world x = 20 + 10 τ.
+    let clip = toy_clip("c", 10.0, 0.0, None);
+    let fut = clip.future_poses();
+    // Stand still for block 0, then drive the GT motion of block 1.
+    let mut all = vec![Pose2::IDENTITY; 10];
+    all.extend(deltas(&fut[9], &fut[10..20]));
+    let lead = |w: &Window| w.agent_ids.iter().position(|&i| i == 0).unwrap();
+    let x = |anchor| {
+        let w = block_window(&BlockRequest::of_proposal(&clip, 1, &all, anchor), 4).unwrap();
+        (0..WINDOW).map(|k| w.feat(lead(&w), k)[0] as f64 * POS_SCALE).collect::<Vec<f64>>()
+    };
+    // GT anchor: block 1 starts at (10, 0), the GT motion keeps the lead 20 m ahead.
+    assert!(x(TargetAnchor::Gt).iter().all(|v| (v - 20.0).abs() < 1e-3), "{:?}", x(TargetAnchor::Gt));
+    // Proposal anchor: it starts at (0, 0), 10 m behind, and keeps that gap.
+    assert!(
+        x(TargetAnchor::Proposal).iter().all(|v| (v - 30.0).abs() < 1e-3),
+        "{:?}",
+        x(TargetAnchor::Proposal)
+    );
+    // Poses across blocks: the integration of the whole proposal from t0.
+    let p = block_poses(&clip, 1, &all[10..], Some(&all[..10])).unwrap();
+    let whole = crate::geometry::integrate(&Pose2::IDENTITY, &all);
+    for (a, b) in p.iter().zip(&whole[10..]) {
+        assert!((a.x - b.x).abs() < 1e-9 && (a.y - b.y).abs() < 1e-9 && (a.yaw - b.yaw).abs() < 1e-12);
+    }
+    let msg = format!("{:#}", block_poses(&clip, 2, &all[10..], Some(&all[..10])).unwrap_err());
+    assert!(msg.contains("10 earlier Δ-poses, expected 20"), "{msg}");
 }
 
 #[test]
@@ -340,7 +379,7 @@ fn batched_targets_match_single_rows() {
     let mut reqs = Vec::new();
     for clip in &clips {
         for (t, a) in acts.iter().enumerate() {
-            reqs.push(BlockRequest { clip, block: t, deltas: a });
+            reqs.push(BlockRequest { clip, block: t, deltas: a, earlier: None });
         }
     }
     let all = action_conditioned_targets(&m, &reqs, &Device::Cpu).unwrap();

@@ -261,13 +261,21 @@ impl<'g> Walk<'_, 'g> {
             LwmRef::Zero => (0..self.rows()).map(|row| history_window(clip(row), lwm.cfg.agents)).collect(),
             LwmRef::Branch { b, t } => {
                 ensure!(self.forked, "generate: LWM state of block {t} inside the shared prefix");
+                // The row's proposal up to block t (earlier blocks anchor it for "proposal").
                 let deltas: Vec<Vec<Pose2>> = self
                     .out
                     .iter()
-                    .map(|o| o.proposals[b][t].iter().map(|&code| x.code_deltas[code as usize]).collect())
+                    .map(|o| {
+                        o.proposals[b][..=t]
+                            .iter()
+                            .flatten()
+                            .map(|&code| x.code_deltas[code as usize])
+                            .collect()
+                    })
                     .collect();
+                let anchor = lwm.cfg.target_anchor;
                 let reqs: Vec<BlockRequest> = (0..self.rows())
-                    .map(|row| BlockRequest { clip: clip(row), block: t, deltas: &deltas[row] })
+                    .map(|row| BlockRequest::of_proposal(clip(row), t, &deltas[row], anchor))
                     .collect();
                 block_windows(&reqs, lwm.cfg.agents)?
             }
@@ -635,7 +643,7 @@ pub(crate) mod tests {
     /// GT LWM_{t+1} of `clip` along `block` (what generation feeds after that block).
     fn gt_state(t: &Tiny, clip: &Clip, block: usize, codes: &[u32; BLOCK]) -> Vec<f32> {
         let deltas: Vec<Pose2> = codes.iter().map(|&c| t.deltas[c as usize]).collect();
-        let ws = block_windows(&[BlockRequest { clip, block, deltas: &deltas }], 4).unwrap();
+        let ws = block_windows(&[BlockRequest { clip, block, deltas: &deltas, earlier: None }], 4).unwrap();
         let b = WindowBatch::new(&[&ws[0]], &Device::Cpu).unwrap();
         t.lwm.encode(&b).unwrap().flatten_all().unwrap().to_vec1().unwrap()
     }

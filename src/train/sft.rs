@@ -112,10 +112,7 @@ impl<'a> Sft<'a> {
                 branch_states
                     .iter()
                     .map(|&(b, t)| {
-                        bk[b][t * BLOCK..(t + 1) * BLOCK]
-                            .iter()
-                            .map(|&c| self.codebook.deltas[c as usize])
-                            .collect()
+                        bk[b][..(t + 1) * BLOCK].iter().map(|&c| self.codebook.deltas[c as usize]).collect()
                     })
                     .collect()
             })
@@ -123,7 +120,7 @@ impl<'a> Sft<'a> {
         let mut reqs = Vec::with_capacity(clips.len() * branch_states.len());
         for (ci, clip) in clips.iter().enumerate() {
             for (si, &(_, t)) in branch_states.iter().enumerate() {
-                reqs.push(BlockRequest { clip, block: t, deltas: &deltas[ci][si] });
+                reqs.push(BlockRequest::of_proposal(clip, t, &deltas[ci][si], lwm.cfg.target_anchor));
             }
         }
         let tg = action_conditioned_targets(lwm, &reqs, dev)?;
