@@ -79,7 +79,9 @@ fn main() -> anyhow::Result<()> {
         let acts = vec![Pose2::new(0.9, 0.0, 0.005); 10];
         let reqs: Vec<BlockRequest> = clips
             .iter()
-            .flat_map(|c| (0..10).map(|i| BlockRequest { clip: c, block: i % 5, deltas: &acts }))
+            .flat_map(|c| {
+                (0..10).map(|i| BlockRequest { clip: c, block: i % 5, deltas: &acts, earlier: None })
+            })
             .collect();
         let build = timed(5, reqs.len(), || Ok(block_windows(&reqs, cfg.agents).map(|_| ())?))?;
         let full = timed(1, reqs.len(), || Ok(action_conditioned_targets(&lwm, &reqs, &dev).map(|_| ())?))?;

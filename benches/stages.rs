@@ -292,6 +292,7 @@ impl Bench {
             bank: (variant == Variant::Latent).then(|| self.bank.clone()),
             stage1: Stage1Opts {
                 lambda: self.cfg.train.lambda_lwm,
+                lwm_loss: self.cfg.train.lwm_loss,
                 stop_grad_targets: self.cfg.train.stop_grad_targets,
             },
             val_batch: 16,
@@ -628,7 +629,7 @@ impl TargetRequests {
         let mut reqs = Vec::new();
         for (ci, d) in self.deltas.iter().enumerate() {
             for (si, &(_, t)) in self.states.iter().enumerate() {
-                reqs.push(BlockRequest { clip: clips[ci], block: t, deltas: &d[si] });
+                reqs.push(BlockRequest { clip: clips[ci], block: t, deltas: &d[si], earlier: None });
             }
         }
         reqs
