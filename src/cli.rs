@@ -115,8 +115,8 @@ pub enum Command {
         #[arg(long, required_if_eq("planner", "model"))]
         run: Option<PathBuf>,
         /// Predictions file for `--planner file`: safetensors with `trajectories` [clips, samples,
-        /// 64, 3] in rig(t0), optional `proposals`, and metadata `clip_ids` (README, "Scoring
-        /// predictions made elsewhere").
+        /// 64, 3] in rig(t0), optional `proposals`, and metadata `clip_ids` (docs/evaluation.md,
+        /// "Predictions made elsewhere").
         #[arg(long, required_if_eq("planner", "file"))]
         predictions: Option<PathBuf>,
         /// LWM tokens during generation: `pred` (f_phi, the deployable model) or `gt` (oracle

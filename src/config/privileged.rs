@@ -27,7 +27,7 @@ pub struct PrivilegedConfig {
     /// Metres of loss per radian of heading error (the positions' loss is their ADE).
     pub yaw_weight: f64,
     /// Peak learning rate. Stage 0's 3e-3 suits the VLA; on the demo at 750 steps both inputs
-    /// reached their lowest val ADE at 1e-3 (of 3e-4, 1e-3, 3e-3, 1e-2; 2 seeds; README).
+    /// reached their lowest val ADE at 1e-3 (of 3e-4, 1e-3, 3e-3, 1e-2; 2 seeds; docs/PROVENANCE.md).
     pub lr: f64,
     /// Append the route command one-hot (as `vla.route_command`) to the ego history.
     pub route_command: bool,
