@@ -293,6 +293,7 @@ impl Bench {
             stage1: Stage1Opts {
                 lambda: self.cfg.train.lambda_lwm,
                 lwm_loss: self.cfg.train.lwm_loss,
+                proposal_ce: self.cfg.train.proposal_ce_weight,
                 stop_grad_targets: self.cfg.train.stop_grad_targets,
             },
             val_batch: 16,

@@ -65,6 +65,7 @@ fn one_step(cfg: &Config, variant: Variant, train: &[Clip], cb: &Codebook) -> St
         stage1: Stage1Opts {
             lambda: cfg.train.lambda_lwm,
             lwm_loss: cfg.train.lwm_loss,
+            proposal_ce: cfg.train.proposal_ce_weight,
             stop_grad_targets: cfg.train.stop_grad_targets,
         },
         val_batch: cfg.train.val_batch,

@@ -90,6 +90,9 @@ pub struct TrainConfig {
     pub lambda_lwm: f64,
     /// How L_lwm reduces the squared error over a clip's LWM states (docs/reasoning.md).
     pub lwm_loss: LwmLoss,
+    /// Weight of the proposal tokens' CE in Stage 1's L_token (paper 1; 0: the proposals are fed
+    /// but not imitated, the control for what imitating the teacher's samples costs).
+    pub proposal_ce_weight: f64,
     /// Detach the LWM targets inside the MSE (the encoder still trains through the LWM inputs).
     pub stop_grad_targets: bool,
     /// Train the LWM encoder and compressor jointly with the VLA (paper: yes, in Stage 1).
@@ -115,6 +118,7 @@ impl Default for TrainConfig {
             // Paper: lr 1e-6; 4 clips × G 8 = the 32 completions per update of `[grpo]`.
             stage2: RunConfig { lr: 1e-6, batch: 4, ..Default::default() },
             lambda_lwm: 0.1,
+            proposal_ce_weight: 1.0,
             lwm_loss: LwmLoss::Mean,
             stop_grad_targets: true,
             train_lwm: true,
@@ -133,6 +137,11 @@ impl TrainConfig {
         t.stage1.validate("train.stage1")?;
         t.stage2.validate("train.stage2")?;
         check(t.lambda_lwm >= 0.0, "train.lambda_lwm", "must be >= 0")?;
+        check(
+            t.proposal_ce_weight >= 0.0 && t.proposal_ce_weight.is_finite(),
+            "train.proposal_ce_weight",
+            "must be a finite number >= 0",
+        )?;
         check((0.0..1.0).contains(&t.token_noise), "train.token_noise", "must be in [0, 1)")?;
         check(t.val_batch > 0, "train.val_batch", "must be > 0")
     }

@@ -46,8 +46,18 @@ pub fn lwm_loss(sq: &Tensor, kind: LwmLoss) -> Result<Tensor> {
 pub struct Stage1Opts {
     pub lambda: f64,
     pub lwm_loss: LwmLoss,
+    /// `train.proposal_ce_weight`.
+    pub proposal_ce: f64,
     /// Detach the LWM targets in the MSE (the encoder then learns only through the LWM inputs).
     pub stop_grad_targets: bool,
+}
+
+/// L_token: the final tokens' CE plus `w` × the proposal tokens' (when the layout has them).
+fn token_loss(ce_final: &Tensor, ce_prop: Option<&Tensor>, w: f64) -> Result<Tensor> {
+    Ok(match ce_prop {
+        Some(cp) if w > 0.0 => (ce_final + (cp * w)?)?,
+        _ => ce_final.clone(),
+    })
 }
 
 /// Teacher-forced SFT objective for `none`, `lwm0` (Stage 0) and `latent` (Stage 1).
@@ -201,10 +211,7 @@ impl<'a> Sft<'a> {
         let pred: Vec<u32> = final_logits.argmax(D::Minus1)?.to_vec1()?;
         let want = (0..bc).flat_map(|ci| (0..p).filter(|&i| is_final[i]).map(move |i| targets[ci * p + i]));
         let (hit, tot) = (pred.iter().zip(want).filter(|(a, b)| **a == *b).count(), pred.len());
-        let mut loss = ce_final.clone();
-        if let Some(cp) = &ce_prop {
-            loss = (loss + cp)?;
-        }
+        let mut loss = token_loss(&ce_final, ce_prop.as_ref(), self.stage1.proposal_ce)?;
         // The regression head on the state at [TRAJ] (the first prediction position): beside the
         // token loss, or (diagnostic) instead of it, the CE still logged.
         let mut reg_ade = None;
@@ -552,6 +559,15 @@ mod tests {
 
     /// Two clips, two states of M = 1 × d = 2: squared errors 1, 4 | 0, 1 and 9, 0 | 4, 4. The
     /// mean is 23 / 8; the paper's sum over each clip's states is (6 + 17) / 2 clips.
+    #[test]
+    fn proposal_ce_weight_scales_only_the_proposal_term() {
+        let dev = Device::Cpu;
+        let (f, p) = (Tensor::new(2f32, &dev).unwrap(), Tensor::new(3f32, &dev).unwrap());
+        let v = |w| super::token_loss(&f, Some(&p), w).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!((v(1.0), v(0.5), v(0.0)), (5.0, 3.5, 2.0));
+        assert_eq!(super::token_loss(&f, None, 1.0).unwrap().to_scalar::<f32>().unwrap(), 2.0);
+    }
+
     #[test]
     fn lwm_loss_by_hand() {
         let dev = Device::Cpu;

@@ -225,6 +225,7 @@ pub fn run_sft(cfg: &Config, a: &SftArgs) -> Result<String> {
                 stage1: Stage1Opts {
                     lambda: cfg.train.lambda_lwm,
                     lwm_loss: cfg.train.lwm_loss,
+                    proposal_ce: cfg.train.proposal_ce_weight,
                     stop_grad_targets: cfg.train.stop_grad_targets,
                 },
                 val_batch: cfg.train.val_batch,
