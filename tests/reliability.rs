@@ -85,23 +85,6 @@ fn synth_and_codebook(root: &Path) -> (PathBuf, PathBuf) {
     (data, cb)
 }
 
-/// Every file under `dir` with its bytes, by path relative to `dir`.
-fn files(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = std::collections::BTreeMap::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else {
-                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
-}
-
 /// A second `train` (or any writer) on a directory in use is refused with the holder's pid and
 /// command; once the holder is killed (-9), its lock is free and a resume goes ahead. Two
 /// `reproduce` jobs on one directory likewise.
@@ -324,7 +307,7 @@ fn a_cut_synth_restarts_and_ends_with_a_manifest() {
     };
     kill_after_a_shard(&cut, "0");
     ok(&args(&synth(&cut, "0")));
-    let (mut a, mut b) = (files(&full), files(&cut));
+    let (mut a, mut b) = (common::file_bytes(&full), common::file_bytes(&cut));
     for f in [&mut a, &mut b] {
         f.remove(Path::new(".lcdrive.lock"));
     }

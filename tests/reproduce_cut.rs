@@ -3,13 +3,14 @@
 //! scheduler's hard kill does, or alone (its commands then get SIGTERM) — and stopped once with
 //! SIGTERM, rerun after each, ends with every eval.json's and closed_loop.json's numbers and
 //! every weights file identical to those of an uninterrupted run in the same directory.
-use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use rand::{Rng as _, SeedableRng as _};
+
+mod common;
 
 const SETS: &[&str] = &[
     "data.train_clips=16",
@@ -58,23 +59,6 @@ fn signal(child: &Child, sig: libc::c_int, group: bool) {
     assert_eq!(unsafe { libc::kill(if group { -pid } else { pid }, sig) }, 0);
 }
 
-/// Every file under `dir` whose name passes `keep`, by path relative to `dir`.
-fn files(dir: &Path, keep: &dyn Fn(&str) -> bool) -> BTreeMap<PathBuf, PathBuf> {
-    let mut out = BTreeMap::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else if keep(&p.file_name().unwrap().to_string_lossy()) {
-                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), p);
-            }
-        }
-    }
-    out
-}
-
 /// An evaluation's numbers: the file without the wall-clock fields of its cost.
 fn numbers(p: &Path) -> serde_json::Value {
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap();
@@ -88,7 +72,7 @@ fn numbers(p: &Path) -> serde_json::Value {
 
 /// Every run directory under `job` whose lock a live process holds.
 fn held(job: &Path) -> Vec<String> {
-    files(job, &|n| n == lcdrive::lock::LOCK_FILE)
+    common::files_where(job, &|n| n == lcdrive::lock::LOCK_FILE)
         .values()
         .filter_map(|p| lcdrive::lock::holder(p.parent().unwrap()).unwrap())
         .collect()
@@ -140,13 +124,13 @@ fn a_main_job_cut_at_random_moments_ends_as_if_uncut() {
         t_cut.elapsed().as_secs_f64()
     );
 
-    let evals = |dir: &Path| files(dir, &|n| n == "eval.json" || n == "closed_loop.json");
+    let evals = |dir: &Path| common::files_where(dir, &|n| n == "eval.json" || n == "closed_loop.json");
     let (a, b) = (evals(&uncut), evals(&job));
     assert!(a.len() > 20 && a.keys().eq(b.keys()), "{:?} vs {:?}", a.keys(), b.keys());
     for (rel, p) in &a {
         assert!(numbers(p) == numbers(&b[rel]), "{}: the cut job's numbers differ", rel.display());
     }
-    let weights = |dir: &Path| files(dir, &|n| n.ends_with(".safetensors"));
+    let weights = |dir: &Path| common::files_where(dir, &|n| n.ends_with(".safetensors"));
     let (a, b) = (weights(&uncut), weights(&job));
     assert!(a.len() > 20 && a.keys().eq(b.keys()), "{:?} vs {:?}", a.keys(), b.keys());
     for (rel, p) in &a {

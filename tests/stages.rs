@@ -160,23 +160,6 @@ impl Sft<'_> {
     }
 }
 
-/// Every file under `dir` (recursively) with its bytes.
-fn snapshot(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
-    let mut out = std::collections::BTreeMap::new();
-    let mut todo = vec![dir.to_path_buf()];
-    while let Some(d) = todo.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                todo.push(p);
-            } else {
-                out.insert(p.clone(), std::fs::read(&p).unwrap());
-            }
-        }
-    }
-    out
-}
-
 /// A refused command leaves the run directory byte for byte as it was, and the run still loads.
 #[test]
 fn a_refused_resume_leaves_the_run_as_it_was() {
@@ -190,16 +173,16 @@ fn a_refused_resume_leaves_the_run_as_it_was() {
     let mut log = std::fs::read_to_string(run0.join("metrics.jsonl")).unwrap();
     log.push_str("{\"stage\":\"0-none\",\"step\":13,\"loss\":1.0}\n");
     std::fs::write(run0.join("metrics.jsonl"), log).unwrap();
-    let before = snapshot(&run0);
+    let before = common::file_bytes(&run0);
     // --resume with another model size: refused, naming the key.
     let wide = tiny(&["model.decoder.hidden_size=96"]);
     let err = format!("{:#}", sft.run(&wide, 0, Variant::None, &run0, None, true).unwrap_err());
     assert!(err.contains("model.decoder.hidden_size"), "{err}");
-    assert!(snapshot(&run0) == before, "a refused --resume changed the run directory");
+    assert!(common::file_bytes(&run0) == before, "a refused --resume changed the run directory");
     // Without --resume a directory that holds checkpoints is refused, and left alone too.
     let err = format!("{:#}", sft.run(&cfg, 0, Variant::None, &run0, None, false).unwrap_err());
     assert!(err.contains("--resume"), "{err}");
-    assert!(snapshot(&run0) == before, "a refused start changed the run directory");
+    assert!(common::file_bytes(&run0) == before, "a refused start changed the run directory");
     // --resume with another codebook (same size, other data): refused, naming it.
     let val = lcdrive::data::Dataset::open(&data).unwrap().load_split("val").unwrap();
     let other_cb = root.path().join("other-codebook.safetensors");
@@ -207,7 +190,7 @@ fn a_refused_resume_leaves_the_run_as_it_was() {
     let other = Sft { data: &data, codebook: &other_cb };
     let err = format!("{:#}", other.run(&cfg, 0, Variant::None, &run0, None, true).unwrap_err());
     assert!(err.contains("codebook") && err.contains("other-codebook"), "{err}");
-    assert!(snapshot(&run0) == before, "a refused --resume changed the run directory");
+    assert!(common::file_bytes(&run0) == before, "a refused --resume changed the run directory");
     load_run(&run0, &candle_core::Device::Cpu).unwrap();
 
     // Stage 2 likewise.
@@ -217,11 +200,11 @@ fn a_refused_resume_leaves_the_run_as_it_was() {
         run_grpo(cfg, &GrpoArgs { init: &run0, variant: None, data: &data, out: &s2, codebook: None, resume })
     };
     grpo(&cfg2, false).unwrap();
-    let before = snapshot(&s2);
+    let before = common::file_bytes(&s2);
     let other = tiny(&["train.stage2.steps=2", "train.stage2.lr=2e-4"]);
     let err = format!("{:#}", grpo(&other, true).unwrap_err());
     assert!(err.contains("train.stage2.lr"), "{err}");
-    assert!(snapshot(&s2) == before, "a refused stage-2 --resume changed the run directory");
+    assert!(common::file_bytes(&s2) == before, "a refused stage-2 --resume changed the run directory");
     load_run(&s2, &candle_core::Device::Cpu).unwrap();
 }
 

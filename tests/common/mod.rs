@@ -101,3 +101,30 @@ pub fn ok(args: &[&str]) -> String {
     assert!(o.status.success(), "lcdrive {args:?} failed:\n{out}\n{err}");
     out.into_owned()
 }
+
+/// Every file under `dir` whose name passes `keep`: path relative to `dir` → full path.
+#[allow(dead_code)]
+pub fn files_where(
+    dir: &Path,
+    keep: &dyn Fn(&str) -> bool,
+) -> std::collections::BTreeMap<std::path::PathBuf, std::path::PathBuf> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                todo.push(p);
+            } else if keep(&p.file_name().unwrap().to_string_lossy()) {
+                out.insert(p.strip_prefix(dir).unwrap().to_path_buf(), p);
+            }
+        }
+    }
+    out
+}
+
+/// Every file under `dir` with its bytes, by path relative to `dir`.
+#[allow(dead_code)]
+pub fn file_bytes(dir: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    files_where(dir, &|_| true).into_iter().map(|(k, p)| (k, std::fs::read(p).unwrap())).collect()
+}
